@@ -1,0 +1,34 @@
+# Two entry points: `make demo` (flies the bundled policy, no torch) and `make test`.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+
+.PHONY: demo test lint install-fly install-dev env-demo clean
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade pip
+
+# Only what flying needs: the base package plus the mock autopilot. No torch.
+install-fly: $(PY)
+	$(PIP) install --quiet -e '.[sitl]'
+
+install-dev: $(PY)
+	$(PIP) install --quiet -e '.[sitl,train,dev]'
+
+demo: install-fly
+	$(PY) -m onboard.demo
+
+env-demo: install-dev
+	$(VENV)/bin/kfrl-env-demo --out runs/env_demo.png
+
+lint: install-dev
+	$(VENV)/bin/ruff check .
+
+test: install-dev
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -q
+
+clean:
+	rm -rf runs .pytest_cache .ruff_cache *.egg-info
