@@ -11,6 +11,7 @@ the field and the allowed range (``CourseError: gates[1].omega_rad_s: ...``).
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -206,7 +207,7 @@ class Course:
         if orders != sorted(orders) or len(set(orders)) != len(orders):
             raise CourseError(f"gates: order must be strictly increasing, got {orders}")
         xs = [g.x_m for g in self.gates]
-        if any(b <= a for a, b in zip(xs, xs[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(xs)):
             raise CourseError(f"gates: pivot x must increase along the course, got {xs}")
         all_ids = [i for g in self.gates for i in g.markers.ids]
         if len(set(all_ids)) != len(all_ids):

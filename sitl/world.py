@@ -202,7 +202,7 @@ class VehicleBatch:
         self.dynamics = dynamics
         self.base = params or VehicleParams()
         self.randomisation = randomisation
-        self._k_max = int(math.ceil(max_dead_time_s / dt_s)) + 1
+        self._k_max = math.ceil(max_dead_time_s / dt_s) + 1
         self.pos_m = np.zeros((n, 3))
         self.vel_m_s = np.zeros((n, 3))
         self._fast = np.zeros((n, 3))
@@ -280,26 +280,28 @@ class VehicleBatch:
         cmd = self.clamp_command(np.asarray(cmd_m_s, dtype=np.float64).reshape(self.n, 3))
         v_old = self.vel_m_s.copy()
         if self.dynamics == "kinematic":
+            # The thesis: every step moves the drone by exactly one command's worth.
             self.vel_m_s = cmd
-        else:
-            self._head = (self._head + 1) % self._k_max
-            self._hist[:, self._head] = cmd
-            u = self._hist[np.arange(self.n), (self._head - self._delay_steps) % self._k_max]
-            self._advance_modes(u)
+            self.pos_m = self.pos_m + cmd * self.dt_s
+            return
+        self._head = (self._head + 1) % self._k_max
+        self._hist[:, self._head] = cmd
+        u = self._hist[np.arange(self.n), (self._head - self._delay_steps) % self._k_max]
+        self._advance_modes(u)
+        v_new = self._fast + self._slow
+        # Acceleration limit (horizontal), applied to the modes alike so they stay consistent.
+        dv = v_new - v_old
+        dv_h = np.linalg.norm(dv[:, :2], axis=1)
+        lim = self._acc_max * self.dt_s
+        over = dv_h > lim
+        if np.any(over):
+            k = np.ones(self.n)
+            k[over] = lim[over] / dv_h[over]
+            for arr, old in ((self._fast, self._fast_prev), (self._slow, self._slow_prev)):
+                arr[:, :2] = old[:, :2] + (arr[:, :2] - old[:, :2]) * k[:, None]
+            self._fast_rate[over, :2] *= k[over, None]
             v_new = self._fast + self._slow
-            # Acceleration limit (horizontal), applied to the modes alike so they stay consistent.
-            dv = v_new - v_old
-            dv_h = np.linalg.norm(dv[:, :2], axis=1)
-            lim = self._acc_max * self.dt_s
-            over = dv_h > lim
-            if np.any(over):
-                k = np.ones(self.n)
-                k[over] = lim[over] / dv_h[over]
-                for arr, old in ((self._fast, self._fast_prev), (self._slow, self._slow_prev)):
-                    arr[:, :2] = old[:, :2] + (arr[:, :2] - old[:, :2]) * k[:, None]
-                self._fast_rate[over, :2] *= k[over, None]
-                v_new = self._fast + self._slow
-            self.vel_m_s = v_new
+        self.vel_m_s = v_new
         # Trapezoidal position update: exact for a linear change of velocity over the step.
         self.pos_m = self.pos_m + 0.5 * (v_old + self.vel_m_s) * self.dt_s
 
@@ -337,7 +339,7 @@ def step_response(
     cmd = np.zeros((1, 3))
     cmd[0, axis] = step_m_s
     t_end = float(np.max(t_s))
-    n_steps = int(round(t_end / dt_s)) + 1
+    n_steps = round(t_end / dt_s) + 1
     times = np.arange(1, n_steps + 1) * dt_s
     vs = np.empty(n_steps)
     for i in range(n_steps):
