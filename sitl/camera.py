@@ -205,10 +205,10 @@ class GateCamera:
     def _warp_marker(self, img: np.ndarray, tex: np.ndarray, dst_px: np.ndarray) -> None:
         """Paint ``tex`` onto the quad ``dst_px`` (4, 2), warping only the quad's bounding box."""
         h, w = img.shape
-        x0 = max(int(math.floor(dst_px[:, 0].min())) - 1, 0)
-        y0 = max(int(math.floor(dst_px[:, 1].min())) - 1, 0)
-        x1 = min(int(math.ceil(dst_px[:, 0].max())) + 2, w)
-        y1 = min(int(math.ceil(dst_px[:, 1].max())) + 2, h)
+        x0 = max(math.floor(dst_px[:, 0].min()) - 1, 0)
+        y0 = max(math.floor(dst_px[:, 1].min()) - 1, 0)
+        x1 = min(math.ceil(dst_px[:, 0].max()) + 2, w)
+        y1 = min(math.ceil(dst_px[:, 1].max()) + 2, h)
         if x1 <= x0 or y1 <= y0:
             return
         th, tw = tex.shape
@@ -238,7 +238,7 @@ class GateCamera:
         if not np.all(np.abs(px) < 1e5):
             return
         depth = float(opt[:, 2].mean())
-        thick = max(1, min(int(round(0.05 * self.K[0, 0] / depth)), 50))
+        thick = max(1, min(round(0.05 * self.K[0, 0] / depth), 50))
         cv2.polylines(img, [np.round(px).astype(np.int32)], True, self.options.frame_grey, thick,
                       cv2.LINE_AA)
 
