@@ -1,0 +1,569 @@
+"""``kfrl-export``: an SB3 checkpoint -> one self-contained ONNX file + a sidecar manifest.
+
+    kfrl-export runs/<run_id> -o policy.onnx
+    kfrl-export model.zip --scenario 3d-RSP_DG-continuous --algo sac -o policy.onnx
+
+The graph maps a *raw* contract observation (float32 ``[1, obs_dim]``, named ``obs``) to what
+the daemon needs, so ``onboard.policy`` never has to know about SB3:
+
+- SAC/TD3/DDPG: the deterministic actor, tanh squashing and SB3's rescaling from [-1, 1] to the
+  action Box (identity for our spaces, kept so a different Box stays correct) -> ``action``.
+- PPO: the distribution's mean clipped to the Box (what ``predict(deterministic=True)`` returns);
+  for a discrete PPO the argmax of the logits.
+- DQN family (incl. ``training.algos`` D3QN/PERDQN): ``q_values`` and their argmax ``action``
+  (int64 ``[1]``).
+- A run trained under ``VecNormalize`` has its observation normalisation (mean, var, epsilon,
+  clip) folded in front of the network.
+
+The contract (``onboard.contract.metadata``), algorithm, tracker settings, run id and exporter
+version go into ``metadata_props``; the manifest (``onboard.policy.write_manifest``) adds the
+sha256, size and the parity results. Parity: torch vs onnxruntime on uniform random observations
+and on observations from the real environment; a mismatch deletes the output and exits 1.
+
+Exit codes: 0 exported, 1 parity mismatch, 2 bad input (missing files, unknown algorithm, ...).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import importlib
+import io
+import json
+import logging
+import pickle
+import sys
+import warnings
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import torch
+from torch import nn
+
+from onboard import contract
+from onboard.contract import Scenario
+from onboard.policy import (
+    ACTION_NAME,
+    INPUT_NAME,
+    Q_VALUES_NAME,
+    OnnxPolicy,
+    PolicyError,
+    write_manifest,
+)
+
+log = logging.getLogger(__name__)
+
+EXPORTER_VERSION = "kfrl-export/1"
+OPSET = 17
+
+ALGOS_CONTINUOUS_ACTOR = ("sac", "td3", "ddpg")
+ALGOS_ON_POLICY = ("ppo",)
+ALGOS_Q = ("dqn", "d3qn", "perdqn", "per_dqn", "ddqn", "dueling_dqn")
+
+
+class ExportError(RuntimeError):
+    """The export cannot proceed (bad input); the CLI exits 2 with this message."""
+
+
+class ParityError(RuntimeError):
+    """torch and onnxruntime disagree; the CLI exits 1 with the numbers."""
+
+    def __init__(self, message: str, report: dict[str, Any]) -> None:
+        super().__init__(message)
+        self.report = report
+
+
+@dataclass(frozen=True)
+class ExportConfig:
+    """One export. Paths are resolved by :func:`resolve_source`."""
+
+    model_zip: Path
+    output: Path
+    scenario: Scenario
+    algo: str
+    run_id: str = ""
+    vecnormalize: Path | None = None
+    dynamic_batch: bool = False
+    #: uniform random observations in the observation Box for the parity check
+    n_random_obs: int = 10_000
+    #: observations from ``kfrl/Gates*-v0`` for the parity check (skipped if the env is missing)
+    n_env_obs: int = 1_000
+    #: continuous outputs / Q-values: max |torch - onnxruntime| allowed
+    atol: float = 1e-5
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_random_obs < 0:
+            raise ExportError(f"n_random_obs: must be >= 0, got {self.n_random_obs}")
+        if self.n_env_obs < 0:
+            raise ExportError(f"n_env_obs: must be >= 0, got {self.n_env_obs}")
+        if not 0.0 < self.atol <= 1e-2:
+            raise ExportError(f"atol: must be in (0, 1e-2], got {self.atol}")
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _zip_policy_module(model_zip: Path) -> str:
+    """The policy class' module from the SB3 zip's ``data`` JSON (no unpickling needed)."""
+    try:
+        with zipfile.ZipFile(model_zip) as zf:
+            data = json.loads(zf.read("data"))
+    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
+        raise ExportError(f"{model_zip}: not an SB3 checkpoint: {e}") from None
+    return str(data.get("policy_class", {}).get("__module__", ""))
+
+
+def infer_algo(model_zip: Path) -> str:
+    """``stable_baselines3.sac.policies`` -> ``sac``; custom DQN subclasses give ``dqn``."""
+    module = _zip_policy_module(model_zip)
+    for name in (*ALGOS_CONTINUOUS_ACTOR, *ALGOS_ON_POLICY, "dqn"):
+        if f".{name}." in f".{module}.":
+            return name
+    raise ExportError(f"{model_zip}: cannot infer the algorithm from policy module {module!r}; "
+                      "pass --algo")
+
+
+def _algo_class(algo: str) -> type:
+    import stable_baselines3 as sb3
+
+    key = algo.lower()
+    builtin = {"sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG, "ppo": sb3.PPO, "dqn": sb3.DQN}
+    if key in builtin:
+        return builtin[key]
+    # The training engineer's own algorithms (D3QN, PERDQN, ...) are DQN subclasses there.
+    try:
+        algos = importlib.import_module("training.algos")
+    except ImportError:
+        algos = None
+    if algos is not None:
+        norm = key.replace("_", "").replace("-", "")
+        for attr in dir(algos):
+            obj = getattr(algos, attr)
+            if isinstance(obj, type) and attr.lower().replace("_", "") == norm:
+                return obj
+    if key in ALGOS_Q:
+        log.warning("algo %r: training.algos has no such class; loading with DQN.load", algo)
+        return sb3.DQN
+    raise ExportError(
+        f"algo: expected one of sac, td3, ddpg, ppo, dqn or a training.algos class, got {algo!r}"
+    )
+
+
+def load_model(model_zip: Path, algo: str) -> Any:
+    cls = _algo_class(algo)
+    try:
+        return cls.load(str(model_zip), device="cpu")
+    except Exception as e:  # SB3 raises anything from zipfile to pickle errors
+        raise ExportError(f"{model_zip}: cannot load as {cls.__name__}: {e}") from e
+
+
+def load_obs_normalization(path: Path) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """(mean, var, epsilon, clip) from a saved ``VecNormalize``, or None if it does not
+    normalise observations. The pickle comes from our own training run (trusted input)."""
+    try:
+        with path.open("rb") as f:
+            vn = pickle.load(f)
+    except Exception as e:
+        raise ExportError(f"{path}: cannot load VecNormalize: {e}") from e
+    if not getattr(vn, "norm_obs", True):
+        return None
+    rms = vn.obs_rms
+    if isinstance(rms, dict):
+        raise ExportError(f"{path}: dict observation spaces are not part of the contract")
+    return (np.asarray(rms.mean, dtype=np.float64), np.asarray(rms.var, dtype=np.float64),
+            float(vn.epsilon), float(vn.clip_obs))
+
+
+def _find_config(start: Path) -> dict[str, Any] | None:
+    for d in (start, start.parent, start.parent.parent):
+        cfg = d / "config.json"
+        if cfg.is_file():
+            try:
+                parsed = json.loads(cfg.read_text())
+            except json.JSONDecodeError as e:
+                raise ExportError(f"{cfg}: not valid JSON: {e}") from None
+            return parsed if isinstance(parsed, dict) else None
+    return None
+
+
+def resolve_source(
+    source: Path, output: Path, scenario: str | None = None, algo: str | None = None, **kw: Any
+) -> ExportConfig:
+    """A run directory (config.json + model.zip [+ vecnormalize.pkl]) or a bare .zip."""
+    if source.is_dir():
+        model_zip = source / "model.zip"
+        cfg = _find_config(source)
+        if cfg is None:
+            raise ExportError(f"{source}: run directory without config.json")
+        run_dir = source
+    elif source.is_file():
+        model_zip = source
+        cfg = _find_config(source.parent) if scenario is None else None
+        run_dir = source.parent
+    else:
+        raise ExportError(f"{source}: no such run directory or checkpoint")
+    if not model_zip.is_file():
+        raise ExportError(f"{model_zip}: checkpoint not found")
+    cfg = cfg or {}
+    scenario_name = scenario or cfg.get("scenario")
+    if not scenario_name:
+        raise ExportError(f"{source}: scenario unknown: pass --scenario (e.g. 3d-RSP_DG-continuous)")
+    try:
+        sc = Scenario.from_name(str(scenario_name))
+    except contract.ContractError as e:
+        raise ExportError(str(e)) from None
+    algo_name = algo or cfg.get("algo") or infer_algo(model_zip)
+    vecnorm = run_dir / "vecnormalize.pkl"
+    return ExportConfig(
+        model_zip=model_zip, output=output, scenario=sc, algo=str(algo_name).lower(),
+        run_id=str(cfg.get("run_id", model_zip.stem)),
+        vecnormalize=vecnorm if vecnorm.is_file() else None, **kw,
+    )
+
+
+# --------------------------------------------------------------------------- graph
+
+
+class ObsNormalize(nn.Module):
+    """VecNormalize's ``clip((obs - mean) / sqrt(var + eps), -clip, clip)`` as a graph op."""
+
+    def __init__(self, mean: np.ndarray, var: np.ndarray, epsilon: float, clip: float) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
+        self.register_buffer("std", torch.as_tensor(np.sqrt(var + epsilon), dtype=torch.float32))
+        self.clip = float(clip)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.clamp((obs - self.mean) / self.std, -self.clip, self.clip)
+
+
+class _BoxRescale(nn.Module):
+    """SB3's ``unscale_action``: [-1, 1] -> [low, high]."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
+
+    def forward(self, a: torch.Tensor) -> torch.Tensor:
+        return self.low + 0.5 * (a + 1.0) * (self.high - self.low)
+
+
+class SquashedActorPolicy(nn.Module):
+    """SAC (``tanh(mean)``) or TD3/DDPG (``mu`` ends in tanh), then SB3's rescaling."""
+
+    def __init__(self, model: Any, algo: str) -> None:
+        super().__init__()
+        self.actor = model.policy.actor
+        self.is_sac = algo == "sac"
+        space = model.action_space
+        self.rescale = _BoxRescale(space.low, space.high)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.is_sac:
+            mean, _log_std, _kw = self.actor.get_action_dist_params(obs)
+            a = torch.tanh(mean)
+        else:
+            a = self.actor(obs)
+        return self.rescale(a)
+
+
+class OnPolicyMean(nn.Module):
+    """PPO: the mean action clipped to the Box, or the argmax of the logits if discrete."""
+
+    def __init__(self, model: Any, discrete: bool) -> None:
+        super().__init__()
+        self.policy = model.policy
+        self.discrete = discrete
+        if not discrete:
+            space = model.action_space
+            self.register_buffer("low", torch.as_tensor(space.low, dtype=torch.float32))
+            self.register_buffer("high", torch.as_tensor(space.high, dtype=torch.float32))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        p = self.policy
+        features = p.extract_features(obs, p.pi_features_extractor)
+        out = p.action_net(p.mlp_extractor.forward_actor(features))
+        if self.discrete:
+            return torch.argmax(out, dim=1)
+        if p.squash_output:
+            out = torch.tanh(out)
+        return torch.maximum(torch.minimum(out, self.high), self.low)
+
+
+class QArgmax(nn.Module):
+    """DQN family: (argmax action int64 [B], Q-values [B, n])."""
+
+    def __init__(self, model: Any) -> None:
+        super().__init__()
+        self.q_net = model.q_net
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        q = self.q_net(obs)
+        return torch.argmax(q, dim=1), q
+
+
+class ExportedPolicy(nn.Module):
+    """Raw contract observation -> outputs; optional normalisation in front."""
+
+    def __init__(self, core: nn.Module, norm: ObsNormalize | None) -> None:
+        super().__init__()
+        self.core = core
+        self.norm = norm
+
+    def forward(self, obs: torch.Tensor) -> Any:
+        if self.norm is not None:
+            obs = self.norm(obs)
+        return self.core(obs)
+
+
+def build_module(model: Any, cfg: ExportConfig) -> tuple[nn.Module, list[str]]:
+    """The torch module to export and its output names."""
+    sc = cfg.scenario
+    algo = cfg.algo
+    obs_shape = tuple(model.observation_space.shape or ())
+    if obs_shape != (sc.obs_dim,):
+        raise ExportError(f"{cfg.model_zip}: observation space shape {obs_shape}, scenario "
+                          f"{sc.name} needs ({sc.obs_dim},)")
+    discrete_space = hasattr(model.action_space, "n")
+    if discrete_space != (sc.actions == "discrete"):
+        raise ExportError(f"{cfg.model_zip}: action space {model.action_space} does not fit "
+                          f"scenario {sc.name} ({sc.actions})")
+    n_act = int(model.action_space.n) if discrete_space else int(model.action_space.shape[0])
+    if n_act != sc.act_dim:
+        raise ExportError(f"{cfg.model_zip}: {n_act} actions, scenario {sc.name} needs "
+                          f"{sc.act_dim}")
+    import stable_baselines3 as sb3
+
+    if isinstance(model, sb3.DQN):
+        core: nn.Module = QArgmax(model)
+        names = [ACTION_NAME, Q_VALUES_NAME]
+    elif isinstance(model, sb3.PPO):
+        core = OnPolicyMean(model, discrete_space)
+        names = [ACTION_NAME]
+    elif isinstance(model, sb3.SAC | sb3.TD3):  # DDPG subclasses TD3
+        core = SquashedActorPolicy(model, "sac" if isinstance(model, sb3.SAC) else "td3")
+        names = [ACTION_NAME]
+    else:
+        raise ExportError(f"algo {algo!r}: {type(model).__name__} is not supported")
+    norm = None
+    if cfg.vecnormalize is not None:
+        stats = load_obs_normalization(cfg.vecnormalize)
+        if stats is not None:
+            norm = ObsNormalize(*stats)
+    module = ExportedPolicy(core, norm).eval()
+    for p in module.parameters():
+        p.requires_grad_(False)
+    return module, names
+
+
+def _tracker_settings() -> str:
+    """``onboard.estimator.TrackerConfig()`` as JSON, or "" while that module does not exist."""
+    try:
+        est = importlib.import_module("onboard.estimator")
+        tc = est.TrackerConfig()
+        return json.dumps(dataclasses.asdict(tc), sort_keys=True, default=str)
+    except (ImportError, AttributeError, TypeError) as e:
+        log.warning("tracker settings not recorded: %s", e)
+        return ""
+
+
+def export_metadata(cfg: ExportConfig, normalized: bool) -> dict[str, str]:
+    meta = contract.metadata(cfg.scenario)
+    meta.update({
+        "kfrl.algo": cfg.algo,
+        "kfrl.run_id": cfg.run_id,
+        "kfrl.thesis_scenario": cfg.scenario.thesis_name,
+        "kfrl.exporter_version": EXPORTER_VERSION,
+        "kfrl.obs_normalization": "vecnormalize" if normalized else "none",
+        "kfrl.tracker_config": _tracker_settings(),
+        "kfrl.torch_version": torch.__version__,
+    })
+    return meta
+
+
+def write_onnx(module: nn.Module, output_names: list[str], cfg: ExportConfig,
+               meta: dict[str, str]) -> None:
+    dummy = torch.zeros((1, cfg.scenario.obs_dim), dtype=torch.float32)
+    dynamic_axes = None
+    if cfg.dynamic_batch:
+        dynamic_axes = {INPUT_NAME: {0: "batch"}, **{n: {0: "batch"} for n in output_names}}
+    buf = io.BytesIO()
+    # The legacy (TorchScript) exporter: one in-memory protobuf with the weights inside, no
+    # dynamo side file (.onnx.data) to forget when the model is copied to the drone.
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", (DeprecationWarning, FutureWarning, UserWarning))
+        torch.onnx.export(
+            module, (dummy,), buf, dynamo=False, opset_version=OPSET,
+            input_names=[INPUT_NAME], output_names=output_names, dynamic_axes=dynamic_axes,
+            do_constant_folding=True,
+        )
+    proto = onnx.load_from_string(buf.getvalue())
+    del proto.metadata_props[:]
+    for k, v in sorted(meta.items()):
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    proto.producer_name = EXPORTER_VERSION
+    onnx.checker.check_model(proto)
+    cfg.output.parent.mkdir(parents=True, exist_ok=True)
+    cfg.output.write_bytes(proto.SerializeToString())
+    side = cfg.output.with_name(cfg.output.name + ".data")
+    if side.exists():
+        raise ExportError(f"{side}: external weight file was written; the export must be one file")
+
+
+# --------------------------------------------------------------------------- parity
+
+
+def env_observations(scenario: Scenario, n: int, act: Callable[[np.ndarray], Any],
+                     seed: int) -> np.ndarray | None:
+    """``n`` observations from ``kfrl/Gates{2,3}D-v0`` flown by ``act``; None if the envs are not
+    importable yet (or do not accept the scenario)."""
+    try:
+        import gymnasium as gym
+
+        importlib.import_module("training.envs")
+        env_id = f"kfrl/Gates{scenario.dims.upper()}-v0"
+        try:
+            env = gym.make(env_id, scenario=scenario)
+        except TypeError:
+            env = gym.make(env_id, gates=scenario.gates, start=scenario.start,
+                           actions=scenario.actions)
+    except Exception as e:  # the env module is being written by someone else right now
+        log.warning("parity on environment observations skipped: %s", e)
+        return None
+    out = np.zeros((n, scenario.obs_dim), dtype=np.float32)
+    try:
+        obs, _ = env.reset(seed=seed)
+        for i in range(n):
+            out[i] = obs
+            obs, _r, terminated, truncated, _ = env.step(act(np.asarray(obs, np.float32)))
+            if terminated or truncated:
+                obs, _ = env.reset()
+    finally:
+        env.close()
+    return out
+
+
+def _torch_outputs(module: nn.Module, obs: np.ndarray) -> list[np.ndarray]:
+    with torch.inference_mode():
+        out = module(torch.as_tensor(obs, dtype=torch.float32))
+    outs = out if isinstance(out, tuple) else (out,)
+    return [o.numpy() for o in outs]
+
+
+def _ort_outputs(policy: OnnxPolicy, obs: np.ndarray) -> list[np.ndarray]:
+    """Row by row through the exact runtime the daemon uses (fixed batch 1)."""
+    sc = policy.scenario
+    act = np.zeros((len(obs),), np.int64) if policy.discrete else np.zeros(
+        (len(obs), sc.act_dim), np.float32)
+    q = np.zeros((len(obs), sc.act_dim), np.float32)
+    has_q = hasattr(policy, "q_values")
+    for i, row in enumerate(obs):
+        act[i] = policy.act(row)
+        if has_q:
+            q[i] = policy.q_values[0]
+    return [act, q] if has_q else [act]
+
+
+def compare(module: nn.Module, policy: OnnxPolicy, obs: np.ndarray, atol: float,
+            discrete: bool) -> dict[str, Any]:
+    ref = _torch_outputs(module, obs)
+    got = _ort_outputs(policy, obs)
+    res: dict[str, Any] = {"n": len(obs)}
+    if discrete:
+        res["argmax_mismatches"] = int(np.sum(ref[0].reshape(-1) != got[0]))
+        if len(ref) > 1:
+            res["q_max_abs_diff"] = float(np.max(np.abs(ref[1] - got[1]), initial=0.0))
+        res["ok"] = res["argmax_mismatches"] == 0 and res.get("q_max_abs_diff", 0.0) <= atol
+    else:
+        res["max_abs_diff"] = float(np.max(np.abs(ref[0] - got[0]), initial=0.0))
+        res["ok"] = res["max_abs_diff"] <= atol
+    return res
+
+
+def parity_check(module: nn.Module, cfg: ExportConfig) -> dict[str, Any]:
+    sc = cfg.scenario
+    policy = OnnxPolicy(cfg.output, expected_scenario=sc, allow_no_manifest=True)
+    rng = np.random.default_rng(cfg.seed)
+    # The observation Box of the contract is [-1, 1]^obs_dim.
+    random_obs = rng.uniform(-1.0, 1.0, size=(cfg.n_random_obs, sc.obs_dim)).astype(np.float32)
+    discrete = sc.actions == "discrete"
+    report: dict[str, Any] = {"atol": cfg.atol, "random": compare(module, policy, random_obs,
+                                                                   cfg.atol, discrete)}
+
+    def act(o: np.ndarray) -> Any:
+        a = policy.act(o)
+        return a if discrete else np.asarray(a, dtype=np.float32)
+
+    env_obs = env_observations(sc, cfg.n_env_obs, act, cfg.seed) if cfg.n_env_obs else None
+    report["env"] = (compare(module, policy, env_obs, cfg.atol, discrete) if env_obs is not None
+                     else {"skipped": "training.envs not available"})
+    report["ok"] = bool(report["random"]["ok"] and report["env"].get("ok", True))
+    return report
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def export(cfg: ExportConfig) -> dict[str, Any]:
+    """Export, check parity, write the manifest. Returns the parity report; raises ParityError
+    (output removed) or ExportError."""
+    model = load_model(cfg.model_zip, cfg.algo)
+    module, output_names = build_module(model, cfg)
+    meta = export_metadata(cfg, normalized=module.norm is not None)  # type: ignore[union-attr]
+    write_onnx(module, output_names, cfg, meta)
+    report = parity_check(module, cfg)
+    if not report["ok"]:
+        with contextlib.suppress(FileNotFoundError):
+            cfg.output.unlink()
+        raise ParityError(f"parity check failed: {json.dumps(report)}", report)
+    write_manifest(cfg.output, meta, report)
+    return report
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="kfrl-export", description=__doc__.split("\n\n")[0])
+    p.add_argument("source", type=Path, help="run directory (config.json + model.zip) or .zip")
+    p.add_argument("-o", "--output", type=Path, default=Path("policy.onnx"))
+    p.add_argument("--scenario", help="Scenario.name, e.g. 3d-RSP_DG-continuous (bare .zip)")
+    p.add_argument("--algo", help="sac, td3, ddpg, ppo, dqn, d3qn, perdqn (bare .zip)")
+    p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension")
+    p.add_argument("--n-random-obs", type=int, default=10_000)
+    p.add_argument("--n-env-obs", type=int, default=1_000)
+    p.add_argument("--atol", type=float, default=1e-5)
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(1)  # 2-core machines shared with others; one thread is faster here
+    try:
+        cfg = resolve_source(
+            args.source, args.output, scenario=args.scenario, algo=args.algo,
+            dynamic_batch=args.dynamic_batch, n_random_obs=args.n_random_obs,
+            n_env_obs=args.n_env_obs, atol=args.atol, seed=args.seed,
+        )
+        report = export(cfg)
+    except ParityError as e:
+        print(f"kfrl-export: {e}", file=sys.stderr)
+        return 1
+    except (ExportError, PolicyError, OSError) as e:
+        print(f"kfrl-export: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"output": str(cfg.output), "scenario": cfg.scenario.name,
+                      "algo": cfg.algo, "parity": report}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
