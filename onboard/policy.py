@@ -306,17 +306,23 @@ class OnnxPolicy:
         # The explicit shape check matters: numpy would silently broadcast a (1,) array.
         if getattr(obs, "shape", None) != self._obs_shape:
             obs = np.asarray(obs)
-            if obs.shape != self._obs_shape or obs.dtype.kind not in "fiu":
-                raise PolicyError(
-                    f"{self.path}: observation: expected a numeric array of shape "
-                    f"{self._obs_shape}, found shape {obs.shape} dtype {obs.dtype}"
-                )
+            if obs.shape != self._obs_shape:
+                self._bad_obs(obs)
         # Assigning into the bound buffer converts float64 to float32 without allocating.
-        self._obs[0, :] = obs
+        try:
+            self._obs[0, :] = obs
+        except (ValueError, TypeError):
+            self._bad_obs(np.asarray(obs))
         self._session.run_with_iobinding(self._io)
         if self.discrete:
             return int(self._action[0])
         return self._action[0].copy()
+
+    def _bad_obs(self, obs: np.ndarray) -> None:
+        raise PolicyError(
+            f"{self.path}: observation: expected a numeric array of shape {self._obs_shape}, "
+            f"found shape {obs.shape} dtype {obs.dtype}"
+        )
 
     def __repr__(self) -> str:
         return f"OnnxPolicy({str(self.path)!r}, scenario={self.scenario.name!r})"
