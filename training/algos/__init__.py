@@ -1,0 +1,29 @@
+"""SB3-compatible algorithms the thesis uses beyond SB3's own, and the thesis' hyperparameters."""
+
+from training.algos.dqn_family import (
+    D3QN,
+    PERDQN,
+    DuelingDQNPolicy,
+    DuelingQNetwork,
+    double_dqn_targets,
+    dueling_aggregate,
+)
+from training.algos.per import (
+    PrioritizedReplayBuffer,
+    PrioritizedReplayBufferSamples,
+    importance_weights,
+)
+from training.algos.sum_tree import SumTree
+
+__all__ = [
+    "D3QN",
+    "PERDQN",
+    "DuelingDQNPolicy",
+    "DuelingQNetwork",
+    "PrioritizedReplayBuffer",
+    "PrioritizedReplayBufferSamples",
+    "SumTree",
+    "double_dqn_targets",
+    "dueling_aggregate",
+    "importance_weights",
+]
