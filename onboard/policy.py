@@ -20,6 +20,7 @@ caught inside on every call).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import logging
@@ -296,8 +297,20 @@ class OnnxPolicy:
             self.q_values = np.zeros((1, sc.act_dim), dtype=np.float32)
             self._io.bind_output(Q_VALUES_NAME, "cpu", 0, np.float32, self.q_values.shape,
                                  self.q_values.ctypes.data)
+        # The public wrapper does WebGPU graph-capture bookkeeping on every call (~0.3 µs of
+        # ~6); the C binding underneath is what it ends up calling. Fall back to the public API
+        # if a future onnxruntime renames the private attributes.
+        c_sess = getattr(self._session, "_sess", None)
+        c_io = getattr(self._io, "_iobinding", None)
+        if c_io is not None and callable(getattr(c_sess, "run_with_iobinding", None)):
+            self._run = functools.partial(c_sess.run_with_iobinding, c_io, None)
+        else:
+            self._run = functools.partial(self._session.run_with_iobinding, self._io)
+        self._obs_row = self._obs[0]
+        # A 0-d index of a (1,) array would be a copy, not a view: keep the array for discrete.
+        self._action_row = self._action if self.discrete else self._action[0]
         # One warm-up run: the first call allocates ORT's arena, never do that in flight.
-        self._session.run_with_iobinding(self._io)
+        self._run()
 
     def act(self, obs: np.ndarray) -> np.ndarray | int:
         """One contract observation (obs_dim,) -> continuous: a float32 (act_dim,) array (a fresh
@@ -308,15 +321,15 @@ class OnnxPolicy:
             obs = np.asarray(obs)
             if obs.shape != self._obs_shape:
                 self._bad_obs(obs)
-        # Assigning into the bound buffer converts float64 to float32 without allocating.
+        # Copying into the bound buffer converts float64 to float32 without allocating.
         try:
-            self._obs[0, :] = obs
+            np.copyto(self._obs_row, obs, casting="same_kind")
         except (ValueError, TypeError):
             self._bad_obs(np.asarray(obs))
-        self._session.run_with_iobinding(self._io)
+        self._run()
         if self.discrete:
-            return int(self._action[0])
-        return self._action[0].copy()
+            return int(self._action_row[0])
+        return self._action_row.copy()
 
     def _bad_obs(self, obs: np.ndarray) -> None:
         raise PolicyError(

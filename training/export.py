@@ -54,6 +54,7 @@ from onboard.policy import (
     Q_VALUES_NAME,
     OnnxPolicy,
     PolicyError,
+    build_manifest,
     write_manifest,
 )
 
@@ -491,7 +492,9 @@ def compare(module: nn.Module, policy: OnnxPolicy, obs: np.ndarray, atol: float,
 
 def parity_check(module: nn.Module, cfg: ExportConfig) -> dict[str, Any]:
     sc = cfg.scenario
-    policy = OnnxPolicy(cfg.output, expected_scenario=sc, allow_no_manifest=True)
+    # The manifest is written only after parity passes; check the file against one in memory.
+    manifest = build_manifest(cfg.output.read_bytes(), cfg.output.name, {}, {})
+    policy = OnnxPolicy(cfg.output, manifest=manifest, expected_scenario=sc)
     rng = np.random.default_rng(cfg.seed)
     # The observation Box of the contract is [-1, 1]^obs_dim.
     random_obs = rng.uniform(-1.0, 1.0, size=(cfg.n_random_obs, sc.obs_dim)).astype(np.float32)
