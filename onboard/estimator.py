@@ -40,7 +40,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
@@ -472,3 +472,230 @@ def code_name(code: int) -> str:
 
 def code_of(reason: str) -> int:
     return _CODE_BY_NAME[reason]
+
+
+# ---------------------------------------------------------------------------------------------
+# Pendulum EKF
+
+
+@dataclass(frozen=True)
+class PendulumEKFConfig:
+    """Priors and process noise of :class:`PendulumEKF` (state [th, th_dot, w, L])."""
+
+    omega_init_rad_s: float = 0.675  # prior on w: the middle of the default course's range
+    omega_std_rad_s: float = 0.25  # its 1-sigma
+    rate_std_rad_s: float = 0.5  # initial th_dot std (Θ w <= 0.45 * 0.9 on the default course)
+    angle_accel_noise: float = 1e-3  # spectral density of unmodelled angular acceleration
+    omega_noise: float = 1e-5  # random walk of w (rad^2/s^3): the swing is nearly periodic
+    length_noise: float = 1e-6  # random walk of L (m^2/s): the rod does not change
+    omega_min_rad_s: float = 0.05  # w is kept in [min, max] so the transition stays defined
+    omega_max_rad_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        _check_positive("omega_init_rad_s", self.omega_init_rad_s, hi=100.0)
+        _check_positive("omega_std_rad_s", self.omega_std_rad_s, hi=100.0)
+        _check_positive("rate_std_rad_s", self.rate_std_rad_s, hi=100.0)
+        _check_positive("angle_accel_noise", self.angle_accel_noise, hi=1e3, allow_zero=True)
+        _check_positive("omega_noise", self.omega_noise, hi=1e3, allow_zero=True)
+        _check_positive("length_noise", self.length_noise, hi=1e3, allow_zero=True)
+        _check_positive("omega_min_rad_s", self.omega_min_rad_s, hi=100.0)
+        if not self.omega_min_rad_s < self.omega_max_rad_s <= 1000.0:
+            raise ValueError(
+                f"omega_max_rad_s: must be in (omega_min_rad_s={self.omega_min_rad_s}, 1000],"
+                f" got {self.omega_max_rad_s!r}"
+            )
+
+
+def _oscillator(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact transition of th'' = -w^2 th over dt for state [th, th_dot, w, L], and its
+    Jacobian."""
+    th, thd, w, length = x
+    c = math.cos(w * dt)
+    s = math.sin(w * dt)
+    out = np.array([th * c + thd * s / w, -th * w * s + thd * c, w, length])
+    jac = np.eye(4)
+    jac[0, :3] = (c, s / w, -th * s * dt + thd * (c * dt / w - s / w**2))
+    jac[1, :3] = (-w * s, c, -th * (s + w * c * dt) - thd * s * dt)
+    return out, jac
+
+
+class PendulumEKF:
+    """One swinging gate with a known pivot: c = pivot + L (0, sin th, -cos th), th'' = -w^2 th.
+    State x = [th (rad), th_dot (rad/s), w (rad/s), L (m)]; measures the world (y, z) of the
+    centre. Same interface as :class:`GateTracker` (positions and velocities are 3D)."""
+
+    def __init__(
+        self,
+        pivot_m: np.ndarray,
+        cfg: TrackerConfig | None = None,
+        ekf_cfg: PendulumEKFConfig | None = None,
+    ) -> None:
+        self.pivot_m = np.asarray(pivot_m, dtype=np.float64).reshape(3).copy()
+        if not np.all(np.isfinite(self.pivot_m)):
+            raise ValueError(f"pivot_m: must be finite, got {pivot_m!r}")
+        self.cfg = cfg or TrackerConfig()
+        self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
+        self.gate = CHI2_999[2] if self.cfg.gate_chi2 is None else float(self.cfg.gate_chi2)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = np.array([0.0, 0.0, self.ekf_cfg.omega_init_rad_s, 1.0])
+        self.P = np.eye(4)
+        self.initialized = False
+        self.time_since_update_s = math.inf
+        self.y = np.zeros(2)
+        self.mahalanobis2 = math.nan
+        self._rejects = 0
+        self._last_accepted = False
+
+    @property
+    def lost(self) -> bool:
+        return (not self.initialized) or self.time_since_update_s > self.cfg.max_coast_s
+
+    @property
+    def coasting(self) -> bool:
+        return self.initialized and not self._last_accepted and not self.lost
+
+    def _initialise(self, zyz: np.ndarray, r_var: float) -> None:
+        e = self.ekf_cfg
+        d = zyz - self.pivot_m[1:]
+        length = max(float(np.hypot(d[0], d[1])), 1e-3)
+        self.x = np.array([math.atan2(d[0], -d[1]), 0.0, e.omega_init_rad_s, length])
+        self.P = np.diag([r_var / length**2, e.rate_std_rad_s**2, e.omega_std_rad_s**2, r_var])
+        self.initialized = True
+        self.time_since_update_s = 0.0
+        self._rejects = 0
+        self._last_accepted = True
+
+    def predict(self, dt_s: float) -> None:
+        dt = _check_dt(dt_s)
+        self.time_since_update_s += dt
+        if not self.initialized or dt == 0.0:
+            return
+        e = self.ekf_cfg
+        self.x, jac = _oscillator(self.x, dt)
+        q = np.zeros((4, 4))
+        qa = e.angle_accel_noise
+        q[:2, :2] = qa * np.array([[dt**3 / 3.0, dt**2 / 2.0], [dt**2 / 2.0, dt]])
+        q[2, 2] = e.omega_noise * dt
+        q[3, 3] = e.length_noise * dt
+        self.P = jac @ self.P @ jac.T + q
+
+    def _h(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        th, _, _, length = x
+        s, c = math.sin(th), math.cos(th)
+        h = self.pivot_m[1:] + length * np.array([s, -c])
+        jac = np.array([[length * c, 0.0, 0.0, s], [length * s, 0.0, 0.0, -c]])
+        return h, jac
+
+    def update(self, z_m: np.ndarray | None, range_m: float | None = None) -> UpdateResult:
+        """Fuse a world-frame detection (3,) (its x is ignored: the gate swings in y-z)."""
+        self._last_accepted = False
+        self.mahalanobis2 = math.nan
+        if z_m is None:
+            self.y = np.zeros(2)
+            return UpdateResult(False, "none", math.nan)
+        z = np.asarray(z_m, dtype=np.float64).reshape(-1)
+        if z.shape[0] != 3:
+            raise ValueError(f"z_m: expected 3 values (x, y, z), got {z.shape[0]}")
+        if range_m is not None and not math.isfinite(float(range_m)):
+            return UpdateResult(False, "nonfinite", math.nan)
+        r_var = float(self.cfg.meas_var_m2(_check_range(range_m)))
+        if not np.all(np.isfinite(z)):
+            return UpdateResult(False, "nonfinite", math.nan)
+        zyz = z[1:]
+        if not self.initialized:
+            self._initialise(zyz, r_var)
+            return UpdateResult(True, "init", math.nan)
+        h, jac = self._h(self.x)
+        y = zyz - h
+        r = np.eye(2) * r_var
+        s = jac @ self.P @ jac.T + r
+        m2 = float(y @ np.linalg.solve(s, y))
+        self.mahalanobis2 = m2
+        if m2 > self.gate:
+            if self._rejects >= self.cfg.max_consecutive_rejects:
+                logger.info("pendulum track re-initialised after %d gated detections", self._rejects)
+                self._initialise(zyz, r_var)
+                self.mahalanobis2 = m2
+                return UpdateResult(True, "reinit", m2)
+            self._rejects += 1
+            return UpdateResult(False, "gated", m2)
+        k = np.linalg.solve(s, jac @ self.P).T  # P H' S^-1 (S symmetric)
+        self.x = self.x + k @ y
+        i_kh = np.eye(4) - k @ jac
+        self.P = i_kh @ self.P @ i_kh.T + k @ r @ k.T
+        e = self.ekf_cfg
+        self.x[2] = min(max(self.x[2], e.omega_min_rad_s), e.omega_max_rad_s)
+        self.x[3] = max(self.x[3], 1e-3)
+        self.y = y
+        self._rejects = 0
+        self.time_since_update_s = 0.0
+        self._last_accepted = True
+        return UpdateResult(True, "ok", m2)
+
+    def update_relative(self, rel_m: np.ndarray, drone_pos_m: np.ndarray) -> UpdateResult:
+        rel = np.asarray(rel_m, dtype=np.float64).reshape(3)
+        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(3)
+        rng = float(np.linalg.norm(rel))
+        return self.update(drone + rel, rng if math.isfinite(rng) else math.inf)
+
+    def _centre(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        th, thd, _, length = x
+        s, c = math.sin(th), math.cos(th)
+        pos = self.pivot_m + length * np.array([0.0, s, -c])
+        vel = np.array([0.0, length * c * thd, length * s * thd])
+        return pos, vel
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """The current centre estimate (3,)."""
+        return self._centre(self.x)[0]
+
+    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos (3,), vel (3,)) of the centre at t + tau; the state is not touched."""
+        if not self.initialized:
+            raise TrackerError("predict_ahead: no detection yet")
+        xa, _ = _oscillator(self.x.copy(), float(tau_s))
+        return self._centre(xa)
+
+    def relative_prediction(
+        self, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray, v_max_m_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if not self.initialized:
+            raise TrackerError("relative_prediction: no detection yet")
+        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(3)
+        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(3)
+        tau = float(time_to_reach_s(np.linalg.norm(self.position_m - drone), v_max_m_s))
+        pos, vel = self.predict_ahead(tau)
+        return pos - drone, vel - dvel
+
+
+TrackerKind = Literal["cv", "pendulum_ekf"]
+
+
+def make_tracker(
+    kind: TrackerKind = "cv",
+    cfg: TrackerConfig | None = None,
+    pivot_m: np.ndarray | None = None,
+    ekf_cfg: PendulumEKFConfig | None = None,
+) -> GateTracker | PendulumEKF:
+    """A single-gate tracker: ``"cv"`` (no pivot needed) or ``"pendulum_ekf"`` (needs the pivot
+    and 3D tracking)."""
+    cfg = cfg or TrackerConfig()
+    if kind == "cv":
+        return GateTracker(cfg)
+    if kind == "pendulum_ekf":
+        if pivot_m is None:
+            raise ValueError("pivot_m: the pendulum EKF needs the gate's pivot (course.gates[i])")
+        if cfg.dims != 3:
+            raise ValueError(f"dims: the pendulum EKF tracks 3D (y-z swing), got dims={cfg.dims}")
+        return PendulumEKF(pivot_m, cfg, ekf_cfg)
+    raise ValueError(f"kind: must be 'cv' or 'pendulum_ekf', got {kind!r}")
+
+
+#: CV settings tuned for the default course's swinging gates (tests/benchmarks/tracker_throughput
+#: --rmse): with tau up to 2.7 s a pendulum's curvature makes any velocity noise or lag cost more
+#: than it gains, so the best CV filter is a slow, almost position-only smoother. The API defaults
+#: (q = 1.5, 1.5 m/s) track fast manoeuvres but predict worse than the raw detection there.
+SWINGING_GATE_CV = TrackerConfig(accel_noise_m_s2=0.03, init_vel_std_m_s=0.05)

@@ -1,0 +1,194 @@
+"""Gate tracker benchmarks: throughput (filterpy vs batched numpy) and prediction accuracy.
+
+    python -m tests.benchmarks.tracker_throughput            # throughput table (Markdown)
+    python -m tests.benchmarks.tracker_throughput --rmse     # prediction RMSE on swinging gates
+
+Throughput: microseconds per filter for one predict + update, medians over repeats, for the
+filterpy ``GateTracker`` (N = 1) and ``BatchedTracker`` at N = 1, 64, 1024, 16384.
+
+RMSE: the drone flies straight at gate 1 of the default course at 3 m/s from 8 m; the gate
+swings (``sitl.world.sample_gates``); every 0.05 s a detection with sigma = 0.03 + 0.01 range
+arrives. At each step the tracker's centre predicted at t + tau (tau = distance / 3 m/s) is
+compared with the true centre at t + tau, and so is the raw detection (what a policy fed the
+detection directly would get). Fixed seed: the numbers are reproducible.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from onboard.contract import DT_S, V_MAX_M_S, time_to_reach_s
+from onboard.course import load_course
+from onboard.estimator import (
+    BatchedTracker,
+    GateTracker,
+    PendulumEKF,
+    SWINGING_GATE_CV,
+    TrackerConfig,
+    make_tracker,
+)
+from sitl.world import GateMotions, sample_gates
+
+BATCH_SIZES = (1, 64, 1024, 16384)
+
+
+def _time_per_call_s(fn, calls: int, repeats: int) -> float:
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        samples.append((time.perf_counter() - t0) / calls)
+    return float(np.median(samples))
+
+
+def throughput_us(repeats: int = 7, seed: int = 0) -> dict[str, float]:
+    """us per filter per predict + update: ``filterpy`` and ``batched N=...``."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, float] = {}
+    single = GateTracker(TrackerConfig())
+    z1 = rng.normal(size=3)
+    single.update(z1, 5.0)
+
+    def step_single() -> None:
+        single.predict(DT_S)
+        single.update(z1 + 0.01 * rng.normal(size=3), 5.0)
+
+    out["filterpy"] = _time_per_call_s(step_single, 300, repeats) * 1e6
+    for n in BATCH_SIZES:
+        bt = BatchedTracker(n, TrackerConfig())
+        z = rng.normal(size=(n, 3))
+        r = np.full(n, 5.0)
+        bt.update(z, r)
+        zs = [z + 0.01 * rng.normal(size=(n, 3)) for _ in range(4)]
+        k = [0]
+
+        def step_batched(bt=bt, zs=zs, r=r, k=k) -> None:
+            bt.predict(DT_S)
+            bt.update(zs[k[0] & 3], r)
+            k[0] += 1
+
+        calls = max(5, 20000 // n)
+        out[f"batched N={n}"] = _time_per_call_s(step_batched, calls, repeats) * 1e6 / n
+    return out
+
+
+def approach_errors(
+    gates: GateMotions,
+    tracker,
+    episode: int,
+    rng: np.random.Generator,
+    start_range_m: float = 8.0,
+    speed_m_s: float = V_MAX_M_S,
+    dt_s: float = DT_S,
+    lead_in_s: float = 0.0,
+    fixed_tau_s: float | None = None,
+    max_scored_s: float = 10.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """One approach of gate 0 in world ``episode``: per-step errors (m) of the tracker's
+    prediction at t + tau and of the raw detection, both against the true centre at t + tau.
+    ``lead_in_s`` of observation (hovering at the start range) come first, unscored;
+    ``fixed_tau_s`` replaces tau = distance / speed."""
+    g = gates.select(np.array([episode]))
+    centre0 = g.centres_m(0.0)[0, 0]
+    pivot_x = float(g.pivot_m[0, 0, 0])
+    drone = np.array([pivot_x - start_range_m, 0.0, centre0[2]])
+    track_err: list[float] = []
+    raw_err: list[float] = []
+    t = 0.0
+    steps_lead = round(lead_in_s / dt_s)
+    for k in range(10_000):
+        if k > steps_lead:
+            drone[0] += speed_m_s * dt_s
+        if drone[0] >= pivot_x - 0.3 or t > lead_in_s + max_scored_s:
+            break
+        true_now = g.centres_m(t)[0, 0]
+        rng_m = float(np.linalg.norm(true_now - drone))
+        sigma = 0.03 + 0.01 * rng_m
+        z = true_now + sigma * rng.normal(size=3)
+        if k > 0:
+            tracker.predict(dt_s)
+        tracker.update(z, rng_m)
+        if k >= steps_lead:
+            est = tracker.predict_ahead(0.0)[0] if isinstance(tracker, GateTracker) else None
+            est = tracker.position_m if est is None else est
+            tau = (
+                float(time_to_reach_s(np.linalg.norm(est - drone), speed_m_s))
+                if fixed_tau_s is None
+                else fixed_tau_s
+            )
+            true_later = g.centres_m(t + tau)[0, 0]
+            pred, _ = tracker.predict_ahead(tau)
+            track_err.append(float(np.linalg.norm(pred - true_later)))
+            raw_err.append(float(np.linalg.norm(z - true_later)))
+        t += dt_s
+    return np.array(track_err), np.array(raw_err)
+
+
+def rmse_swinging_gate(
+    episodes: int = 200,
+    seed: int = 2026,
+    kind: str = "cv",
+    cfg: TrackerConfig | None = None,
+    **kw,
+) -> tuple[float, float]:
+    """(tracker RMSE, raw-detection RMSE) in metres over ``episodes`` approaches."""
+    course = load_course()
+    rng = np.random.default_rng(seed)
+    gates = sample_gates(course, rng, n=episodes, dynamic=True)
+    tr_all, raw_all = [], []
+    for e in range(episodes):
+        pivot = gates.pivot_m[e, 0]
+        tracker = make_tracker(kind, cfg or TrackerConfig(), pivot_m=pivot)  # type: ignore[arg-type]
+        tr, raw = approach_errors(gates, tracker, e, rng, **kw)
+        tr_all.append(tr)
+        raw_all.append(raw)
+    tr_v = np.concatenate(tr_all)
+    raw_v = np.concatenate(raw_all)
+    return float(np.sqrt(np.mean(tr_v**2))), float(np.sqrt(np.mean(raw_v**2)))
+
+
+def _print_throughput() -> None:
+    res = throughput_us()
+    base = res["filterpy"]
+    print("| tracker | us per filter (predict + update) | speed-up vs filterpy |")
+    print("|---|---|---|")
+    for name, us in res.items():
+        print(f"| {name} | {us:.3f} | {base / us:.1f}x |")
+
+
+def _print_rmse() -> None:
+    print("| scenario | tracker RMSE (m) | raw detection RMSE (m) |")
+    print("|---|---|---|")
+    variants = (
+        ("CV, TrackerConfig() defaults", "cv", None),
+        ("CV, SWINGING_GATE_CV", "cv", SWINGING_GATE_CV),
+        ("pendulum EKF", "pendulum_ekf", None),
+    )
+    for label, kind, cfg in variants:
+        tr, raw = rmse_swinging_gate(kind=kind, cfg=cfg)
+        print(f"| {label}: approach from 8 m at 3 m/s, tau = d / v | {tr:.3f} | {raw:.3f} |")
+    for label, kind, cfg in variants:
+        tr, raw = rmse_swinging_gate(
+            episodes=50, kind=kind, cfg=cfg, lead_in_s=20.0, fixed_tau_s=2.0, speed_m_s=0.0
+        )
+        print(f"| {label}: hover at 8 m, 20 s lead-in, tau = 2 s | {tr:.3f} | {raw:.3f} |")
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--rmse", action="store_true", help="print the prediction RMSE table")
+    args = ap.parse_args(argv)
+    if args.rmse:
+        _print_rmse()
+    else:
+        _print_throughput()
+
+
+__all__ = ["PendulumEKF", "approach_errors", "rmse_swinging_gate", "throughput_us"]
+
+if __name__ == "__main__":
+    main()
