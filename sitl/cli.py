@@ -1,0 +1,169 @@
+"""``kfrl-sitl``: the mocked PX4 (MAVLink on UDP) with the gate world, camera and control port.
+
+    kfrl-sitl --api-port 14540 --control-port 0 --ready-file /tmp/mock.json --out runs/sitl
+    kfrl-sitl --camera-only --listen udpin:127.0.0.1:14550 --camera frames
+
+The ready file (JSON, written atomically once every socket is bound) names the chosen ports:
+``{"pid", "sysid", "mavlink_port", "api_port", "gcs_port", "control_port", "camera",
+"camera_port", "t0_monotonic_s"}``. SIGINT/SIGTERM stop the mock cleanly and write ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.course import load_course
+from sitl.world import sample_gates
+
+log = logging.getLogger(__name__)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="kfrl-sitl", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--api-port", type=int, default=14540, help="MAVSDK's udpin port")
+    p.add_argument("--gcs-port", type=int, default=None, help="also stream to this port")
+    p.add_argument("--host", default="127.0.0.1", help="client host and bind address")
+    p.add_argument("--bind", type=int, default=0, help="the mock's own UDP port (0 = ephemeral)")
+    p.add_argument("--sysid", type=int, default=1)
+    p.add_argument("--params", type=Path, default=None, help="QGC .params file to boot with")
+    p.add_argument("--course", type=Path, default=None, help="course TOML (default: bundled)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the gate swing")
+    p.add_argument("--omega", type=float, default=None, help="fix the gates' swing rad/s")
+    p.add_argument("--static-gates", action="store_true")
+    p.add_argument("--attitude-rate-hz", type=float, default=100.0)
+    p.add_argument("--control-port", type=int, default=0, help="JSON-lines control, 0 = ephemeral")
+    p.add_argument("--ready-file", type=Path, default=None)
+    p.add_argument("--out", type=Path, default=None, help="ground-truth directory, at exit")
+    p.add_argument("--camera", choices=("frames", "detections", "off"), default="off")
+    p.add_argument("--camera-port", type=int, default=5600)
+    p.add_argument("--camera-rate-hz", type=float, default=20.0)
+    p.add_argument("--camera-only", action="store_true",
+                   help="no autopilot: render from the pose an existing autopilot reports")
+    p.add_argument("--listen", default="udpin:127.0.0.1:14550",
+                   help="--camera-only: pymavlink URL of the autopilot's telemetry")
+    p.add_argument("--duration-s", type=float, default=None, help="stop after this long")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def _write_ready(path: Path | None, info: dict[str, Any]) -> None:
+    print(json.dumps(info), flush=True)
+    if path is None:
+        return
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(info))
+    os.replace(tmp, path)  # atomic: a reader never sees half a file
+
+
+def _install_signals(stop: threading.Event) -> None:
+    def handler(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _run_mock(args: argparse.Namespace) -> int:
+    from sitl.camera_stream import CameraStreamer
+    from sitl.control import ControlServer
+    from sitl.mock_px4 import MockConfig, MockPX4
+
+    cfg = MockConfig(
+        api_port=args.api_port, gcs_port=args.gcs_port, host=args.host, bind_port=args.bind,
+        sysid=args.sysid, params_path=args.params, course_path=args.course, seed=args.seed,
+        omega_rad_s=args.omega, static_gates=args.static_gates,
+        attitude_rate_hz=args.attitude_rate_hz, out_dir=args.out, camera=args.camera,
+        camera_port=args.camera_port, camera_rate_hz=args.camera_rate_hz,
+    )
+    mock = MockPX4(cfg)
+    if cfg.camera != "off":
+        mock.camera_streamer = CameraStreamer(
+            mock.course, mock.gates, mock.t0_s, mock.pose, cfg.camera, cfg.host,
+            cfg.camera_port, cfg.camera_rate_hz, cfg.seed)
+    server = ControlServer(mock.control, args.control_port, cfg.host).start()
+    stop = threading.Event()
+    _install_signals(stop)
+    mock.start()
+    _write_ready(args.ready_file, {
+        "pid": os.getpid(), "sysid": cfg.sysid, "mavlink_port": mock.mavlink_port,
+        "api_port": cfg.api_port, "gcs_port": cfg.gcs_port, "control_port": server.port,
+        "camera": cfg.camera, "camera_port": cfg.camera_port, "t0_monotonic_s": mock.t0_s,
+    })
+    deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
+    while not stop.wait(0.1) and not mock.stopped:
+        if deadline is not None and time.monotonic() > deadline:
+            break
+    mock.stop()
+    server.stop()
+    return 0
+
+
+def _run_camera_only(args: argparse.Namespace) -> int:
+    """Render the gates from the pose a real autopilot reports (LOCAL_POSITION_NED + ATTITUDE)."""
+    from pymavlink import mavutil
+
+    from sitl.camera_stream import CameraStreamer
+
+    if args.camera == "off":
+        print("kfrl-sitl: --camera-only needs --camera frames or detections", file=sys.stderr)
+        return 2
+    course = load_course(args.course)
+    gates = sample_gates(course, np.random.default_rng(args.seed), 1,
+                         dynamic=not args.static_gates, omega_rad_s=args.omega)
+    t0 = time.monotonic()
+    state: dict[str, Any] = {"pos": None, "yaw": 0.0}
+    lock = threading.Lock()
+
+    def pose() -> tuple[np.ndarray, float] | None:
+        with lock:
+            return None if state["pos"] is None else (state["pos"].copy(), state["yaw"])
+
+    conn = mavutil.mavlink_connection(args.listen, dialect="common")
+    streamer = CameraStreamer(course, gates, t0, pose, args.camera, args.host, args.camera_port,
+                              args.camera_rate_hz, args.seed)
+    stop = threading.Event()
+    _install_signals(stop)
+    streamer.start()
+    _write_ready(args.ready_file, {"pid": os.getpid(), "camera": args.camera,
+                                   "camera_port": args.camera_port, "t0_monotonic_s": t0})
+    deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
+    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+        msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=True, timeout=0.2)
+        if msg is None:
+            continue
+        with lock:
+            if msg.get_type() == "LOCAL_POSITION_NED":
+                state["pos"] = np.array([msg.x, msg.y, msg.z])
+            else:
+                state["yaw"] = float(msg.yaw)
+    streamer.stop()
+    conn.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        return _run_camera_only(args) if args.camera_only else _run_mock(args)
+    except (ValueError, OSError) as e:
+        print(f"kfrl-sitl: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

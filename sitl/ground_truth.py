@@ -1,0 +1,173 @@
+"""What really happened in a mock flight: setpoints received, the true trajectory, gate passes,
+collisions and mode changes. Queryable while running, written to ``--out DIR`` at exit as
+``summary.json``, ``trajectory.csv`` and ``setpoints.csv``.
+
+Times are host ``time.monotonic()`` seconds (the clock the daemon and the camera stamps share);
+``t0_monotonic_s`` in the summary is the mock's start, where the gates' swing time is zero.
+
+A gate pass is recorded when the vehicle crosses a gate's x plane (the pivot's x, in either
+direction): the crossing point is interpolated between two physics steps and compared with the
+gate's true centre at that instant. ``reached`` = within the course's ``reach_radius_m`` of the
+centre (the thesis' success test); ``inside_opening`` = inside the square opening (|dy| and |dz|
+at most half the opening side), i.e. the frame was not hit.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+from collections import deque
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.course import Course
+from sitl.world import GateMotions
+
+log = logging.getLogger(__name__)
+
+MAX_SETPOINTS = 200_000  # ~2.8 h at 20 Hz; older ones are dropped (and counted)
+MAX_TRAJECTORY = 500_000  # ~2.8 h at 50 Hz
+
+SETPOINT_FIELDS = (
+    "t_s", "type_mask", "frame", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
+    "afx_m_s2", "afy_m_s2", "afz_m_s2", "yaw_rad", "yaw_rate_rad_s", "sysid", "compid",
+)
+TRAJECTORY_FIELDS = (
+    "t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "yaw_rad", "mode", "armed",
+)
+
+
+@dataclass(frozen=True)
+class GatePass:
+    gate_index: int
+    t_s: float
+    position_m: tuple[float, float, float]
+    centre_m: tuple[float, float, float]
+    miss_m: float
+    reached: bool
+    inside_opening: bool
+    direction: int  # +1 crossing towards +x (along the course), -1 backwards
+
+
+class GroundTruth:
+    """Recorder; every method is called with the mock's lock held (not thread-safe itself)."""
+
+    def __init__(self, course: Course, gates: GateMotions, t0_monotonic_s: float) -> None:
+        self.course = course
+        self.gates = gates
+        self.t0_monotonic_s = t0_monotonic_s
+        self.setpoints: deque[tuple] = deque(maxlen=MAX_SETPOINTS)
+        self.setpoints_total = 0
+        self.trajectory: deque[tuple] = deque(maxlen=MAX_TRAJECTORY)
+        self.gate_passes: list[GatePass] = []
+        self.collisions: list[dict[str, Any]] = []
+        self.mode_changes: list[dict[str, Any]] = []
+        self.events: list[dict[str, Any]] = []
+        self._gate_x = np.array([g.x_m for g in course.gates])
+        self._prev_pos: np.ndarray | None = None
+        self._prev_t: float | None = None
+        self._outside = False
+
+    # --- recording --------------------------------------------------------------------------
+    def setpoint(self, row: tuple) -> None:
+        self.setpoints.append(row)
+        self.setpoints_total += 1
+
+    def sample(self, t_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray, yaw_rad: float,
+               mode: str, armed: bool) -> None:
+        self.trajectory.append((t_s, *map(float, pos_m), *map(float, vel_m_s), yaw_rad, mode,
+                                int(armed)))
+
+    def mode_change(self, t_s: float, old: str, new: str, reason: str) -> None:
+        self.mode_changes.append({"t_s": t_s, "from": old, "to": new, "reason": reason})
+
+    def event(self, t_s: float, kind: str, text: str) -> None:
+        self.events.append({"t_s": t_s, "kind": kind, "text": text})
+
+    def step(self, t_s: float, pos_m: np.ndarray, flying: bool) -> None:
+        """Called every physics step with the true position: gate crossings and collisions."""
+        pos = np.asarray(pos_m, dtype=np.float64)
+        prev, prev_t = self._prev_pos, self._prev_t
+        self._prev_pos, self._prev_t = pos.copy(), t_s
+        if prev is None or prev_t is None:
+            return
+        d0 = prev[0] - self._gate_x
+        d1 = pos[0] - self._gate_x
+        for gi in np.nonzero((d0 < 0) != (d1 < 0))[0]:
+            frac = float(d0[gi] / (d0[gi] - d1[gi])) if d0[gi] != d1[gi] else 0.0
+            self._gate_pass(int(gi), prev_t + frac * (t_s - prev_t), prev + frac * (pos - prev),
+                            1 if d1[gi] >= 0 else -1)
+        outside = flying and not self.course.world.contains(pos)
+        if outside and not self._outside:
+            self.collisions.append({"t_s": t_s, "kind": "world_box",
+                                    "position_m": [float(v) for v in pos]})
+            log.info("ground truth: left the world box at %s", np.round(pos, 2))
+        self._outside = outside
+
+    def _gate_pass(self, gi: int, t_s: float, p: np.ndarray, direction: int) -> None:
+        centre = self.gates.centres_m(t_s - self.t0_monotonic_s)[0, gi]
+        d = p - centre
+        miss = float(np.linalg.norm(d))
+        half = self.course.gates[gi].opening_m / 2
+        gp = GatePass(
+            gate_index=gi, t_s=t_s,
+            position_m=(float(p[0]), float(p[1]), float(p[2])),
+            centre_m=(float(centre[0]), float(centre[1]), float(centre[2])),
+            miss_m=miss, reached=miss <= self.course.reach_radius_m,
+            inside_opening=abs(float(d[1])) <= half and abs(float(d[2])) <= half,
+            direction=direction,
+        )
+        self.gate_passes.append(gp)
+        log.info("ground truth: gate %d crossed, miss %.3f m, inside %s", gi, miss,
+                 gp.inside_opening)
+
+    # --- queries ----------------------------------------------------------------------------
+    def setpoint_dicts(self, since_s: float | None = None) -> list[dict[str, Any]]:
+        rows = self.setpoints if since_s is None else (r for r in self.setpoints if r[0] >= since_s)
+        return [_finite_dict(SETPOINT_FIELDS, r) for r in rows]
+
+    def summary(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+        g = self.gates
+        out: dict[str, Any] = {
+            "t0_monotonic_s": self.t0_monotonic_s,
+            "course": self.course.name,
+            "frame": "local NED of the vehicle = course frame, origin at the home position",
+            "gates": [
+                {"index": i, "pivot_m": g.pivot_m[0, i].tolist(),
+                 "rod_length_m": float(g.rod_length_m[0, i]),
+                 "amplitude_rad": float(g.amplitude_rad[0, i]),
+                 "omega_rad_s": float(g.omega_rad_s[0, i]), "phase_rad": float(g.phase_rad[0, i])}
+                for i in range(len(self.course.gates))
+            ],
+            "setpoints_received": self.setpoints_total,
+            "gate_passes": [asdict(p) for p in self.gate_passes],
+            "collisions": list(self.collisions),
+            "mode_changes": list(self.mode_changes),
+            "events": list(self.events),
+        }
+        if extra:
+            out.update(extra)
+        return out
+
+    def write(self, out_dir: str | Path, extra: dict[str, Any] | None = None) -> None:
+        d = Path(out_dir)
+        d.mkdir(parents=True, exist_ok=True)
+        (d / "summary.json").write_text(json.dumps(self.summary(extra), indent=2, default=str))
+        for name, fields, rows in (("trajectory.csv", TRAJECTORY_FIELDS, self.trajectory),
+                                   ("setpoints.csv", SETPOINT_FIELDS, self.setpoints)):
+            with open(d / name, "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(fields)
+                w.writerows(rows)
+        log.info("ground truth written to %s", d)
+
+
+def _finite_dict(fields: tuple[str, ...], row: tuple) -> dict[str, Any]:
+    # JSON has no NaN: an ignored setpoint component (NaN on the wire) becomes null.
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+            for k, v in zip(fields, row, strict=True)}
