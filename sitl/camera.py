@@ -53,7 +53,9 @@ MAX_DETECTIONS = 16
 # Nearest distance along the optical axis a marker corner may have: closer than this the
 # pinhole projection explodes, and a real lens would be out of focus anyway.
 _NEAR_M = 0.05
-_MARKER_PX_PER_BIT = 8  # resolution of the cached marker texture
+# Marker textures are cached as a mip chain (pixels per marker bit): warping a texture much larger
+# than its image with bilinear sampling aliases, and a small marker then loses its bits.
+_MIP_PX_PER_BIT = (1, 2, 4, 8, 16, 32)
 _QUIET_BITS = 1  # white border around each marker, in marker bits
 
 
@@ -112,7 +114,7 @@ OPTICAL_TO_MOUNT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 def rpy_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
-    """Rotation from a frame to its parent for aerospace (ZYX) angles: R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    """Child-to-parent rotation for aerospace (ZYX) angles: Rz(yaw) Ry(pitch) Rx(roll)."""
     return _rot_z(yaw_rad) @ _rot_y(pitch_rad) @ _rot_x(roll_rad)
 
 
@@ -144,7 +146,7 @@ class GateCamera:
         # optical -> body
         self.R_body_opt = rpy_matrix(r, p, y) @ OPTICAL_TO_MOUNT
         self._rng = np.random.default_rng(self.options.seed)
-        self._textures: dict[tuple[str, int], np.ndarray] = {}
+        self._textures: dict[tuple[str, int], list[np.ndarray]] = {}
         self._gate_points = [self._gate_marker_points(i) for i in range(len(course.gates))]
         self._noise_bank: np.ndarray | None = None
 
@@ -190,17 +192,26 @@ class GateCamera:
 
     # --- rendering -----------------------------------------------------------------------------
 
-    def _texture(self, dictionary: str, marker_id: int) -> np.ndarray:
-        key = (dictionary, marker_id)
-        tex = self._textures.get(key)
-        if tex is None:
+    def _texture(self, dictionary: str, marker_id: int, side_px: float) -> np.ndarray:
+        """The marker with its quiet border, from the mip level just larger than ``side_px``."""
+        levels = self._textures.get((dictionary, marker_id))
+        if levels is None:
             d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
             bits = _marker_bits(dictionary)
-            img = cv2.aruco.generateImageMarker(d, marker_id, bits * _MARKER_PX_PER_BIT)
-            q = _QUIET_BITS * _MARKER_PX_PER_BIT
-            tex = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
-            self._textures[key] = tex
-        return tex
+            top = _MIP_PX_PER_BIT[-1]
+            img = cv2.aruco.generateImageMarker(d, marker_id, bits * top)
+            q = _QUIET_BITS * top
+            img = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+            n = bits + 2 * _QUIET_BITS
+            levels = [
+                cv2.resize(img, (n * ppb, n * ppb), interpolation=cv2.INTER_AREA)
+                for ppb in _MIP_PX_PER_BIT
+            ]
+            self._textures[(dictionary, marker_id)] = levels
+        for tex in levels:
+            if tex.shape[0] >= side_px:
+                return tex
+        return levels[-1]
 
     def _warp_marker(self, img: np.ndarray, tex: np.ndarray, dst_px: np.ndarray) -> None:
         """Paint ``tex`` onto the quad ``dst_px`` (4, 2), warping only the quad's bounding box."""
@@ -221,13 +232,24 @@ class GateCamera:
         roi = img[y0:y1, x0:x1].copy()
         # BORDER_TRANSPARENT leaves the background where the texture does not reach.
         cv2.warpPerspective(
-            tex, H, (x1 - x0, y1 - y0), dst=roi, flags=cv2.INTER_LINEAR,
+            tex,
+            H,
+            (x1 - x0, y1 - y0),
+            dst=roi,
+            flags=cv2.INTER_LINEAR,
             borderMode=cv2.BORDER_TRANSPARENT,
         )
         img[y0:y1, x0:x1] = roi
 
-    def _draw_frame(self, img: np.ndarray, gi: int, R_gate: np.ndarray, centre: np.ndarray,
-                    R: np.ndarray, origin: np.ndarray) -> None:
+    def _draw_frame(
+        self,
+        img: np.ndarray,
+        gi: int,
+        R_gate: np.ndarray,
+        centre: np.ndarray,
+        R: np.ndarray,
+        origin: np.ndarray,
+    ) -> None:
         """The gate's square frame (just inside the markers) for realism; clipped when close."""
         half = 0.5 * self.course.gates[gi].opening_m
         sq = np.array([[0, -half, -half], [0, half, -half], [0, half, half], [0, -half, half]])
@@ -239,8 +261,9 @@ class GateCamera:
             return
         depth = float(opt[:, 2].mean())
         thick = max(1, min(round(0.05 * self.K[0, 0] / depth), 50))
-        cv2.polylines(img, [np.round(px).astype(np.int32)], True, self.options.frame_grey, thick,
-                      cv2.LINE_AA)
+        cv2.polylines(
+            img, [np.round(px).astype(np.int32)], True, self.options.frame_grey, thick, cv2.LINE_AA
+        )
 
     def render_gray(
         self,
@@ -257,8 +280,12 @@ class GateCamera:
                 f"gate_centres_m/gate_angles_rad: need {len(self.course.gates)} gates, got "
                 f"{centres.shape[0]} centres and {angles.shape[0]} angles"
             )
-        if not (np.all(np.isfinite(centres)) and np.all(np.isfinite(angles))
-                and np.all(np.isfinite(vehicle_pos_m)) and math.isfinite(vehicle_yaw_rad)):
+        if not (
+            np.all(np.isfinite(centres))
+            and np.all(np.isfinite(angles))
+            and np.all(np.isfinite(vehicle_pos_m))
+            and math.isfinite(vehicle_yaw_rad)
+        ):
             raise CameraError("render: vehicle pose and gate states must be finite")
         img = np.full((self.height_px, self.width_px), self.options.background, np.uint8)
         R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad)
@@ -278,10 +305,16 @@ class GateCamera:
                 if np.any(q[:, 2] < _NEAR_M) or np.linalg.norm(q.mean(axis=0)) > range_m:
                     continue
                 px = self._project(q)
-                if (px[:, 0].max() < 0 or px[:, 1].max() < 0 or px[:, 0].min() >= self.width_px
-                        or px[:, 1].min() >= self.height_px):
+                if (
+                    px[:, 0].max() < 0
+                    or px[:, 1].max() < 0
+                    or px[:, 0].min() >= self.width_px
+                    or px[:, 1].min() >= self.height_px
+                ):
                     continue
-                self._warp_marker(img, self._texture(gate.markers.dictionary, mid), px)
+                side_px = float(np.max(np.abs(px - np.roll(px, 1, axis=0))))
+                tex = self._texture(gate.markers.dictionary, mid, side_px)
+                self._warp_marker(img, tex, px)
         return self._degrade(img)
 
     def _degrade(self, img: np.ndarray) -> np.ndarray:
@@ -349,7 +382,8 @@ class GateCamera:
         dropout = c.detection_dropout if dropout is None else dropout
         opt = self.ned_to_optical(
             np.asarray(gate_centres_m, dtype=np.float64).reshape(-1, 3),
-            vehicle_pos_m, vehicle_yaw_rad,
+            vehicle_pos_m,
+            vehicle_yaw_rad,
         )
         out: list[tuple[int, np.ndarray]] = []
         for gi, p in enumerate(opt):
@@ -430,7 +464,8 @@ def encode_detection_datagram(
         if not 0 <= gi < 256:
             raise CameraError(f"dets: gate index {gi} outside [0, 255]")
         flags = 0 if sigma is None else DET_FLAG_SIGMA
-        parts.append(DET_ITEM.pack(gi, flags, 0, p[0], p[1], p[2],
-                                   0.0 if sigma is None else float(sigma)))
+        parts.append(
+            DET_ITEM.pack(gi, flags, 0, p[0], p[1], p[2], 0.0 if sigma is None else float(sigma))
+        )
     payload = b"".join(parts)
     return _header(DETECTION_MAGIC, frame_id, capture_time_s, len(payload)) + payload
