@@ -360,6 +360,7 @@ class BatchedTracker:
         self.rejects[m] = 0
         self.mahalanobis2[m] = math.nan
         self.last_accepted[m] = False
+        self._n_live = int(self.initialized.sum())
 
     def predict(self, dt_s: float) -> None:
         dt = _check_dt(dt_s)
@@ -381,21 +382,64 @@ class BatchedTracker:
         self.time_since_update_s[rows] = 0.0
         self.rejects[rows] = 0
         self.last_accepted[rows] = True
+        self._n_live = int(self.initialized.sum())
 
     def update(self, z_m: np.ndarray, range_m: np.ndarray) -> np.ndarray:
         """Fuse one frame: ``z_m`` (n, dims) world frame (extra columns ignored), an all-NaN row
         = no detection; ``range_m`` (n,). Returns the (n,) int8 ``CODE_*`` of every filter."""
         d = self.cfg.dims
         z = np.asarray(z_m, dtype=np.float64).reshape(self.n, -1)[:, :d]
-        rng = np.broadcast_to(np.asarray(range_m, dtype=np.float64), (self.n,))
-        nan_z = np.isnan(z)
-        none = nan_z.all(axis=1)
+        rng = np.asarray(range_m, dtype=np.float64)
+        if rng.shape != (self.n,):
+            rng = np.broadcast_to(rng, (self.n,))
+        # Fast path, the usual frame: every filter live with a finite detection inside its gate.
+        # Same arithmetic as the general path, without masks. One finite sum stands in for the
+        # elementwise checks (NaN and inf propagate; a sum that overflows merely takes the
+        # general path, which checks element by element).
+        if self._n_live == self.n and math.isfinite(z.sum() + rng.sum()) and rng.min() >= 0.0:
+            r_col = self.cfg.meas_var_m2(rng)[:, None]
+            y = z - self.p
+            s = self.ppp + r_col
+            m2 = np.sum(y * y / s, axis=1)
+            if m2.max() <= self.cfg.gate:
+                self.mahalanobis2[:] = m2
+                self._kalman_step(y, s, r_col, None)
+                self.rejects[:] = 0
+                self.time_since_update_s[:] = 0.0
+                self.last_accepted[:] = True
+                return np.ones(self.n, dtype=np.int8)  # CODE_OK
+        self.last_accepted[:] = False
+        return self._update_general(z, rng)
+
+    def _kalman_step(
+        self, y: np.ndarray, s: np.ndarray, r_col: np.ndarray, ok: np.ndarray | None
+    ) -> None:
+        """Per axis: K = (pp, pv) / S, x += K y, P -= K (pp, pv) (equal to the Joseph form for
+        the optimal gain). ``ok`` (n,) selects the rows that take the update; None = all."""
+        kp = self.ppp / s
+        kv = self.ppv / s
+        rs = r_col / s
+        if ok is None:
+            self.p += kp * y
+            self.v += kv * y
+            self.pvv -= kv * self.ppv
+            self.ppv *= rs
+            self.ppp *= rs
+            return
+        okc = ok[:, None]
+        self.p = np.where(okc, self.p + kp * y, self.p)
+        self.v = np.where(okc, self.v + kv * y, self.v)
+        self.pvv = np.where(okc, self.pvv - kv * self.ppv, self.pvv)
+        self.ppv = np.where(okc, self.ppv * rs, self.ppv)
+        self.ppp = np.where(okc, self.ppp * rs, self.ppp)
+
+    def _update_general(self, z: np.ndarray, rng: np.ndarray) -> np.ndarray:
+        none = np.isnan(z).all(axis=1)
         finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
         if np.any(rng[finite] < 0.0):
             raise ValueError("range_m: must be >= 0 where a detection is given")
         codes = np.full(self.n, CODE_NONFINITE, dtype=np.int8)
         codes[none] = CODE_NONE
-        self.last_accepted[:] = False
         self.mahalanobis2[:] = math.nan
         r_var = np.where(finite, self.cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
         zs = np.where(finite[:, None], z, 0.0)
@@ -411,16 +455,7 @@ class BatchedTracker:
         gated = outside & ~reinit
         ok = live & ~outside
 
-        # Per axis: K = (pp, pv) / S, x += K y, P -= K (pp, pv) (same result as Joseph form).
-        kp = self.ppp / s
-        kv = self.ppv / s
-        okc = ok[:, None]
-        self.p = np.where(okc, self.p + kp * y, self.p)
-        self.v = np.where(okc, self.v + kv * y, self.v)
-        r_col = r_var[:, None]
-        self.pvv = np.where(okc, self.pvv - kv * self.ppv, self.pvv)
-        self.ppv = np.where(okc, self.ppv * r_col / s, self.ppv)
-        self.ppp = np.where(okc, self.ppp * r_col / s, self.ppp)
+        self._kalman_step(y, s, r_var[:, None], ok)
         self.rejects[ok] = 0
         self.time_since_update_s[ok] = 0.0
         self.last_accepted[ok] = True
