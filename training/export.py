@@ -89,7 +89,12 @@ class ExportConfig:
     scenario: Scenario
     algo: str
     run_id: str = ""
+    #: the thesis' run name from the training config, e.g. ``RSP_DG_SAC``
+    thesis_run: str = ""
     vecnormalize: Path | None = None
+    #: the env the run trained on (config.json), used for the environment part of parity
+    env_id: str | None = None
+    env_kwargs: dict[str, Any] | None = None
     dynamic_batch: bool = False
     #: uniform random observations in the observation Box for the parity check
     n_random_obs: int = 10_000
@@ -182,7 +187,9 @@ def load_obs_normalization(path: Path) -> tuple[np.ndarray, np.ndarray, float, f
             float(vn.epsilon), float(vn.clip_obs))
 
 
-def _find_config(start: Path) -> dict[str, Any] | None:
+def _find_config(start: Path) -> tuple[dict[str, Any], Path] | None:
+    """The run's config.json and its directory: next to the checkpoint, or up to two levels up
+    (``runs/<id>/checkpoints/model_1000_steps.zip``)."""
     for d in (start, start.parent, start.parent.parent):
         cfg = d / "config.json"
         if cfg.is_file():
@@ -190,29 +197,52 @@ def _find_config(start: Path) -> dict[str, Any] | None:
                 parsed = json.loads(cfg.read_text())
             except json.JSONDecodeError as e:
                 raise ExportError(f"{cfg}: not valid JSON: {e}") from None
-            return parsed if isinstance(parsed, dict) else None
+            if not isinstance(parsed, dict):
+                raise ExportError(f"{cfg}: expected a JSON object")
+            return parsed, d
+    return None
+
+
+def _find_vecnormalize(model_zip: Path, run_dir: Path | None, cfg: dict[str, Any],
+                       explicit: Path | None) -> Path | None:
+    if explicit is not None:
+        if not explicit.is_file():
+            raise ExportError(f"{explicit}: VecNormalize statistics not found")
+        return explicit
+    candidates = [model_zip.parent / "vecnormalize.pkl"]
+    # The run's final statistics belong to the run's final model only, not to a checkpoint.
+    if run_dir is not None and model_zip.resolve() == (run_dir / "model.zip").resolve():
+        candidates.append(run_dir / "vecnormalize.pkl")
+    for c in candidates:
+        if c.is_file():
+            return c
+    if cfg.get("normalize"):
+        raise ExportError(
+            f"{model_zip}: the run was trained with normalize=true but no vecnormalize.pkl was "
+            f"found at {', '.join(map(str, candidates))}; pass --vecnormalize PATH"
+        )
     return None
 
 
 def resolve_source(
-    source: Path, output: Path, scenario: str | None = None, algo: str | None = None, **kw: Any
+    source: Path, output: Path, scenario: str | None = None, algo: str | None = None,
+    vecnormalize: Path | None = None, **kw: Any,
 ) -> ExportConfig:
-    """A run directory (config.json + model.zip [+ vecnormalize.pkl]) or a bare .zip."""
+    """A run directory (config.json + model.zip [+ vecnormalize.pkl]) or a .zip (bare, or inside
+    a run directory). ``scenario``/``algo`` override the run's config.json."""
     if source.is_dir():
         model_zip = source / "model.zip"
-        cfg = _find_config(source)
-        if cfg is None:
+        found = _find_config(source)
+        if found is None or found[1] != source:
             raise ExportError(f"{source}: run directory without config.json")
-        run_dir = source
     elif source.is_file():
         model_zip = source
-        cfg = _find_config(source.parent) if scenario is None else None
-        run_dir = source.parent
+        found = _find_config(source.parent)
     else:
         raise ExportError(f"{source}: no such run directory or checkpoint")
     if not model_zip.is_file():
         raise ExportError(f"{model_zip}: checkpoint not found")
-    cfg = cfg or {}
+    cfg, run_dir = found if found is not None else ({}, None)
     scenario_name = scenario or cfg.get("scenario")
     if not scenario_name:
         raise ExportError(f"{source}: scenario unknown: pass --scenario (e.g. 3d-RSP_DG-continuous)")
@@ -221,11 +251,15 @@ def resolve_source(
     except contract.ContractError as e:
         raise ExportError(str(e)) from None
     algo_name = algo or cfg.get("algo") or infer_algo(model_zip)
-    vecnorm = run_dir / "vecnormalize.pkl"
+    env_kwargs = cfg.get("env_kwargs")
     return ExportConfig(
         model_zip=model_zip, output=output, scenario=sc, algo=str(algo_name).lower(),
         run_id=str(cfg.get("run_id", model_zip.stem)),
-        vecnormalize=vecnorm if vecnorm.is_file() else None, **kw,
+        thesis_run=str(cfg.get("thesis_run", "")),
+        vecnormalize=_find_vecnormalize(model_zip, run_dir, cfg, vecnormalize),
+        env_id=cfg.get("env_id") if scenario is None else None,
+        env_kwargs=env_kwargs if isinstance(env_kwargs, dict) and scenario is None else None,
+        **kw,
     )
 
 
@@ -381,6 +415,7 @@ def export_metadata(cfg: ExportConfig, normalized: bool) -> dict[str, str]:
     meta.update({
         "kfrl.algo": cfg.algo,
         "kfrl.run_id": cfg.run_id,
+        "kfrl.thesis_run": cfg.thesis_run,
         "kfrl.thesis_scenario": cfg.scenario.thesis_name,
         "kfrl.exporter_version": EXPORTER_VERSION,
         "kfrl.obs_normalization": "vecnormalize" if normalized else "none",
@@ -423,20 +458,22 @@ def write_onnx(module: nn.Module, output_names: list[str], cfg: ExportConfig,
 # --------------------------------------------------------------------------- parity
 
 
-def env_observations(scenario: Scenario, n: int, act: Callable[[np.ndarray], Any],
-                     seed: int) -> np.ndarray | None:
-    """``n`` observations from ``kfrl/Gates{2,3}D-v0`` flown by ``act``; None if the envs are not
-    importable yet (or do not accept the scenario)."""
+def env_observations(scenario: Scenario, n: int, act: Callable[[np.ndarray], Any], seed: int,
+                     env_id: str | None = None,
+                     env_kwargs: dict[str, Any] | None = None) -> np.ndarray | None:
+    """``n`` observations from the run's env (default ``kfrl/Gates{2,3}D-v0`` for the scenario)
+    flown by ``act``; None if the envs are not importable (or do not fit the scenario)."""
     try:
         import gymnasium as gym
 
         importlib.import_module("training.envs")
-        env_id = f"kfrl/Gates{scenario.dims.upper()}-v0"
-        try:
-            env = gym.make(env_id, scenario=scenario)
-        except TypeError:
-            env = gym.make(env_id, gates=scenario.gates, start=scenario.start,
-                           actions=scenario.actions)
+        env_id = env_id or f"kfrl/Gates{scenario.dims.upper()}-v0"
+        if env_kwargs is None:
+            env_kwargs = {"gates": scenario.gates, "start": scenario.start,
+                          "actions": scenario.actions}
+        env = gym.make(env_id, **env_kwargs)
+        if env.observation_space.shape != (scenario.obs_dim,):
+            raise ValueError(f"{env_id}: observation shape {env.observation_space.shape}")
     except Exception as e:  # the env module is being written by someone else right now
         log.warning("parity on environment observations skipped: %s", e)
         return None
@@ -506,7 +543,8 @@ def parity_check(module: nn.Module, cfg: ExportConfig) -> dict[str, Any]:
         a = policy.act(o)
         return a if discrete else np.asarray(a, dtype=np.float32)
 
-    env_obs = env_observations(sc, cfg.n_env_obs, act, cfg.seed) if cfg.n_env_obs else None
+    env_obs = (env_observations(sc, cfg.n_env_obs, act, cfg.seed, cfg.env_id, cfg.env_kwargs)
+               if cfg.n_env_obs else None)
     report["env"] = (compare(module, policy, env_obs, cfg.atol, discrete) if env_obs is not None
                      else {"skipped": "training.envs not available"})
     report["ok"] = bool(report["random"]["ok"] and report["env"].get("ok", True))
@@ -538,6 +576,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("-o", "--output", type=Path, default=Path("policy.onnx"))
     p.add_argument("--scenario", help="Scenario.name, e.g. 3d-RSP_DG-continuous (bare .zip)")
     p.add_argument("--algo", help="sac, td3, ddpg, ppo, dqn, d3qn, perdqn (bare .zip)")
+    p.add_argument("--vecnormalize", type=Path, help="VecNormalize statistics (.pkl) to fold in")
     p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension")
     p.add_argument("--n-random-obs", type=int, default=10_000)
     p.add_argument("--n-env-obs", type=int, default=1_000)
@@ -553,6 +592,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         cfg = resolve_source(
             args.source, args.output, scenario=args.scenario, algo=args.algo,
+            vecnormalize=args.vecnormalize,
             dynamic_batch=args.dynamic_batch, n_random_obs=args.n_random_obs,
             n_env_obs=args.n_env_obs, atol=args.atol, seed=args.seed,
         )

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import json
 from pathlib import Path
 
@@ -131,6 +132,9 @@ def test_round_trip_matches_sb3_predict(tmp_path, algo, scenario, vecnorm):
     assert manifest["size_bytes"] == out.stat().st_size
     assert manifest["parity"]["ok"] is True
     assert manifest["parity"]["random"]["n"] == 10_000  # the CLI default
+    if importlib.util.find_spec("training.envs") is not None:
+        assert manifest["parity"]["env"]["n"] == 1000
+        assert manifest["parity"]["env"]["ok"] is True
 
     policy = OnnxPolicy(out, expected_scenario=scenario)
     assert policy.metadata["kfrl.algo"] == algo
@@ -201,3 +205,26 @@ def test_missing_source_and_unknown_algo(tmp_path, capsys):
     rc = export.main([str(run_dir), "-o", str(tmp_path / "p.onnx"), "--algo", "a2c"])
     assert rc == 2
     assert "algo" in capsys.readouterr().err
+
+
+def test_checkpoint_inside_run_dir_needs_its_own_vecnormalize(tmp_path, capsys):
+    run_dir = _train("ppo", SC_3D, tmp_path / "run", vecnormalize=True)
+    cfg = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps({**cfg, "normalize": True}))
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir()
+    ckpt = ckpt_dir / "model_200_steps.zip"
+    ckpt.write_bytes((run_dir / "model.zip").read_bytes())
+    out = tmp_path / "c.onnx"
+    # The run's final statistics are not the checkpoint's: refuse rather than guess.
+    assert export.main([str(ckpt), "-o", str(out)]) == 2
+    assert "normalize=true but no vecnormalize.pkl" in capsys.readouterr().err
+    rc = export.main([str(ckpt), "-o", str(out), "--vecnormalize",
+                      str(run_dir / "vecnormalize.pkl"), "--n-random-obs", "500"])
+    assert rc == 0
+    policy = OnnxPolicy(out)
+    assert policy.metadata["kfrl.run_id"] == "test-ppo"  # found ../config.json
+    assert policy.metadata["kfrl.obs_normalization"] == "vecnormalize"
+    obs = np.random.default_rng(1).uniform(-1, 1, (50, 5)).astype(np.float32)
+    np.testing.assert_allclose(np.array([policy.act(o) for o in obs]),
+                               _sb3_actions(run_dir, "ppo", obs), atol=2e-5)
