@@ -1,0 +1,462 @@
+"""The batched numpy core of the KFRL gate world: N independent copies stepped at once.
+
+``GatesEnv`` (Gymnasium) is this core with N = 1, ``GatesVecEnv`` (SB3) is the same core with
+N copies, so the two cannot drift apart: a copy's trajectory depends only on its own random
+generator, never on N (tested for exact equality).
+
+World rules (shared/spec/KFRL.md sections 1-3, with this project's choices):
+
+* Reaching a gate: the drone-minus-gate vector, linearly interpolated over the step, comes within
+  ``course.reach_radius_m`` of zero. For a static gate that is exactly "the segment the drone flew
+  passes within the radius of the true centre"; for a swinging gate it also accounts for the
+  gate's own motion during the step, so neither a fast drone nor a fast gate can skip through.
+* Collision (-30, terminated): leaving the world box; crossing the target gate's plane (drone x >
+  gate centre x) without reaching it ("passed_off_centre"); or the target's true centre leaving
+  the camera's field of view ("fov"), checked only beyond ``FOV_NEAR_FIELD_M``.
+* +30 on reaching the last gate; otherwise progress ``d_prev - d`` with ``d`` the distance to the
+  target's *predicted* centre (the observation's own prediction); on the step where the target
+  switches, ``d`` is measured to the gate just reached.
+* 2D: the drone's z never changes and every gate's z is replaced by the drone's z, so the world is
+  the x-y plane.
+
+Randomness. Each copy owns one ``np.random.Generator``. At reset it draws, in this order, the gate
+swing (``sitl.world.sample_gates``), the start (``sample_starts``) and the vehicle randomisation
+(``VehicleBatch.reset``). Detection noise is drawn in blocks of ``NOISE_BLOCK_STEPS`` steps per
+copy (refilled when used up, discarded at reset), so a step gathers its noise with one fancy index
+over all copies instead of N generator calls.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from onboard.contract import (
+    DT_S,
+    MAX_EPISODE_STEPS,
+    V_MAX_M_S,
+    Scenario,
+    action_to_velocity_batch,
+    observation_batch,
+    time_to_reach_s,
+)
+from onboard.course import Course, load_course
+from onboard.estimator import BatchedTracker, TrackerConfig
+from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates, sample_starts
+
+logger = logging.getLogger(__name__)
+
+#: The FOV rule is checked only farther than this from the target. Closer in, the gate legitimately
+#: fills the image and its centre swings out of the frame while the drone flies through it (at
+#: 0.5 m a 0.4 m lateral offset is already 39 deg off axis): that is the approach, not a failure.
+FOV_NEAR_FIELD_M = 1.0
+COLLISION_REWARD = -30.0
+SUCCESS_REWARD = 30.0
+NOISE_BLOCK_STEPS = 256
+
+OBSERVATIONS = ("kf", "truth", "raw")
+DYNAMICS = ("kinematic", "px4")
+
+#: info["collision"] values by code (code 0 = no collision).
+COLLISION_NAMES = (None, "world_box", "fov", "passed_off_centre")
+COLLISION_NONE, COLLISION_WORLD_BOX, COLLISION_FOV, COLLISION_PASSED_OFF_CENTRE = 0, 1, 2, 3
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that defines one world variant (the env keyword options, resolved)."""
+
+    scenario: Scenario
+    course: Course
+    observation: str = "kf"  # "kf" tracker prediction, "truth" true prediction, "raw" detections
+    dynamics: str = "px4"  # sitl.world.VehicleBatch dynamics
+    randomise: bool = True  # per-episode vehicle Randomisation (px4 dynamics only)
+    detection_noise_m: float = 0.03
+    detection_noise_per_m: float = 0.01
+    detection_dropout: float = 0.05
+    omega_rad_s: float | None = None  # fixes every gate's swing speed (sweeps)
+    max_episode_steps: int = MAX_EPISODE_STEPS
+
+    def __post_init__(self) -> None:
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation: must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics: must be one of {DYNAMICS}, got {self.dynamics!r}")
+        if not (math.isfinite(self.detection_noise_m) and 0.0 <= self.detection_noise_m <= 5.0):
+            raise ValueError(f"detection_noise_m: must be in [0, 5], got {self.detection_noise_m}")
+        if not (
+            math.isfinite(self.detection_noise_per_m) and 0.0 <= self.detection_noise_per_m <= 1.0
+        ):
+            raise ValueError(
+                f"detection_noise_per_m: must be in [0, 1], got {self.detection_noise_per_m}"
+            )
+        if not 0.0 <= self.detection_dropout < 1.0:
+            raise ValueError(f"detection_dropout: must be in [0, 1), got {self.detection_dropout}")
+        if self.omega_rad_s is not None and not (
+            math.isfinite(self.omega_rad_s) and 0.0 <= self.omega_rad_s <= 10.0
+        ):
+            raise ValueError(f"omega_rad_s: must be None or in [0, 10], got {self.omega_rad_s}")
+        if not 1 <= self.max_episode_steps <= 1_000_000:
+            raise ValueError(
+                f"max_episode_steps: must be in [1, 1000000], got {self.max_episode_steps}"
+            )
+
+
+def make_config(
+    dims: str = "3d",
+    gates: str = "dynamic",
+    start: str = "random",
+    actions: str | None = None,
+    observation: str = "kf",
+    course: Course | str | Path | None = None,
+    dynamics: str = "px4",
+    randomise: bool = True,
+    detection_noise_m: float | None = None,
+    detection_noise_per_m: float | None = None,
+    detection_dropout: float | None = None,
+    omega_rad_s: float | None = None,
+    max_episode_steps: int = MAX_EPISODE_STEPS,
+) -> EnvConfig:
+    """Resolve the env keyword options: ``actions=None`` is discrete in 2D and continuous in 3D
+    (the thesis), ``course`` a path or ``None`` (bundled default), noise defaults from the course."""
+    if actions is None:
+        actions = "discrete" if dims == "2d" else "continuous"
+    scenario = Scenario(dims=dims, gates=gates, start=start, actions=actions)  # type: ignore[arg-type]
+    c = course if isinstance(course, Course) else load_course(course)
+    return EnvConfig(
+        scenario=scenario,
+        course=c,
+        observation=observation,
+        dynamics=dynamics,
+        randomise=bool(randomise),
+        detection_noise_m=c.detection_noise_m if detection_noise_m is None else detection_noise_m,
+        detection_noise_per_m=(
+            c.detection_noise_per_m if detection_noise_per_m is None else detection_noise_per_m
+        ),
+        detection_dropout=c.detection_dropout if detection_dropout is None else detection_dropout,
+        omega_rad_s=omega_rad_s,
+        max_episode_steps=max_episode_steps,
+    )
+
+
+@dataclass
+class StepResult:
+    """One batched step; arrays of length N. ``obs`` is the post-step observation (before any
+    auto-reset, which the vector env does)."""
+
+    obs: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray  # the step count reached max_episode_steps (not terminated)
+
+
+class GatesCore:
+    """N copies of the gate world (see the module docstring). Arrays lead with N."""
+
+    def __init__(self, n: int, cfg: EnvConfig) -> None:
+        if n < 1:
+            raise ValueError(f"n: must be >= 1, got {n}")
+        self.n = n
+        self.cfg = cfg
+        sc = cfg.scenario
+        course = cfg.course
+        self.scenario = sc
+        self.is_2d = sc.dims == "2d"
+        self.n_gates = g = len(course.gates)
+        self.vehicle = VehicleBatch(
+            n,
+            DT_S,
+            cfg.dynamics,
+            randomisation=Randomisation() if cfg.randomise else None,
+        )
+        self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
+        self.gates: GateMotions = sample_gates(course, np.random.default_rng(0), n, dynamic=False)
+        self.t_s = np.zeros(n)
+        self.steps = np.zeros(n, dtype=np.int64)
+        self.target = np.zeros(n, dtype=np.int64)
+        self.gates_passed = np.zeros(n, dtype=np.int64)
+        self.success = np.zeros(n, dtype=bool)
+        self.collision = np.zeros(n, dtype=np.int8)
+        self.miss_m = np.full((n, g), math.nan)
+        self.d_prev_m = np.zeros(n)
+        self.centres_m = np.zeros((n, g, 3))  # true gate centres now (2D: z = drone z)
+        self.rel_true_m = np.zeros((n, g, 3))  # true centre minus drone, now
+        self.rel_pos_m = np.zeros((n, g, 3))  # the observation's predicted relative positions
+        self.rel_vel_m_s = np.zeros((n, g, 3))
+        # Noise blocks: standard normals (B, G, 3) and uniforms (B, G) per copy.
+        self._noise = np.zeros((n, NOISE_BLOCK_STEPS, g, 3))
+        self._uniform = np.zeros((n, NOISE_BLOCK_STEPS, g))
+        self._ptr = np.full(n, NOISE_BLOCK_STEPS, dtype=np.int64)
+        self._arange = np.arange(n)
+        self.tracker = BatchedTracker(
+            n * g,
+            TrackerConfig(
+                dims=sc.n_dims,
+                meas_noise_m=max(cfg.detection_noise_m, 1e-3),
+                meas_noise_per_m=cfg.detection_noise_per_m,
+            ),
+        )
+        # "raw": the latest and the previous detection (world frame) with their times.
+        self._det_last = np.full((n, g, 3), math.nan)
+        self._det_prev = np.full((n, g, 3), math.nan)
+        self._det_last_t = np.full((n, g), math.nan)
+        self._det_prev_t = np.full((n, g), math.nan)
+        # Truth-free fallback before a gate's first detection: its nominal (static) centre.
+        mid_rod = np.array([sum(gt.rod_length_m) / 2 for gt in course.gates])
+        self.nominal_m = np.array([gt.pivot_m for gt in course.gates], dtype=np.float64)
+        self.nominal_m[:, 2] -= mid_rod
+        self._world_lo = np.array(course.world.min_m)
+        self._world_hi = np.array(course.world.max_m)
+        self._tan_h = course.camera.tan_half_fov_h
+        self._tan_v = course.camera.tan_half_fov_v
+        self._range_m = course.camera.range_m
+        self._reach_m = course.reach_radius_m
+
+    # ------------------------------------------------------------------------------------------
+    # Public state
+
+    @property
+    def pos_m(self) -> np.ndarray:
+        return self.vehicle.pos_m
+
+    @property
+    def vel_m_s(self) -> np.ndarray:
+        return self.vehicle.vel_m_s
+
+    def true_centres_m(self, t_s: np.ndarray) -> np.ndarray:
+        """True gate centres (N, G, 3) at per-gate times ``t_s`` (N, G); 2D: z = the drone's z."""
+        n, g = self.n, self.n_gates
+        flat = GateMotions(
+            self.gates.pivot_m.reshape(n * g, 1, 3),
+            self.gates.rod_length_m.reshape(n * g, 1),
+            self.gates.amplitude_rad.reshape(n * g, 1),
+            self.gates.omega_rad_s.reshape(n * g, 1),
+            self.gates.phase_rad.reshape(n * g, 1),
+        )
+        tt = np.asarray(t_s, dtype=np.float64).reshape(n * g)
+        c = flat.centres_m(tt).reshape(n, g, 3)
+        v = flat.velocities_m_s(tt).reshape(n, g, 3)
+        if self.is_2d:
+            c[..., 2] = self.vehicle.pos_m[:, None, 2]
+            v[..., 2] = 0.0
+        return c, v
+
+    def observation(self) -> np.ndarray:
+        """The contract observation (N, obs_dim) of the current target."""
+        idx = self._arange
+        return observation_batch(
+            self.scenario,
+            self.rel_pos_m[idx, self.target],
+            self.rel_vel_m_s[idx, self.target],
+        )
+
+    # ------------------------------------------------------------------------------------------
+    # Reset and step
+
+    def reset(self, mask: np.ndarray) -> np.ndarray:
+        """Start new episodes where ``mask`` is true, each from its own generator in ``rngs``.
+        Returns the observations of all N copies."""
+        mask = np.asarray(mask, dtype=bool)
+        cfg = self.cfg
+        dynamic = self.scenario.gates == "dynamic"
+        random_start = self.scenario.start == "random"
+        for i in np.flatnonzero(mask):
+            rng = self.rngs[i]
+            gm = sample_gates(cfg.course, rng, 1, dynamic=dynamic, omega_rad_s=cfg.omega_rad_s)
+            start = sample_starts(cfg.course, rng, 1, random=random_start)
+            one = np.zeros(self.n, dtype=bool)
+            one[i] = True
+            self.gates.assign(one, gm)
+            self.vehicle.reset(one, start, rng if cfg.randomise else None)
+        self._ptr[mask] = NOISE_BLOCK_STEPS  # discard: the next frame draws a fresh block
+        self.t_s[mask] = 0.0
+        self.steps[mask] = 0
+        self.target[mask] = 0
+        self.gates_passed[mask] = 0
+        self.success[mask] = False
+        self.collision[mask] = COLLISION_NONE
+        self.miss_m[mask] = math.nan
+        self.tracker.reset(np.repeat(mask, self.n_gates))
+        for arr in (self._det_last, self._det_prev, self._det_last_t, self._det_prev_t):
+            arr[mask] = math.nan
+        self._refresh_truth(mask)
+        # The first frame: the gate is in view at the start, so the track starts right away.
+        self._sense(mask, predict=False)
+        self.d_prev_m[mask] = np.linalg.norm(self.rel_pos_m[mask, 0], axis=1)
+        return self.observation()
+
+    def step(self, actions: np.ndarray) -> StepResult:
+        """Advance every copy by ``DT_S`` with contract actions (N, act_dim) or (N,) discrete."""
+        n, idx = self.n, self._arange
+        cmd = action_to_velocity_batch(self.scenario, actions, V_MAX_M_S)
+        rel_before = self.rel_true_m[idx, self.target]
+        self.vehicle.step(cmd)
+        self.t_s += DT_S
+        self.steps += 1
+        everyone = np.ones(n, dtype=bool)
+        self._refresh_truth(everyone)
+        self._sense(everyone, predict=True)
+
+        target = self.target
+        last = self.n_gates - 1
+        rel_after = self.rel_true_m[idx, target]
+        miss = _segment_origin_distance(rel_before, rel_after)
+        reached = miss <= self._reach_m
+        d_all = np.linalg.norm(self.rel_pos_m, axis=2)
+        d_old_target = d_all[idx, target]
+        reward = self.d_prev_m - d_old_target
+
+        self.miss_m[reached, target[reached]] = miss[reached]
+        self.gates_passed += reached
+        won = reached & (target == last)
+        advance = reached & ~won
+        self.target = target + advance
+        self.success |= won
+
+        collision = self._collisions(~reached)
+        self.collision = collision
+        crashed = collision != COLLISION_NONE
+        reward[won] = SUCCESS_REWARD
+        reward[crashed] = COLLISION_REWARD
+        terminated = won | crashed
+        truncated = ~terminated & (self.steps >= self.cfg.max_episode_steps)
+        self.d_prev_m = d_all[idx, self.target]
+        return StepResult(self.observation(), reward, terminated, truncated)
+
+    # ------------------------------------------------------------------------------------------
+    # Internals
+
+    def _refresh_truth(self, mask: np.ndarray) -> None:
+        t = np.broadcast_to(self.t_s[:, None], (self.n, self.n_gates))
+        c, _ = self.true_centres_m(t)
+        self.centres_m[mask] = c[mask]
+        self.rel_true_m[mask] = c[mask] - self.vehicle.pos_m[mask, None, :]
+
+    def _in_fov(self, rel: np.ndarray) -> np.ndarray:
+        x = rel[..., 0]
+        dist = np.sqrt(np.sum(rel * rel, axis=-1))
+        return (
+            (x > 0.0)
+            & (np.abs(rel[..., 1]) <= x * self._tan_h)
+            & (np.abs(rel[..., 2]) <= x * self._tan_v)
+            & (dist <= self._range_m)
+        )
+
+    def _collisions(self, candidates: np.ndarray) -> np.ndarray:
+        """Collision codes (N,) for the copies in ``candidates`` (those that did not reach)."""
+        idx = self._arange
+        pos = self.vehicle.pos_m
+        code = np.zeros(self.n, dtype=np.int8)
+        rel = self.rel_true_m[idx, self.target]
+        dist = np.sqrt(np.sum(rel * rel, axis=1))
+        lost = candidates & (dist > FOV_NEAR_FIELD_M) & ~self._in_fov(rel)
+        code[lost] = COLLISION_FOV
+        code[candidates & (rel[:, 0] < 0.0)] = COLLISION_PASSED_OFF_CENTRE
+        outside = np.any((pos < self._world_lo) | (pos > self._world_hi), axis=1)
+        code[candidates & outside] = COLLISION_WORLD_BOX
+        return code
+
+    def _draw_noise(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One frame of noise for every copy; only copies in ``mask`` consume it."""
+        empty = mask & (self._ptr >= NOISE_BLOCK_STEPS)
+        g = self.n_gates
+        for i in np.flatnonzero(empty):
+            rng = self.rngs[i]
+            self._noise[i] = rng.standard_normal((NOISE_BLOCK_STEPS, g, 3))
+            self._uniform[i] = rng.random((NOISE_BLOCK_STEPS, g))
+            self._ptr[i] = 0
+        ptr = np.minimum(self._ptr, NOISE_BLOCK_STEPS - 1)
+        eps = self._noise[self._arange, ptr]
+        u = self._uniform[self._arange, ptr]
+        self._ptr += mask
+        return eps, u
+
+    def _sense(self, mask: np.ndarray, predict: bool) -> None:
+        """Simulated detections for the copies in ``mask``, the tracker, and the predictions."""
+        cfg = self.cfg
+        n, g = self.n, self.n_gates
+        rel = self.rel_true_m
+        dist = np.sqrt(np.sum(rel * rel, axis=2))
+        eps, u = self._draw_noise(mask)
+        detected = self._in_fov(rel) & (u >= cfg.detection_dropout) & mask[:, None]
+        sigma = cfg.detection_noise_m + cfg.detection_noise_per_m * dist
+        z = self.centres_m + sigma[..., None] * eps
+        if self.is_2d:
+            z[..., 2] = self.vehicle.pos_m[:, None, 2]
+        z[~detected] = math.nan
+        if cfg.observation == "kf":
+            if predict:
+                self.tracker.predict(DT_S)
+            self.tracker.update(z.reshape(n * g, 3), dist.reshape(n * g))
+            self._predict_kf(mask)
+        elif cfg.observation == "truth":
+            self._predict_truth(mask, dist)
+        else:
+            self._predict_raw(mask, z, detected)
+
+    def _fallback(self, rel_pos: np.ndarray, rel_vel: np.ndarray, known: np.ndarray) -> None:
+        """Truth-free fallback where no detection was ever made: the course's nominal centre,
+        standing still."""
+        if np.all(known):
+            return
+        pos = self.vehicle.pos_m
+        nominal = np.broadcast_to(self.nominal_m, rel_pos.shape).copy()
+        if self.is_2d:
+            nominal[..., 2] = pos[:, None, 2]
+        miss = ~known
+        rel_pos[miss] = (nominal - pos[:, None, :])[miss]
+        rel_vel[miss] = np.broadcast_to(-self.vehicle.vel_m_s[:, None, :], rel_vel.shape)[miss]
+
+    def _store(self, mask: np.ndarray, rel_pos: np.ndarray, rel_vel: np.ndarray) -> None:
+        if self.is_2d:
+            rel_pos[..., 2] = 0.0
+            rel_vel[..., 2] = 0.0
+        self.rel_pos_m[mask] = rel_pos[mask]
+        self.rel_vel_m_s[mask] = rel_vel[mask]
+
+    def _predict_kf(self, mask: np.ndarray) -> None:
+        n, g = self.n, self.n_gates
+        pos = np.repeat(self.vehicle.pos_m, g, axis=0)
+        vel = np.repeat(self.vehicle.vel_m_s, g, axis=0)
+        rp, rv = self.tracker.relative_prediction(pos, vel, V_MAX_M_S)
+        rel_pos, rel_vel = rp.reshape(n, g, 3), rv.reshape(n, g, 3)
+        self._fallback(rel_pos, rel_vel, self.tracker.initialized.reshape(n, g))
+        self._store(mask, rel_pos, rel_vel)
+
+    def _predict_truth(self, mask: np.ndarray, dist: np.ndarray) -> None:
+        tau = time_to_reach_s(dist, V_MAX_M_S)
+        c, v = self.true_centres_m(self.t_s[:, None] + tau)
+        rel_pos = c - self.vehicle.pos_m[:, None, :]
+        rel_vel = v - self.vehicle.vel_m_s[:, None, :]
+        self._store(mask, rel_pos, rel_vel)
+
+    def _predict_raw(self, mask: np.ndarray, z: np.ndarray, detected: np.ndarray) -> None:
+        """No prediction: the latest raw detection relative to the drone now, and a velocity by
+        finite difference of the last two detections (zero until there are two)."""
+        t = np.broadcast_to(self.t_s[:, None], detected.shape)
+        self._det_prev[detected] = self._det_last[detected]
+        self._det_prev_t[detected] = self._det_last_t[detected]
+        self._det_last[detected] = z[detected]
+        self._det_last_t[detected] = t[detected]
+        pos = self.vehicle.pos_m
+        rel_pos = self._det_last - pos[:, None, :]
+        dt = self._det_last_t - self._det_prev_t
+        have_two = np.isfinite(dt) & (dt > 0.0)
+        gate_vel = np.zeros_like(rel_pos)
+        gate_vel[have_two] = (self._det_last - self._det_prev)[have_two] / dt[have_two, None]
+        rel_vel = gate_vel - self.vehicle.vel_m_s[:, None, :]
+        self._fallback(rel_pos, rel_vel, np.isfinite(self._det_last_t))
+        self._store(mask, rel_pos, rel_vel)
+
+
+def _segment_origin_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance (N,) from the origin to the segments a -> b (N, 3)."""
+    d = b - a
+    dd = np.sum(d * d, axis=1)
+    s = np.clip(-np.sum(a * d, axis=1) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
+    p = a + s[:, None] * d
+    return np.sqrt(np.sum(p * p, axis=1))

@@ -1,0 +1,144 @@
+"""``GatesEnv``: the KFRL gate world as a Gymnasium env (the batched core with N = 1)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from onboard.course import Course
+from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore, make_config
+from training.envs.render import render_world
+
+
+def observation_space(cfg: EnvConfig) -> spaces.Box:
+    d = cfg.scenario.obs_dim
+    return spaces.Box(-1.0, 1.0, shape=(d,), dtype=np.float32)
+
+
+def action_space(cfg: EnvConfig) -> spaces.Space:
+    if cfg.scenario.actions == "discrete":
+        return spaces.Discrete(cfg.scenario.act_dim)
+    return spaces.Box(-1.0, 1.0, shape=(cfg.scenario.n_dims,), dtype=np.float32)
+
+
+def core_info(core: GatesCore, i: int) -> dict[str, Any]:
+    """The info dict of copy ``i`` (shared by the single and the vector env)."""
+    target = int(core.target[i])
+    passed = int(core.gates_passed[i])
+    rel = core.rel_true_m[i, target]
+    return {
+        "success": bool(core.success[i]),
+        "gate_index": target,
+        "gates_passed": passed,
+        "distance_to_true_centre_m": math.sqrt(float(rel @ rel)),
+        "collision": COLLISION_NAMES[int(core.collision[i])],
+        "miss_distance_m": [float(m) for m in core.miss_m[i, :passed]],
+    }
+
+
+class GatesEnv(gym.Env):
+    """Fly a drone through the course's gates in order (the thesis' KFRL world).
+
+    Registered as ``kfrl/Gates2D-v0`` and ``kfrl/Gates3D-v0`` (1000-step time limit).
+
+    ## Observation space
+    ``Box(-1, 1, (obs_dim,), float32)``, built by ``onboard.contract.observation_batch``:
+
+    | scenario | obs | meaning |
+    |---|---|---|
+    | 2D static | (x, y) / 20 m | predicted target centre at t + tau minus drone |
+    | 2D dynamic | (x, y) / 20 m, vy / 5 m/s | ... plus predicted gate minus drone velocity |
+    | 3D static | (x, y, z) / 20 m | |
+    | 3D dynamic | (x, y, z) / 20 m, (vy, vz) / 5 m/s | |
+
+    The prediction comes from ``observation``: ``"kf"`` the batched Kalman tracker fed with
+    simulated noisy detections; ``"truth"`` the true centre at t + tau (tau from the true
+    distance) and the true gate velocity there; ``"raw"`` the latest raw detection and a
+    finite-difference velocity. A gate never detected yet is at its nominal centre (course pivot
+    minus the middle rod length), standing still.
+
+    ## Action space
+    | actions | space | meaning |
+    |---|---|---|
+    | continuous | ``Box(-1, 1, (dims,), float32)`` | direction of motion at v_max = 3 m/s |
+    | discrete (2D) | ``Discrete(4)`` | up (+x), down (-x), right (+y), left (-y) |
+
+    ## Rewards
+    -30 on collision (world box, FOV, passing a gate off centre), +30 on reaching the last gate,
+    otherwise the progress ``d_prev - d`` towards the predicted target centre.
+
+    ## Info
+    ``success``, ``gate_index``, ``gates_passed``, ``distance_to_true_centre_m``, ``collision``
+    (None, "world_box", "fov", "passed_off_centre"), ``miss_distance_m`` (per passed gate).
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
+
+    def __init__(
+        self,
+        dims: str = "3d",
+        gates: str = "dynamic",
+        start: str = "random",
+        actions: str | None = None,
+        observation: str = "kf",
+        course: Course | str | Path | None = None,
+        dynamics: str = "px4",
+        randomise: bool = True,
+        detection_noise_m: float | None = None,
+        detection_noise_per_m: float | None = None,
+        detection_dropout: float | None = None,
+        omega_rad_s: float | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
+        self.config = make_config(
+            dims=dims,
+            gates=gates,
+            start=start,
+            actions=actions,
+            observation=observation,
+            course=course,
+            dynamics=dynamics,
+            randomise=randomise,
+            detection_noise_m=detection_noise_m,
+            detection_noise_per_m=detection_noise_per_m,
+            detection_dropout=detection_dropout,
+            omega_rad_s=omega_rad_s,
+        )
+        self.scenario = self.config.scenario
+        self.render_mode = render_mode
+        self.observation_space = observation_space(self.config)
+        self.action_space = action_space(self.config)
+        self.core = GatesCore(1, self.config)
+        self._all = np.ones(1, dtype=bool)
+        self._trajectory: list[np.ndarray] = []
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self.core.rngs[0] = self.np_random
+        obs = self.core.reset(self._all)
+        if self.render_mode is not None:
+            self._trajectory = [self.core.pos_m[0].copy()]
+        return obs[0], core_info(self.core, 0)
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        a = np.asarray(action)
+        r = self.core.step(a.reshape(1, -1) if a.ndim else a.reshape(1))
+        if self.render_mode is not None:
+            self._trajectory.append(self.core.pos_m[0].copy())
+        # Truncation is the registry's TimeLimit wrapper's job (register(max_episode_steps=...)).
+        return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), False, core_info(self.core, 0)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        traj = np.array(self._trajectory) if self._trajectory else self.core.pos_m[:1].copy()
+        return render_world(self.core, 0, traj)

@@ -1,0 +1,70 @@
+"""A scripted oracle: fly straight at where the TRUE target centre will be when the drone gets there.
+
+It reads the world's truth (gate swing, vehicle state) from the core, so it is a yardstick that
+shows the world is solvable, not a policy to deploy. The aim point is the target centre at
+``t + tau`` with ``tau = distance / speed`` solved by fixed-point iteration. Two corrections for
+the PX4-like vehicle: its steady-state speed is below the command (PX4's tracking error, total
+gain ~0.79), so ``tau`` uses ``speed_m_s``; and it answers a command only after a dead time plus
+its lag, so the gate is predicted ``lead_s`` further ahead (the aim's position is still taken from
+the drone now: extrapolating the drone too makes it oscillate in front of a static gate).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.contract import DISCRETE_MOVES, V_MAX_M_S
+from training.envs.core import GatesCore
+
+_DIRS = np.array([d for _, d in DISCRETE_MOVES], dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class OracleConfig:
+    speed_m_s: float = 0.8 * V_MAX_M_S  # speed used for tau (what the vehicle really reaches)
+    lead_s: float = 0.25  # predict the gate this much later (the vehicle's dead time + lag)
+    iterations: int = 3  # fixed-point iterations for tau
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.speed_m_s <= 100.0:
+            raise ValueError(f"speed_m_s: must be in (0, 100], got {self.speed_m_s}")
+        if not 0.0 <= self.lead_s <= 2.0:
+            raise ValueError(f"lead_s: must be in [0, 2], got {self.lead_s}")
+        if not 1 <= self.iterations <= 20:
+            raise ValueError(f"iterations: must be in [1, 20], got {self.iterations}")
+
+
+def aim_points_m(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
+    """Where each copy should fly (N, 3): the true target centre at the predicted arrival."""
+    n, g = core.n, core.n_gates
+    idx = np.arange(n)
+    p = core.pos_m
+    t0 = core.t_s + cfg.lead_s
+    tau = np.zeros(n)
+    aim = core.centres_m[idx, core.target]
+    for _ in range(cfg.iterations):
+        times = np.broadcast_to((t0 + tau)[:, None], (n, g))
+        c, _ = core.true_centres_m(times)
+        aim = c[idx, core.target]
+        tau = np.linalg.norm(aim - p, axis=1) / cfg.speed_m_s
+    return aim
+
+
+def oracle_actions(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
+    """Contract actions (N, dims) continuous or (N,) discrete for all copies."""
+    direction = aim_points_m(core, cfg) - core.pos_m
+    sc = core.scenario
+    d = direction[:, : sc.n_dims]
+    if sc.actions == "discrete":
+        return np.argmax(d @ _DIRS.T, axis=1).astype(np.int64)
+    norm = np.linalg.norm(d, axis=1, keepdims=True)
+    return (d / np.maximum(norm, 1e-9)).astype(np.float32)
+
+
+def oracle_action(env: object, cfg: OracleConfig = OracleConfig()) -> np.ndarray | int:
+    """The oracle's action for a single ``GatesEnv`` (wrappers allowed)."""
+    core: GatesCore = env.unwrapped.core  # type: ignore[attr-defined]
+    a = oracle_actions(core, cfg)
+    return int(a[0]) if core.scenario.actions == "discrete" else a[0]
