@@ -33,6 +33,11 @@ dropouts, outliers and NaNs); the Mahalanobis distance is the sum over axes of y
 c = pivot + L (0, sin th, -cos th) with th'' = -w^2 th; the state [th, th_dot, w, L] is propagated
 with the exact harmonic-oscillator transition and the (y, z) measurement is linearised to first
 order. It predicts far better than CV over a long horizon once w has converged.
+
+Tuning. The ``TrackerConfig`` defaults (q = 1.5, initial velocity std 1.5 m/s) follow a gate that
+moves fast, but on the default course's pendulum gates with tau up to 2.7 s their noisy velocity
+makes the CV prediction at t + tau worse than the raw detection; ``SWINGING_GATE_CV`` is the CV
+setting that beats it there (``python -m tests.benchmarks.tracker_throughput --rmse``).
 """
 
 from __future__ import annotations
@@ -659,7 +664,8 @@ class PendulumEKF:
         k = np.linalg.solve(s, jac @ self.P).T  # P H' S^-1 (S symmetric)
         self.x = self.x + k @ y
         i_kh = np.eye(4) - k @ jac
-        self.P = i_kh @ self.P @ i_kh.T + k @ r @ k.T
+        p_new = i_kh @ self.P @ i_kh.T + k @ r @ k.T
+        self.P = 0.5 * (p_new + p_new.T)  # keep P exactly symmetric over long runs
         e = self.ekf_cfg
         self.x[2] = min(max(self.x[2], e.omega_min_rad_s), e.omega_max_rad_s)
         self.x[3] = max(self.x[3], 1e-3)

@@ -337,6 +337,10 @@ def test_ekf_converges_on_noiseless_swing(seed: int) -> None:
     assert ekf.x[2] == pytest.approx(gates.omega_rad_s[0, 0], abs=0.01)
     assert ekf.x[3] == pytest.approx(gates.rod_length_m[0, 0], abs=0.01)
     assert rms["ekf"] < 0.05
+    t_end = 30.0 - DT
+    np.testing.assert_allclose(
+        ekf.predict_ahead(0.0)[1], gates.velocities_m_s(t_end)[0, 0], atol=0.01
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
