@@ -50,6 +50,9 @@ class DetectorOptions:
     # A lone marker's pose is ambiguous (IPPE's two solutions) and far gates' single markers gave
     # metre-sized errors: below this side length a single marker is not used.
     min_single_marker_px: float = 24.0
+    # Two markers leave the gate's rotation about the line through them weakly observed: with
+    # ~11 px markers (7 m) two-marker centres were 0.1-0.6 m off, three or four within 5 cm.
+    min_two_marker_px: float = 16.0
 
     def __post_init__(self) -> None:
         if self.adaptive_win_px < 3 or self.adaptive_win_px % 2 == 0 or self.adaptive_win_px > 99:
@@ -192,9 +195,10 @@ class GateDetector:
     ) -> GateDetection | None:
         img_pts = np.concatenate([markers[m] for m in mids])
         obj_pts = np.concatenate([self._corners_gate[m] for m in mids])
+        quads = img_pts.reshape(-1, 4, 2)
+        side_px = float(np.linalg.norm(quads - np.roll(quads, 1, axis=1), axis=2).mean())
         if len(mids) == 1:
             mid = mids[0]
-            side_px = float(np.max(np.linalg.norm(img_pts - np.roll(img_pts, 1, axis=0), axis=1)))
             if side_px < self.options.min_single_marker_px:
                 return None
             ok, rvec, tvec = cv2.solvePnP(
@@ -214,6 +218,8 @@ class GateDetector:
             rvec_g, _ = cv2.Rodrigues(R_cm @ R_mg)
             rvec, tvec = rvec_g, centre.reshape(3, 1)
         else:
+            if len(mids) == 2 and side_px < self.options.min_two_marker_px:
+                return None
             ok, rvec, tvec = cv2.solvePnP(
                 obj_pts, img_pts, self.K, self.dist, flags=cv2.SOLVEPNP_SQPNP
             )

@@ -209,3 +209,21 @@ def test_helpers_agree_with_the_renderers_geometry(camera):
         opt = camera.ned_to_optical(pts, pos, yaw)
         back = body_to_ned(camera_to_body(opt, COURSE.camera), yaw, vehicle_pos_m=pos)
         np.testing.assert_allclose(back, pts, atol=1e-12)
+
+
+def test_lens_distortion_is_modelled_on_both_sides():
+    cam_cfg = dataclasses.replace(COURSE.camera, distortion=(-0.12, 0.03, 0.0, 0.0, 0.0))
+    course = dataclasses.replace(COURSE, camera=cam_cfg)
+    cam = GateCamera(course, CameraOptions(noise_std=1.0))
+    centres, ang = _gate_state((0.3, 0.0))
+    # Off-axis, where the distortion is largest.
+    pos = centres[0] - np.array([4.0, 2.0, 1.2])
+    img = cam.render(pos, 0.0, centres, ang)
+    truth = cam.ned_to_optical(centres, pos, 0.0)
+    assert np.hypot(truth[0][0], truth[0][1]) / truth[0][2] > 0.5
+    d = next(d for d in GateDetector(course).detect(img) if d.gate_index == 0)
+    assert np.linalg.norm(d.centre_cam_m - truth[0]) < 0.05
+    # A detector that ignores the distortion is measurably worse on the same image.
+    naive = GateDetector(COURSE).detect(img)
+    naive_err = min(np.linalg.norm(n.centre_cam_m - truth[0]) for n in naive if n.gate_index == 0)
+    assert naive_err > np.linalg.norm(d.centre_cam_m - truth[0])
