@@ -77,7 +77,6 @@ def _install_signals(stop: threading.Event) -> None:
 
 
 def _run_mock(args: argparse.Namespace) -> int:
-    from sitl.camera_stream import CameraStreamer
     from sitl.control import ControlServer
     from sitl.mock_px4 import MockConfig, MockPX4
 
@@ -89,10 +88,6 @@ def _run_mock(args: argparse.Namespace) -> int:
         camera_port=args.camera_port, camera_rate_hz=args.camera_rate_hz,
     )
     mock = MockPX4(cfg)
-    if cfg.camera != "off":
-        mock.camera_streamer = CameraStreamer(
-            mock.course, mock.gates, mock.t0_s, mock.pose, cfg.camera, cfg.host,
-            cfg.camera_port, cfg.camera_rate_hz, cfg.seed)
     server = ControlServer(mock.control, args.control_port, cfg.host).start()
     stop = threading.Event()
     _install_signals(stop)

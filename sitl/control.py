@@ -167,8 +167,11 @@ class MockControl:
     def ground_truth(self) -> dict[str, Any]:
         return self.call("ground_truth")
 
-    def reset(self, position_m: Sequence[float] | None = None) -> None:
-        self.call("reset", position_m=None if position_m is None else list(position_m))
+    def reset(self, position_m: Sequence[float] | None = None, hovering: bool = False) -> None:
+        """Not a fault: back to the boot state between tests (``hovering``: armed in Hold at
+        ``position_m``, which must then be in the air)."""
+        self.call("reset", position_m=None if position_m is None else [float(v) for v in position_m],
+                  hovering=hovering)
 
     def shutdown(self) -> None:
         try:

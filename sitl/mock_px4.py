@@ -268,6 +268,12 @@ class MockPX4:
             "setpoints_rejected": 0, "foreign_messages": 0,
         }
         self.camera_streamer: Any = None
+        if cfg.camera != "off":
+            from sitl.camera_stream import CameraStreamer
+
+            self.camera_streamer = CameraStreamer(
+                self.course, self.gates, self.t0_s, self.pose, cfg.camera, cfg.host,
+                cfg.camera_port, cfg.camera_rate_hz, cfg.seed)
         self._pending_after_ack: list[Any] = []
         self._reset_state(np.zeros(3))
 
@@ -1101,15 +1107,20 @@ class MockPX4:
     def _c_ground_truth(self) -> dict[str, Any]:
         return self.truth.summary(self._summary_extra())
 
-    def _c_reset(self, position_m: list[float] | None = None) -> None:
-        """Back to boot: disarmed on the ground (or at ``position_m``), Hold, faults cleared,
-        the boot parameters restored. The ground-truth history is kept."""
+    def _c_reset(self, position_m: list[float] | None = None, hovering: bool = False) -> None:
+        """Back to boot: disarmed on the ground at ``position_m`` (default home), Hold, faults
+        cleared, the boot parameters restored; ``hovering=True`` puts it armed in Hold at
+        ``position_m`` instead (fast tests). The ground-truth history is kept."""
         self.drop_all = self.drop_heartbeats = False
         self.nacked.clear()
         self.ignored.clear()
         self.drift_m_s = np.zeros(3)
         self.params = dict(self._boot_params)
         self._reset_state(np.zeros(3) if position_m is None else np.asarray(position_m))
+        if hovering and not self.landed:
+            self.armed = True
+            self._t_armed_s = time.monotonic()
+            self._took_off_since_arm = True
         if self.camera_streamer is not None:
             self.camera_streamer.blackout = self.camera_streamer.garble = False
         self.truth.event(time.monotonic(), "reset", "control interface")

@@ -1,0 +1,264 @@
+"""The mock's MAVLink behaviour seen by a raw pymavlink client on the API port (server-side
+rules that MAVSDK would hide: encodings, refusals, silences, rates)."""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl.mock_px4 import PX4_MODES
+
+pytestmark = pytest.mark.integration
+
+M = mavlink
+GCS_SYSID, GCS_COMPID = 245, 190
+
+
+class Client:
+    """Listens where MAVSDK would (the API port) and talks to the mock's bound port."""
+
+    def __init__(self, api_port: int, mock_port: int, sysid: int = GCS_SYSID) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", api_port))
+        self.sock.settimeout(0.05)
+        self.dest = ("127.0.0.1", mock_port)
+        self.tx = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=GCS_COMPID)
+        self.rx = mavlink.MAVLink(None)
+        self.rx.robust_parsing = True
+
+    def close(self) -> None:
+        self.sock.close()
+
+    def send(self, msg: Any) -> None:
+        self.sock.sendto(msg.pack(self.tx), self.dest)
+        self.tx.seq = (self.tx.seq + 1) % 256
+
+    def recv(self, timeout_s: float, types: set[str] | None = None) -> list[tuple[float, Any]]:
+        """Every message (arrival time, msg) of ``types`` within ``timeout_s``."""
+        out: list[tuple[float, Any]] = []
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            t = time.monotonic()
+            for m in self.rx.parse_buffer(data) or []:
+                if types is None or m.get_type() in types:
+                    out.append((t, m))
+        return out
+
+    def wait(self, mtype: str, timeout_s: float = 2.0, pred: Any = None) -> Any | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for _t, m in self.recv(0.05, {mtype}):
+                if pred is None or pred(m):
+                    return m
+        return None
+
+    def command(self, cmd: int, *params: float, timeout_s: float = 1.0) -> Any | None:
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.send(self.tx.command_long_encode(1, 1, cmd, 0, *p))
+        return self.wait("COMMAND_ACK", timeout_s, lambda m: m.command == cmd)
+
+    def velocity(self, vn: float, ve: float, vd: float, frame: int = M.MAV_FRAME_LOCAL_NED) -> None:
+        self.send(self.tx.set_position_target_local_ned_encode(
+            0, 1, 1, frame, 2503, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0.0, 0.0))
+
+
+@pytest.fixture
+def client(mock):
+    c = Client(mock.api_port, mock.mock.mavlink_port)
+    yield c
+    c.close()
+
+
+def _set_mode_params(name: str) -> tuple[float, float, float]:
+    main, sub = PX4_MODES[name]
+    return (float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub))
+
+
+def test_heartbeat_is_a_px4_quadrotor_with_px4_mode_encoding(client, mock):
+    hb = client.wait("HEARTBEAT", 2.5)
+    assert hb is not None and hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4)
+    assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+    assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
+    assert hb.custom_mode == 0x03040000  # HOLD = AUTO_LOITER
+    # An arm gets an immediate extra heartbeat (not the next 1 Hz one).
+    client.recv(0.05)
+    t_cmd = time.monotonic()
+    client.send(client.tx.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0,
+                                              0, 0, 0, 0, 0, 0))
+    got = client.recv(0.3, {"HEARTBEAT", "COMMAND_ACK"})
+    acks = [m for _t, m in got if m.get_type() == "COMMAND_ACK"]
+    assert acks and acks[0].result == M.MAV_RESULT_ACCEPTED
+    assert (acks[0].target_system, acks[0].target_component) == (GCS_SYSID, GCS_COMPID)
+    armed_hb = [t for t, m in got
+                if m.get_type() == "HEARTBEAT" and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED]
+    assert armed_hb and armed_hb[0] - t_cmd < 0.1
+
+
+def test_mode_encodings_for_every_mode(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    expected = {"POSCTL": 0x00030000, "HOLD": 0x03040000, "LAND": 0x06040000, "RTL": 0x05040000}
+    for name, custom in expected.items():
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params(name))
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, name
+        hb = client.wait("HEARTBEAT", 1.0, lambda m, c=custom: m.custom_mode == c)
+        assert hb is not None, name
+    ack = client.command(M.MAV_CMD_DO_SET_MODE, float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 9, 9)
+    assert ack is not None and ack.result == M.MAV_RESULT_UNSUPPORTED
+
+
+def test_offboard_needs_a_fresh_setpoint_stream(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+    assert ack is not None and ack.result != M.MAV_RESULT_ACCEPTED
+    assert mock.ctl.status()["mode"] == "HOLD"
+    for _ in range(4):
+        client.velocity(0, 0, 0)
+        time.sleep(0.05)
+    ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    assert mock.ctl.status()["mode"] == "OFFBOARD"
+
+
+def test_arming_refused_while_offboard_selected_without_setpoints(client, mock):
+    for _ in range(3):
+        client.velocity(0, 0, 0)
+        time.sleep(0.05)
+    ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    time.sleep(0.7)  # the stream is now stale (and on the ground the failsafe holds)
+    mock.ctl.set_mode("OFFBOARD")  # an operator selects OFFBOARD again without a stream
+    ack = client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+    assert ack is not None and ack.result == M.MAV_RESULT_DENIED
+    assert mock.ctl.status()["armed"] is False
+
+
+def test_disarm_in_the_air_needs_the_force_magic(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    ack = client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+    assert ack is not None and ack.result == M.MAV_RESULT_DENIED
+    assert mock.ctl.status()["armed"] is True
+    ack = client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, 21196.0)
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+    s0 = mock.ctl.status()
+    time.sleep(0.3)
+    s1 = mock.ctl.status()
+    assert s1["armed"] is False
+    # Motors off: it falls, gaining g per second of downward speed.
+    dv = s1["velocity_m_s"][2] - s0["velocity_m_s"][2]
+    assert dv == pytest.approx(9.81 * (s1["time_s"] - s0["time_s"]), abs=0.15)
+
+
+def test_unknown_command_unsupported_and_foreign_target_ignored(client, mock):
+    ack = client.command(M.MAV_CMD_DO_SET_SERVO, 1.0, 1500.0)
+    assert ack is not None and ack.result == M.MAV_RESULT_UNSUPPORTED
+    client.send(client.tx.command_long_encode(7, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0,
+                                              0, 0, 0, 0))
+    assert client.wait("COMMAND_ACK", 0.5) is None
+    assert mock.ctl.status()["armed"] is False
+
+
+def _param_read(client, name: str) -> Any:
+    client.send(client.tx.param_request_read_encode(1, 1, name.encode(), -1))
+    return client.wait("PARAM_VALUE", 1.0, lambda m: m.param_id == name)
+
+
+def test_params_bytewise_int32_and_type_checked_set(client, mock):
+    pv = _param_read(client, "COM_OBL_RC_ACT")
+    assert pv.param_type == M.MAV_PARAM_TYPE_INT32
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 5
+    pv = _param_read(client, "COM_OF_LOSS_T")
+    assert pv.param_type == M.MAV_PARAM_TYPE_REAL32 and pv.param_value == pytest.approx(0.5)
+    # By index, and the full list.
+    client.send(client.tx.param_request_read_encode(1, 1, b"", pv.param_index))
+    by_index = client.wait("PARAM_VALUE", 1.0)
+    assert by_index.param_id == "COM_OF_LOSS_T"
+    client.send(client.tx.param_request_list_encode(1, 1))
+    values = client.recv(0.5, {"PARAM_VALUE"})
+    assert len({m.param_id for _t, m in values}) == pv.param_count
+    # A set with the wrong type: no reply and no change.
+    wire4 = struct.unpack("<f", struct.pack("<i", 4))[0]
+    client.send(client.tx.param_set_encode(1, 1, b"COM_OBL_RC_ACT", 4.0, M.MAV_PARAM_TYPE_REAL32))
+    assert client.wait("PARAM_VALUE", 0.5) is None
+    client.send(client.tx.param_set_encode(1, 1, b"COM_OBL_RC_ACT", wire4, M.MAV_PARAM_TYPE_INT32))
+    pv = client.wait("PARAM_VALUE", 1.0, lambda m: m.param_id == "COM_OBL_RC_ACT")
+    assert struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == 4
+    assert _param_read(client, "NOPE_NOT_THERE") is None
+
+
+def test_telemetry_rates_and_content(client, mock):
+    mock.ctl.reset(position_m=[1.0, 2.0, -3.0], hovering=True)
+    msgs = client.recv(1.0)
+    counts: dict[str, int] = {}
+    for _t, m in msgs:
+        counts[m.get_type()] = counts.get(m.get_type(), 0) + 1
+    assert counts.get("LOCAL_POSITION_NED", 0) == pytest.approx(30, abs=4)
+    assert counts.get("ODOMETRY", 0) == pytest.approx(30, abs=4)
+    assert counts.get("ATTITUDE", 0) == pytest.approx(100, abs=12)
+    assert counts.get("ATTITUDE_QUATERNION", 0) == pytest.approx(50, abs=6)
+    assert counts.get("SYS_STATUS", 0) == pytest.approx(5, abs=1)
+    assert counts.get("EXTENDED_SYS_STATE", 0) == pytest.approx(5, abs=1)
+    lpn = [m for _t, m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    assert (lpn.x, lpn.y, lpn.z) == pytest.approx((1.0, 2.0, -3.0), abs=0.05)
+    gpi = [m for _t, m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+    assert gpi.relative_alt == pytest.approx(3000, abs=50)
+    # 1 m north of home is 1/111 km in latitude.
+    assert (gpi.lat - round(mock.mock.config.home_lat_deg * 1e7)) == pytest.approx(90, abs=2)
+    ess = [m for _t, m in msgs if m.get_type() == "EXTENDED_SYS_STATE"][-1]
+    assert ess.landed_state == M.MAV_LANDED_STATE_IN_AIR
+    # SET_MESSAGE_INTERVAL changes a rate; REQUEST_MESSAGE answers once.
+    ack = client.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e5)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    n = len(client.recv(1.0, {"LOCAL_POSITION_NED"}))
+    assert n == pytest.approx(10, abs=2)
+    client.send(client.tx.command_long_encode(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                              M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+    av = [m for _t, m in client.recv(0.5, {"AUTOPILOT_VERSION"})]
+    assert len(av) == 1 and av[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+
+
+def test_timesync_and_ping_answered(client, mock):
+    client.send(client.tx.timesync_encode(0, 123456789))
+    ts = client.wait("TIMESYNC", 1.0, lambda m: m.ts1 == 123456789)
+    assert ts is not None and ts.tc1 > 0
+    client.send(client.tx.ping_encode(42, 7, 0, 0))
+    ping = client.wait("PING", 1.0, lambda m: m.seq == 7)
+    assert ping is not None and ping.time_usec == 42 and ping.target_system == GCS_SYSID
+
+
+def test_body_frame_velocity_rotates_with_yaw_and_setpoints_are_recorded(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    for _ in range(3):
+        client.velocity(0, 0, 0)
+        time.sleep(0.05)
+    client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+    # Yaw to east (90 deg) with LOCAL_NED, then 1 m/s "forward" in BODY_NED must go east.
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.5:
+        client.send(client.tx.set_position_target_local_ned_encode(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2503, 0, 0, 0, 0, 0, 0, 0, 0, 0, math.pi / 2, 0))
+        time.sleep(0.05)
+    t_body = time.monotonic()
+    while time.monotonic() - t_body < 2.0:
+        client.send(client.tx.set_position_target_local_ned_encode(
+            0, 1, 1, M.MAV_FRAME_BODY_NED, 3559, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
+        time.sleep(0.05)
+    st = mock.ctl.status()
+    assert st["yaw_rad"] == pytest.approx(math.pi / 2, abs=0.05)
+    v = np.array(st["velocity_m_s"])
+    assert v[1] > 0.5 and abs(v[0]) < 0.1
+    sps = mock.ctl.setpoints(since_s=t_body)
+    assert len(sps) == pytest.approx(40, abs=6)
+    assert all(s["frame"] == M.MAV_FRAME_BODY_NED and s["type_mask"] == 3559 for s in sps)
+    assert all(t_body <= s["t_s"] <= time.monotonic() for s in sps)
