@@ -307,7 +307,9 @@ class GateTracker:
 
 class BatchedTracker:
     """N independent GateTrackers in numpy (the thesis' "SIMD" Kalman filter), for vector envs
-    (N = envs x gates). Per axis only pp, pv, vv of P are stored (see the module docstring)."""
+    (N = envs x gates). Per axis only pp, pv, vv of P are stored (see the module docstring).
+    Treat the state arrays as read-only; restart filters with :meth:`reset` (it keeps the
+    count of live filters that selects the fast update path)."""
 
     def __init__(self, n: int, cfg: TrackerConfig | None = None) -> None:
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:

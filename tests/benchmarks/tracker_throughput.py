@@ -19,6 +19,7 @@ import argparse
 import time
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from onboard.contract import DT_S, V_MAX_M_S, time_to_reach_s
 from onboard.course import load_course
@@ -57,7 +58,19 @@ def throughput_us(repeats: int = 7, seed: int = 0) -> dict[str, float]:
         single.predict(DT_S)
         single.update(z1 + 0.01 * rng.normal(size=3), 5.0)
 
-    out["filterpy"] = _time_per_call_s(step_single, 300, repeats) * 1e6
+    out["filterpy GateTracker (N=1)"] = _time_per_call_s(step_single, 300, repeats) * 1e6
+    # The bare filterpy filter, without GateTracker's checks and Mahalanobis gate, for reference.
+    bare = KalmanFilter(dim_x=6, dim_z=3)
+    bare.F, bare.Q = single.F, single.Q
+    bare.H, bare.R = single.H, single.R
+    bare.x = single.x
+    bare.P = single.P
+
+    def step_bare() -> None:
+        bare.predict()
+        bare.update(z1 + 0.01 * rng.normal(size=3))
+
+    out["filterpy KalmanFilter alone"] = _time_per_call_s(step_bare, 300, repeats) * 1e6
     for n in BATCH_SIZES:
         bt = BatchedTracker(n, TrackerConfig())
         z = rng.normal(size=(n, 3))
@@ -153,8 +166,8 @@ def rmse_swinging_gate(
 
 def _print_throughput() -> None:
     res = throughput_us()
-    base = res["filterpy"]
-    print("| tracker | us per filter (predict + update) | speed-up vs filterpy |")
+    base = res["filterpy GateTracker (N=1)"]
+    print("| tracker | us per filter (predict + update) | speed-up vs filterpy GateTracker |")
     print("|---|---|---|")
     for name, us in res.items():
         print(f"| {name} | {us:.3f} | {base / us:.1f}x |")
