@@ -1,0 +1,218 @@
+"""``python -m onboard.demo`` (``make demo``): fly the bundled policy through the mock PX4.
+
+Starts ``python -m sitl.cli`` as a subprocess (free loopback ports, camera frames on, a seed per
+run), flies ``onboard/data/policy.onnx`` (its manifest beside it) with the daemon in this process,
+prints progress (connected, armed, offboard, gate k passed at t, hold/landed) and a summary:
+gates passed, flight time, miss distances from the mock's ground truth, latency p50/p99. The
+flight log, the mock's ground truth and the plot land in ``--out`` (default ``runs/demo``).
+
+No policy bundled yet? ``--pursuit`` (or the automatic fallback) builds a "pursuit" ONNX model
+(action = obs[0:3]: fly at the predicted gate centre). That needs the ``onnx`` package (a training
+dependency): the onboard daemon itself never does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from onboard import contract
+from onboard.config import CameraConfig, FlightConfig, LinkConfig, PlanConfig, load_config
+from onboard.flightlog import plot
+from onboard.policy import write_manifest
+
+log = logging.getLogger(__name__)
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def build_pursuit_onnx(
+    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: bool = False
+) -> Path:
+    """A policy whose action is obs[0:n]; ``nan=True`` makes every output NaN (for tests)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    sc = contract.Scenario.from_name(scenario)
+    n = sc.n_dims
+    nodes = [
+        helper.make_node("Constant", [], ["starts"], value=helper.make_tensor(
+            "s", TensorProto.INT64, [1], [0])),
+        helper.make_node("Constant", [], ["ends"], value=helper.make_tensor(
+            "e", TensorProto.INT64, [1], [n])),
+        helper.make_node("Constant", [], ["axes"], value=helper.make_tensor(
+            "a", TensorProto.INT64, [1], [1])),
+        helper.make_node("Slice", ["obs", "starts", "ends", "axes"],
+                         ["sliced" if nan else "action"]),
+    ]
+    if nan:
+        nodes += [
+            helper.make_node("Constant", [], ["nanv"], value=helper.make_tensor(
+                "n", TensorProto.FLOAT, [1], [float("nan")])),
+            helper.make_node("Add", ["sliced", "nanv"], ["action"]),
+        ]
+    graph = helper.make_graph(
+        nodes, "pursuit",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, sc.obs_dim])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    meta = contract.metadata(sc)
+    for k, v in meta.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.checker.check_model(model)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(model.SerializeToString())
+    write_manifest(path, meta, {"kind": "pursuit-nan" if nan else "pursuit"})
+    return path
+
+
+class Mock:
+    """``python -m sitl.cli`` as a child process; stop() terminates, waits, kills."""
+
+    def __init__(self, out_dir: Path, seed: int = 0, camera: str = "frames",
+                 extra: list[str] | None = None) -> None:
+        self.out_dir = out_dir
+        self.api_port = free_udp_port()
+        self.camera_port = free_udp_port()
+        self.ready_file = out_dir / "mock_ready.json"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        self.ready_file.unlink(missing_ok=True)
+        cmd = [sys.executable, "-m", "sitl.cli", "--api-port", str(self.api_port),
+               "--control-port", "0", "--ready-file", str(self.ready_file),
+               "--camera", camera, "--camera-port", str(self.camera_port),
+               "--seed", str(seed), "--out", str(out_dir / "sitl"), *(extra or [])]
+        self._stderr = (out_dir / "mock_stderr.log").open("wb")
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=self._stderr)
+        self.ready: dict[str, Any] = {}
+
+    def wait_ready(self, timeout_s: float = 20.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"mock exited with {self.proc.returncode}; see "
+                                   f"{self.out_dir / 'mock_stderr.log'}")
+            if self.ready_file.exists():
+                try:
+                    self.ready = json.loads(self.ready_file.read_text())
+                    return self.ready
+                except json.JSONDecodeError:
+                    pass  # written atomically, but be tolerant
+            time.sleep(0.05)
+        raise TimeoutError(f"mock not ready within {timeout_s} s")
+
+    @property
+    def control_port(self) -> int:
+        return int(self.ready["control_port"])
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=5)
+        self._stderr.close()
+
+
+def flight_config(api_port: int, camera_port: int, model: Path | None, out_dir: Path,
+                  source: str = "udp-frames", base: FlightConfig | None = None,
+                  **plan: Any) -> FlightConfig:
+    cfg = base or load_config(None)
+    return replace(
+        cfg,
+        link=LinkConfig(url=f"udpin://127.0.0.1:{api_port}", autopilot_sysid=1),
+        camera=CameraConfig(source=source, bind="127.0.0.1", port=camera_port),
+        model_path=model,
+        plan=replace(cfg.plan, **plan) if plan else PlanConfig(after_last_gate="land"),
+        log_dir=out_dir,
+    )
+
+
+def miss_distances(truth: dict[str, Any]) -> list[float]:
+    """Per forward gate pass, the distance from the true gate centre (mock ground truth)."""
+    return [float(g["miss_m"]) for g in truth.get("gate_passes", []) if g.get("direction", 1) > 0]
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m onboard.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("runs/demo"))
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--model", type=Path, default=None, help="default: onboard/data/policy.onnx")
+    p.add_argument("--pursuit", action="store_true", help="fly the pursuit baseline model")
+    p.add_argument("--camera", choices=("frames", "detections"), default="frames")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from onboard import daemon
+    from sitl.control import MockControl
+
+    out = a.out.resolve()
+    model = a.model
+    bundled = Path(__file__).resolve().parent / "data" / "policy.onnx"
+    if model is None and (a.pursuit or not bundled.exists()):
+        if not a.pursuit:
+            print(f"{bundled} not found: flying the pursuit baseline instead")
+        model = build_pursuit_onnx(Path(tempfile.mkdtemp(prefix="kfrl-demo-")) / "pursuit.onnx")
+    mock = Mock(out, seed=a.seed, camera=a.camera)
+    try:
+        ready = mock.wait_ready()
+        source = "udp-frames" if a.camera == "frames" else "udp-detections"
+        cfg = flight_config(ready["api_port"], mock.camera_port, model, out, source)
+        t0 = time.monotonic()
+        code, d = daemon.run(cfg, log_dir=out / "flight",
+                             progress=lambda m: print(f"[{time.monotonic() - t0:6.2f} s] {m}",
+                                                      flush=True))
+        try:
+            with MockControl(mock.control_port) as ctl:
+                truth = ctl.ground_truth()
+        except Exception as e:  # the summary is still useful without the mock's view
+            truth = {}
+            print(f"(no ground truth from the mock: {e})")
+    finally:
+        mock.stop()
+    s = d.summary(code)
+    lat = s["latency"]
+    print("\n=== summary ===")
+    print(f"exit code        {code} ({d.exit_reason or 'ok'})")
+    print(f"gates passed     {len(s['gates_passed'])}/{s['n_gates']} "
+          f"at t = {[round(g['t_s'], 2) for g in s['gates_passed']]} s")
+    if d.flight_t0_s is not None and s["gates_passed"]:
+        print(f"flight time      {s['gates_passed'][-1]['t_s']:.2f} s (offboard to last gate)")
+    print(f"miss distances   {[round(x, 3) for x in miss_distances(truth)]} m (ground truth)")
+    print(f"tick latency     p50 {lat['tick_us']['p50']:.0f} us, "
+          f"p99 {lat['tick_us']['p99']:.0f} us")
+    print(f"detect latency   p50 {lat['detect_us']['p50']:.0f} us, "
+          f"p99 {lat['detect_us']['p99']:.0f} us")
+    print(f"tick interval    p50 {lat['interval_ms']['p50']:.2f} ms, "
+          f"p99 {lat['interval_ms']['p99']:.2f} ms")
+    print(f"log              {d.log_dir}")
+    try:
+        print(f"plot             {plot(d.log_dir)}")
+    except Exception as e:
+        print(f"plot failed: {e}")
+    (out / "truth.json").write_text(json.dumps(truth, indent=2, default=str))
+    return 0 if code == 0 and len(s["gates_passed"]) == s["n_gates"] else 1
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    sys.exit(main())

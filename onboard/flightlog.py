@@ -1,0 +1,264 @@
+"""Flight log: newline-delimited JSON per tick, ``summary.json`` at the end, offline replay, plot.
+
+Layout of a log directory::
+
+    LOG/flight.jsonl   one JSON object per line: a "header" first, then "tick" and "event" lines
+    LOG/summary.json   written at the end (gates passed, counts, latency percentiles)
+    LOG/flight.png     ``kfrl-onboard plot LOG``
+
+Why newline JSON: a crash loses at most the unflushed tail (flushed every ``flush_every``
+records, ~1 s at 20 Hz), a partial last line is skipped by the reader, and Python's float repr
+round-trips exactly, which is what lets ``replay`` reproduce setpoints bit for bit. A tick line
+is ~1 kB: ~70 MB per hour at 20 Hz.
+
+Disk full (F19): any ``OSError`` while writing logs one warning and turns the logger into a
+no-op; the flight goes on and control timing is unchanged (writes are small and buffered).
+
+A tick line holds the pipeline's inputs (``t``, ``pos``, ``vel``, ``meas``: gate, capture time,
+world position, range) and its outputs (``sp`` setpoint, ``hold``, ``reason``, ``obs``, ``act``,
+``target``, ``coast``, ``est``, ``codes``), plus the phase, the vehicle mode and the per-stage
+latencies in microseconds (``lat``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import logging
+import math
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+LOG_NAME = "flight.jsonl"
+SUMMARY_NAME = "summary.json"
+FORMAT = "kfrl-flightlog/1"
+
+
+def _clean(v: Any) -> Any:
+    """JSON has no NaN/inf; ours are written as null and read back as NaN where numbers go."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    if isinstance(v, np.floating):
+        return _clean(float(v))
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+class FlightLog:
+    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20) -> None:
+        self.dir = Path(directory)
+        self.flush_every = flush_every
+        self._pending = 0
+        self._f: TextIO | None = None
+        self.failed = False
+        self.records = 0
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._f = (self.dir / LOG_NAME).open("w", encoding="utf-8", buffering=64 * 1024)
+        except OSError as e:
+            self._fail(e)
+        self.write({"kind": "header", "format": FORMAT, **header})
+
+    def _fail(self, e: OSError) -> None:
+        if not self.failed:
+            log.warning("flight log %s disabled, the flight continues: %s", self.dir, e)
+        self.failed = True
+        f, self._f = self._f, None
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                pass
+
+    def write(self, record: dict[str, Any]) -> None:
+        if self._f is None:
+            return
+        try:
+            self._f.write(json.dumps(_clean(record), separators=(",", ":")) + "\n")
+            self.records += 1
+            self._pending += 1
+            if self._pending >= self.flush_every:
+                self._f.flush()
+                self._pending = 0
+        except OSError as e:
+            self._fail(e)
+
+    def event(self, t_s: float, name: str, **detail: Any) -> None:
+        self.write({"kind": "event", "t": t_s, "event": name, **detail})
+
+    def flush(self) -> None:
+        if self._f is None:
+            return
+        try:
+            self._f.flush()
+            self._pending = 0
+        except OSError as e:
+            self._fail(e)
+
+    def close(self, summary: dict[str, Any] | None = None) -> None:
+        self.flush()
+        if self._f is not None:
+            try:
+                self._f.close()
+            except OSError as e:
+                self._fail(e)
+            self._f = None
+        if summary is not None and not self.failed:
+            try:
+                (self.dir / SUMMARY_NAME).write_text(json.dumps(_clean(summary), indent=2) + "\n")
+            except OSError as e:
+                self._fail(e)
+
+
+def read_log(directory: Path | str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """(header, records after it); a torn last line is skipped."""
+    p = Path(directory)
+    path = p / LOG_NAME if p.is_dir() else p
+    header: dict[str, Any] | None = None
+    records: list[dict[str, Any]] = []
+    with path.open(encoding="utf-8") as f:
+        for line in f:
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if rec.get("kind") == "header":
+                header = rec
+            else:
+                records.append(rec)
+    if header is None:
+        raise ValueError(f"{path}: no header line (not a kfrl flight log?)")
+    if header.get("format") != FORMAT:
+        raise ValueError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
+    return header, records
+
+
+def percentiles(values: list[float], qs: tuple[float, ...] = (50.0, 99.0)) -> dict[str, float]:
+    if not values:
+        return {f"p{int(q)}": math.nan for q in qs}
+    a = np.asarray(values, dtype=np.float64)
+    return {f"p{int(q)}": float(np.percentile(a, q)) for q in qs}
+
+
+def _num(v: Any) -> float:
+    return math.nan if v is None else float(v)
+
+
+def plot(directory: Path | str, out: Path | str | None = None) -> Path:
+    """Trajectory (top and side view) with the gates, and commands over time, as PNG (OpenCV)."""
+    import cv2  # onboard dependency; matplotlib is not
+
+    header, records = read_log(directory)
+    ticks = [r for r in records if r.get("kind") == "tick"]
+    w, h = 1200, 900
+    img = np.full((h, w, 3), 255, np.uint8)
+    x_lo, x_hi = -4.0, 20.0
+    pos = np.array([[_num(v) for v in r["pos"]] for r in ticks]) if ticks else np.zeros((0, 3))
+
+    def px(x: float, y: float, top: int, y_lo: float, y_hi: float, ph: int) -> tuple[int, int]:
+        u = int(40 + (x - x_lo) / (x_hi - x_lo) * (w - 80))
+        v = int(top + (y - y_lo) / (y_hi - y_lo) * ph)
+        return u, v
+
+    panels = [("top view: x north (right), y east (down)", 1, 20, -6.0, 6.0, 260),
+              ("side view: x north, z down (up is up)", 2, 320, -6.0, 0.5, 260)]
+    for title, axis, top, lo, hi, ph in panels:
+        cv2.putText(img, title, (40, top + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        cv2.rectangle(img, px(x_lo, lo, top, lo, hi, ph), px(x_hi, hi, top, lo, hi, ph),
+                      (180, 180, 180))
+        for gx in header.get("gate_x_m", []):
+            cv2.line(img, px(gx, lo, top, lo, hi, ph), px(gx, hi, top, lo, hi, ph), (0, 160, 0), 1)
+        pts = [px(p[0], p[axis], top, lo, hi, ph) for p in pos if np.all(np.isfinite(p))]
+        for a, b in itertools.pairwise(pts):
+            cv2.line(img, a, b, (200, 60, 0), 2)
+        for r in ticks:
+            for row in r.get("est") or []:
+                e = [_num(v) for v in row]
+                if all(math.isfinite(v) for v in e):
+                    cv2.circle(img, px(e[0], e[axis], top, lo, hi, ph), 1, (0, 140, 255), -1)
+    # Commands over time.
+    top, ph = 620, 250
+    if ticks:
+        t0 = ticks[0]["t"]
+        t_end = max(ticks[-1]["t"] - t0, 1e-3)
+        cv2.putText(img, "setpoint N (blue) E (red) D (green), m/s, -5..5", (40, top - 8),
+                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
+        for i, colour in enumerate(((200, 0, 0), (0, 0, 200), (0, 150, 0))):
+            pts = [(int(40 + (r["t"] - t0) / t_end * (w - 80)),
+                    int(top + ph / 2 - _num(r["sp"][i]) / 5.0 * ph / 2)) for r in ticks]
+            for a, b in itertools.pairwise(pts):
+                cv2.line(img, a, b, colour, 1)
+    out_path = Path(out) if out is not None else Path(directory) / "flight.png"
+    if not cv2.imwrite(str(out_path), img):
+        raise OSError(f"{out_path}: could not write PNG")
+    return out_path
+
+
+def header_for(course_source: str | None, model_path: str, model_sha256: str, scenario: str,
+               safety_cfg: Any, tracker_cfg: Any, v_max_m_s: float, gate_x_m: list[float],
+               extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """What ``replay`` needs to rebuild the exact pipeline that flew."""
+    from dataclasses import asdict
+
+    return {
+        "course_file": course_source,
+        "model_path": model_path,
+        "model_sha256": model_sha256,
+        "scenario": scenario,
+        "safety": asdict(safety_cfg),
+        "tracker": asdict(tracker_cfg),
+        "v_max_m_s": v_max_m_s,
+        "gate_x_m": gate_x_m,
+        **(extra or {}),
+    }
+
+
+def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[str, Any]:
+    """Re-run the pipeline on the logged inputs; count setpoints that differ from the log.
+
+    Exactness is the point: every logged setpoint must come out bit-identical."""
+    from onboard.course import load_course
+    from onboard.estimator import TrackerConfig
+    from onboard.params import VelocityLimits
+    from onboard.pipeline import Measurement, Pipeline
+    from onboard.policy import OnnxPolicy
+    from onboard.safety import Safety, SafetyConfig
+
+    header, records = read_log(directory)
+    course = load_course(header["course_file"])
+    policy = OnnxPolicy(model_path or header["model_path"])
+    if policy.sha256 != header["model_sha256"]:
+        raise ValueError(
+            f"model sha256 {policy.sha256} differs from the logged {header['model_sha256']}"
+        )
+    s = dict(header["safety"])
+    s["limits"] = VelocityLimits(**s["limits"])
+    s["world_min_m"] = tuple(s["world_min_m"])
+    s["world_max_m"] = tuple(s["world_max_m"])
+    pipe = Pipeline(course, policy.scenario, policy, Safety(SafetyConfig(**s)),
+                    TrackerConfig(**header["tracker"]), header["v_max_m_s"])
+    n = mismatches = 0
+    first_bad: int | None = None
+    for r in records:
+        if r.get("kind") == "event" and r.get("event") == "begin_flight":
+            pipe.begin_flight()
+        if r.get("kind") != "tick":
+            continue
+        meas = [Measurement.from_list(m) for m in r["meas"]]
+        out = pipe.tick(r["t"], np.array([_num(v) for v in r["pos"]]),
+                        np.array([_num(v) for v in r["vel"]]), meas)
+        n += 1
+        if list(out.velocity_m_s) != [_num(v) for v in r["sp"]] or out.hold != r["hold"]:
+            mismatches += 1
+            if first_bad is None:
+                first_bad = n - 1
+    return {"ticks": n, "mismatches": mismatches, "first_mismatch": first_bad}

@@ -1,0 +1,145 @@
+"""Expected vehicle parameters (``firmware_params/kfrl.params``) and the check against a vehicle.
+
+File format: QGroundControl's ``.params`` (``# Vehicle-Id Component-Id Name Value Type`` header,
+tab- or space-separated rows, type 6 = INT32, 9 = REAL32). ``sitl/params.py`` has its own parser;
+``onboard`` imports nothing from ``sitl`` by rule, so the ~30 lines are duplicated on purpose.
+
+Comparison. MAVSDK hands INT32 parameters back as Python ints and REAL32 as floats that went
+through float32, so a REAL32 is compared with a relative tolerance of float32 round-off (a
+file value of 0.7 comes back as 0.699999988). A parameter the vehicle does not have is a
+difference too ("found" = None).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+PARAM_TYPE_INT32 = 6
+PARAM_TYPE_REAL32 = 9
+MAX_PARAMS_FILE_BYTES = 256 * 1024
+MAX_PARAM_NAME_CHARS = 16
+# float32 has a 24-bit mantissa: 2**-23 ~ 1.2e-7 relative; allow a little more.
+_REL_TOL = 1e-6
+
+
+class ParamsError(ValueError):
+    """A ``.params`` file breaks the format; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class ExpectedParam:
+    name: str
+    value: float | int
+    param_type: int  # PARAM_TYPE_INT32 or PARAM_TYPE_REAL32
+
+
+@dataclass(frozen=True)
+class ParamDifference:
+    name: str
+    expected: float | int
+    found: float | int | None  # None: the vehicle does not have it
+
+    def __str__(self) -> str:
+        found = "missing" if self.found is None else repr(self.found)
+        return f"{self.name}: expected {self.expected!r}, found {found}"
+
+
+def default_params_path() -> Path:
+    """``firmware_params/kfrl.params`` of the source tree this package lives in."""
+    return Path(__file__).resolve().parent.parent / "firmware_params" / "kfrl.params"
+
+
+def parse_params(text: str, source: str = "<memory>") -> dict[str, ExpectedParam]:
+    out: dict[str, ExpectedParam] = {}
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cols = line.split()
+        where = f"{source}:{lineno}"
+        if len(cols) != 5:
+            raise ParamsError(
+                f"{where}: expected 5 columns (vid cid name value type), got {len(cols)}"
+            )
+        _, _, name, value_s, type_s = cols
+        if not name.isascii() or len(name) > MAX_PARAM_NAME_CHARS:
+            raise ParamsError(f"{where}: name {name!r}: must be ASCII, at most 16 characters")
+        try:
+            ptype = int(type_s)
+        except ValueError:
+            raise ParamsError(f"{where}: {name}: type {type_s!r} is not an integer") from None
+        if ptype not in (PARAM_TYPE_INT32, PARAM_TYPE_REAL32):
+            raise ParamsError(f"{where}: {name}: type {ptype} not one of 6 (INT32), 9 (REAL32)")
+        try:
+            value: float | int = int(value_s) if ptype == PARAM_TYPE_INT32 else float(value_s)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise ParamsError(f"{where}: {name}: value {value_s!r} does not fit type {ptype}")
+        if name in out:
+            raise ParamsError(f"{where}: {name}: listed twice")
+        out[name] = ExpectedParam(name, value, ptype)
+    return out
+
+
+def load_params(path: str | Path | None = None) -> dict[str, ExpectedParam]:
+    p = default_params_path() if path is None else Path(path)
+    try:
+        size = p.stat().st_size
+    except OSError as e:
+        raise ParamsError(f"{p}: cannot read parameter file: {e.strerror}") from e
+    if size > MAX_PARAMS_FILE_BYTES:
+        raise ParamsError(f"{p}: {size} bytes, more than {MAX_PARAMS_FILE_BYTES}")
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise ParamsError(f"{p}: not UTF-8 text: {e}") from e
+    return parse_params(text, str(p))
+
+
+def _same(expected: ExpectedParam, found: float | int) -> bool:
+    if expected.param_type == PARAM_TYPE_INT32:
+        return isinstance(found, int) and not isinstance(found, bool) and found == expected.value
+    f = float(found)
+    e = float(expected.value)
+    return math.isfinite(f) and math.isclose(f, e, rel_tol=_REL_TOL, abs_tol=1e-9)
+
+
+def compare(
+    expected: Mapping[str, ExpectedParam], found: Mapping[str, float | int]
+) -> list[ParamDifference]:
+    """Every expected parameter whose vehicle value differs (or is missing), in file order."""
+    diffs = []
+    for name, exp in expected.items():
+        if name not in found:
+            diffs.append(ParamDifference(name, exp.value, None))
+        elif not _same(exp, found[name]):
+            diffs.append(ParamDifference(name, exp.value, found[name]))
+    return diffs
+
+
+@dataclass(frozen=True)
+class VelocityLimits:
+    """The speed limits the safety layer clamps below (PX4 would clamp anyway, but silently)."""
+
+    xy_m_s: float
+    up_m_s: float
+    down_m_s: float
+    acc_hor_m_s2: float
+
+
+def velocity_limits(params: Mapping[str, ExpectedParam]) -> VelocityLimits:
+    def get(name: str, default: float) -> float:
+        p = params.get(name)
+        return default if p is None else float(p.value)
+
+    # Defaults are PX4's own, for a params file that omits them.
+    return VelocityLimits(
+        xy_m_s=get("MPC_XY_VEL_MAX", 12.0),
+        up_m_s=get("MPC_Z_VEL_MAX_UP", 3.0),
+        down_m_s=get("MPC_Z_VEL_MAX_DN", 1.5),
+        acc_hor_m_s2=get("MPC_ACC_HOR", 3.0),
+    )

@@ -1,0 +1,298 @@
+"""The per-tick control pipeline, pure: measurements + vehicle state in, a safe setpoint out.
+
+No I/O, no clock, no asyncio: the daemon hands each tick its time (from its one injected
+monotonic clock), the vehicle state and the gate measurements that arrived since the last tick,
+and gets a :class:`TickOutput`. Because it is pure, ``kfrl-onboard replay`` feeds the logged
+inputs back and must reproduce the logged setpoints bit for bit.
+
+Stages per tick:
+
+1. trackers (one CV Kalman filter per gate, ``BatchedTracker``): predict to each measurement's
+   capture time, fuse it, predict to the tick time. A measurement older than the trackers' clock
+   (it arrived late) is fused at the trackers' current time rather than dropped.
+2. target selection, mirroring the training envs ("target = first gate not yet reached"). Onboard
+   we only know estimates, so gate k counts as reached when the *estimated* centre is within
+   ``course.reach_radius_m`` of the drone, or the drone has crossed the gate's x plane
+   (``drone_x >= gate.x_m``; gates swing in the y-z plane so their x is fixed).
+3. observation via ``onboard.contract.observation`` from the target tracker's
+   ``relative_prediction(drone_pos, drone_vel, V_MAX_M_S)``. A target that has never been seen
+   uses the course's nominal centre (pivot + mid rod length, upright) with zero velocity, and
+   its "detection age" counts from the moment it became the target.
+4. policy (anything with ``act(obs)``, normally ``OnnxPolicy``) -> velocity via
+   ``contract.action_to_velocity`` -> :class:`onboard.safety.Safety`.
+
+Also here: :class:`PoseHistory`, the short ring of telemetry poses stamped on arrival, from which
+the daemon interpolates the vehicle pose at a camera frame's capture time.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from onboard import contract
+from onboard.contract import ContractError, Scenario
+from onboard.course import Course
+from onboard.estimator import CODE_NAMES, BatchedTracker, TrackerConfig
+from onboard.safety import Safety
+
+
+class Policy(Protocol):
+    def act(self, obs: np.ndarray) -> np.ndarray | int: ...
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One gate seen in one frame, already in the world (NED course) frame."""
+
+    gate_index: int
+    capture_s: float  # daemon monotonic clock
+    z_world_m: tuple[float, float, float]
+    range_m: float
+
+    def as_list(self) -> list[Any]:
+        return [self.gate_index, self.capture_s, list(self.z_world_m), self.range_m]
+
+    @classmethod
+    def from_list(cls, v: list[Any]) -> Measurement:
+        z = v[2]
+        return cls(int(v[0]), float(v[1]), (float(z[0]), float(z[1]), float(z[2])), float(v[3]))
+
+
+@dataclass
+class TickOutput:
+    velocity_m_s: tuple[float, float, float]
+    hold: bool
+    reason: str
+    coasting: bool
+    target: int  # index of the target gate; == n_gates when every gate is passed
+    done: bool  # every gate passed
+    passed: list[int]  # gates passed at this tick
+    obs: list[float] | None
+    action: list[float] | None
+    detection_age_s: float
+    codes: list[str]  # tracker update result per measurement
+    gate_est_m: list[list[float]]  # tracker position per gate (NaN rows: never seen)
+    latency_us: dict[str, float] = field(default_factory=dict)
+
+
+def nominal_centre(course: Course, gate_index: int) -> np.ndarray:
+    g = course.gates[gate_index]
+    rod = 0.5 * (g.rod_length_m[0] + g.rod_length_m[1])
+    return np.array([g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - rod])
+
+
+class Pipeline:
+    def __init__(
+        self,
+        course: Course,
+        scenario: Scenario,
+        policy: Policy,
+        safety: Safety,
+        tracker_cfg: TrackerConfig | None = None,
+        v_max_m_s: float = contract.V_MAX_M_S,
+    ) -> None:
+        self.course = course
+        self.scenario = scenario
+        self.policy = policy
+        self.safety = safety
+        self.v_max_m_s = v_max_m_s
+        self.n_gates = len(course.gates)
+        self.tracker = BatchedTracker(
+            self.n_gates,
+            tracker_cfg
+            or TrackerConfig(
+                dims=scenario.n_dims,
+                meas_noise_m=max(course.detection_noise_m, 1e-3),
+                meas_noise_per_m=course.detection_noise_per_m,
+                max_coast_s=1e4,  # the safety layer owns detection-age decisions
+            ),
+        )
+        self.gate_x_m = np.array([g.x_m for g in course.gates])
+        self.target = 0
+        self.target_since_s: float | None = None
+        self.tracker_time_s: float | None = None
+        self._nan_row = np.full((self.n_gates, 3), math.nan)
+
+    # -- trackers -----------------------------------------------------------------------------
+    def _advance(self, t_s: float) -> None:
+        if self.tracker_time_s is None:
+            self.tracker_time_s = t_s
+            return
+        dt = t_s - self.tracker_time_s
+        if dt > 0.0:
+            self.tracker.predict(dt)
+            self.tracker_time_s = t_s
+
+    def _fuse(self, measurements: list[Measurement]) -> list[str]:
+        """Fuse measurements in capture order; one tracker update per frame (same capture
+        time), since one batched update costs the same for one gate as for all."""
+        codes: list[str] = []
+        frames: dict[float, list[Measurement]] = {}
+        for m in sorted(measurements, key=lambda m: m.capture_s):
+            if not 0 <= m.gate_index < self.n_gates:
+                codes.append("bad_index")
+                continue
+            frames.setdefault(m.capture_s, []).append(m)
+        for capture_s, ms in frames.items():
+            self._advance(capture_s)
+            z = self._nan_row.copy()
+            rng = np.zeros(self.n_gates)
+            for m in ms:
+                z[m.gate_index] = m.z_world_m
+                rng[m.gate_index] = m.range_m if math.isfinite(m.range_m) else math.inf
+            out = self.tracker.update(z, rng)
+            codes.extend(CODE_NAMES[int(out[m.gate_index])] for m in ms)
+        return codes
+
+    def has_track(self, gate_index: int = 0) -> bool:
+        return bool(self.tracker.initialized[gate_index])
+
+    # -- target -------------------------------------------------------------------------------
+    def _select_target(self, t_s: float, pos: np.ndarray) -> list[int]:
+        passed = []
+        d = self.scenario.n_dims
+        r = self.course.reach_radius_m
+        while self.target < self.n_gates:
+            k = self.target
+            crossed = pos[0] >= self.gate_x_m[k]
+            near = bool(self.tracker.initialized[k]) and float(
+                np.linalg.norm(self.tracker.p[k, :d] - pos[:d])
+            ) <= r
+            if not (crossed or near):
+                break
+            passed.append(k)
+            self.target += 1
+            self.target_since_s = t_s
+        if self.target_since_s is None:
+            self.target_since_s = t_s
+        return passed
+
+    def _relative(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """The target's ``relative_prediction`` (see ``BatchedTracker.relative_prediction``),
+        computed for the target row only: the batched call costs ~50 us for all rows, this ~5.
+        Same formula (tau = |p - drone| / v_max over the tracked axes); a test checks both agree.
+        """
+        k = self.target
+        if self.tracker.initialized[k]:
+            d = self.scenario.n_dims
+            p = self.tracker.p[k]
+            v = self.tracker.v[k]
+            dist = math.sqrt(sum((float(p[i]) - float(pos[i])) ** 2 for i in range(d)))
+            tau = dist / self.v_max_m_s
+            rel_pos = np.zeros(3)
+            rel_vel = np.zeros(3)
+            for i in range(d):
+                rel_pos[i] = (float(p[i]) + tau * float(v[i])) - float(pos[i])
+                rel_vel[i] = float(v[i]) - float(vel[i])
+            return rel_pos, rel_vel, float(self.tracker.time_since_update_s[k])
+        rel = nominal_centre(self.course, k) - pos
+        if self.scenario.n_dims == 2:
+            rel[2] = 0.0
+        return rel, -vel, math.inf
+
+    # -- the tick -----------------------------------------------------------------------------
+    def begin_flight(self) -> None:
+        """Counters that must not carry over from the pre-flight ticks."""
+        self.safety.reset_streaks()
+
+    def tick(
+        self,
+        t_s: float,
+        drone_pos_m: np.ndarray,
+        drone_vel_m_s: np.ndarray,
+        measurements: list[Measurement],
+    ) -> TickOutput:
+        t0 = time.perf_counter_ns()
+        pos = np.asarray(drone_pos_m, dtype=np.float64).reshape(3)
+        vel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(3)
+        codes = self._fuse(measurements)
+        self._advance(t_s)
+        t1 = time.perf_counter_ns()
+        passed = self._select_target(t_s, pos) if np.all(np.isfinite(pos)) else []
+        est = self.tracker.p.copy()
+        est[~self.tracker.initialized] = math.nan
+        gate_est = [[float(x) for x in row] for row in est]
+        if self.target >= self.n_gates:
+            return TickOutput((0.0, 0.0, 0.0), False, "done", False, self.target, True, passed,
+                              None, None, 0.0, codes, gate_est,
+                              {"tracker": (t1 - t0) / 1e3})
+        rel_pos, rel_vel, age = self._relative(pos, vel)
+        if not math.isfinite(age):
+            assert self.target_since_s is not None
+            age = t_s - self.target_since_s
+        obs_l = act_l = None
+        command: np.ndarray | None = None
+        try:
+            obs = contract.observation(self.scenario, rel_pos, rel_vel)
+        except ContractError:
+            obs = None
+        t2 = time.perf_counter_ns()
+        if obs is not None:
+            action = self.policy.act(obs)
+            a = np.atleast_1d(np.asarray(action, dtype=np.float64))
+            obs_l = [float(x) for x in obs]
+            act_l = [float(x) for x in a]
+            if np.all(np.isfinite(a)):
+                command = contract.action_to_velocity(self.scenario, action, self.v_max_m_s)
+            else:
+                command = np.full(3, math.nan)
+        t3 = time.perf_counter_ns()
+        d = self.safety.decide(command, pos, vel, age)
+        t4 = time.perf_counter_ns()
+        lat = {"tracker": (t1 - t0) / 1e3, "policy": (t3 - t2) / 1e3, "safety": (t4 - t3) / 1e3,
+               "total": (t4 - t0) / 1e3}
+        return TickOutput(d.velocity_m_s, d.hold, d.reason, d.coasting, self.target, False, passed,
+                          obs_l, act_l, age, codes, gate_est, lat)
+
+
+class PoseHistory:
+    """Telemetry poses stamped with the daemon's clock on arrival; linear interpolation in time.
+
+    Bounded (``maxlen`` samples, ~2 s at 30 Hz by default). Yaw is interpolated on the circle.
+    """
+
+    def __init__(self, maxlen: int = 64) -> None:
+        self._t: deque[float] = deque(maxlen=maxlen)
+        self._pos: deque[np.ndarray] = deque(maxlen=maxlen)
+        self._vel: deque[np.ndarray] = deque(maxlen=maxlen)
+        self._yaw: deque[float] = deque(maxlen=maxlen)
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, t_s: float, pos_m: np.ndarray, vel_m_s: np.ndarray, yaw_rad: float) -> None:
+        if self._t and t_s < self._t[-1]:
+            return  # a monotonic clock never goes back; a sample that does is discarded
+        self._t.append(t_s)
+        self._pos.append(np.asarray(pos_m, dtype=np.float64).reshape(3))
+        self._vel.append(np.asarray(vel_m_s, dtype=np.float64).reshape(3))
+        self._yaw.append(float(yaw_rad))
+
+    def latest(self) -> tuple[float, np.ndarray, np.ndarray, float] | None:
+        if not self._t:
+            return None
+        return self._t[-1], self._pos[-1], self._vel[-1], self._yaw[-1]
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray, float] | None:
+        """(pos, vel, yaw) at ``t_s``; clamped to the oldest / newest sample outside the span."""
+        if not self._t:
+            return None
+        ts = list(self._t)
+        i = bisect.bisect_left(ts, t_s)
+        if i <= 0:
+            return self._pos[0], self._vel[0], self._yaw[0]
+        if i >= len(ts):
+            return self._pos[-1], self._vel[-1], self._yaw[-1]
+        t0, t1 = ts[i - 1], ts[i]
+        w = 0.0 if t1 <= t0 else (t_s - t0) / (t1 - t0)
+        pos = self._pos[i - 1] + w * (self._pos[i] - self._pos[i - 1])
+        vel = self._vel[i - 1] + w * (self._vel[i] - self._vel[i - 1])
+        dy = math.remainder(self._yaw[i] - self._yaw[i - 1], 2 * math.pi)
+        return pos, vel, self._yaw[i - 1] + w * dy
