@@ -226,7 +226,10 @@ class OnnxPolicy:
     ) -> None:
         self.path = Path(path)
         if isinstance(expected_scenario, str):
-            expected_scenario = Scenario.from_name(expected_scenario)
+            try:
+                expected_scenario = Scenario.from_name(expected_scenario)
+            except ContractError as e:
+                raise PolicyError(f"{self.path}: expected_scenario: {e}") from None
         data = _read_bounded(self.path, MAX_MODEL_BYTES, "model file")
         self.manifest = _load_manifest(self.path, manifest, allow_no_manifest)
         if self.manifest is not None:

@@ -65,7 +65,9 @@ OPSET = 17
 
 ALGOS_CONTINUOUS_ACTOR = ("sac", "td3", "ddpg")
 ALGOS_ON_POLICY = ("ppo",)
-ALGOS_Q = ("dqn", "d3qn", "perdqn", "per_dqn", "ddqn", "dueling_dqn")
+ALGOS_Q = ("dqn", "d3qn", "perdqn", "ddqn", "dueling_dqn")
+#: kfrl-train's algorithm names -> training.algos class names (lower case)
+_ALGO_ALIASES = {"per": "perdqn", "per_dqn": "perdqn", "per-dqn": "perdqn"}
 
 
 class ExportError(RuntimeError):
@@ -140,6 +142,7 @@ def _algo_class(algo: str) -> type:
     import stable_baselines3 as sb3
 
     key = algo.lower()
+    key = _ALGO_ALIASES.get(key, key)
     builtin = {"sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG, "ppo": sb3.PPO, "dqn": sb3.DQN}
     if key in builtin:
         return builtin[key]

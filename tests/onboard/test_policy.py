@@ -182,6 +182,7 @@ def test_scenario_mismatch_and_bad_metadata(tmp_path):
     path = _write(tmp_path / "p.onnx", SC_3D)
     msg = _refused("scenario mismatch", path, expected_scenario=Scenario("3d", "static"))
     assert SC_3D.name in msg
+    _refused("expected_scenario: scenario name 'nonsense'", path, expected_scenario="nonsense")
     bad = _write(tmp_path / "b.onnx", SC_3D, meta={"kfrl.scenario": "garbage"})
     _refused("kfrl.scenario", bad)
     dim = _write(tmp_path / "c.onnx", SC_3D, meta={"kfrl.obs_dim": "7"})

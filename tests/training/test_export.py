@@ -103,7 +103,8 @@ def _extra_dqn_algos() -> list[str]:
         algos = importlib.import_module("training.algos")
     except ImportError:
         return []
-    return [n.lower() for n in ("D3QN", "PERDQN") if hasattr(algos, n)]
+    # kfrl-train's names: "per" is PERDQN (the exporter must know the alias).
+    return [name for name, cls in (("d3qn", "D3QN"), ("per", "PERDQN")) if hasattr(algos, cls)]
 
 
 CASES = [
