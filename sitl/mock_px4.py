@@ -263,6 +263,7 @@ class MockPX4:
         self.nacked: set[int] = set()
         self.ignored: set[int] = set()
         self.drift_m_s = np.zeros(3)
+        self.drift_offset_m = np.zeros(3)
         self.counters: dict[str, int] = {
             "rx_messages": 0, "rx_bad": 0, "tx_messages": 0, "overruns": 0, "resyncs": 0,
             "setpoints_rejected": 0, "foreign_messages": 0,
@@ -330,7 +331,16 @@ class MockPX4:
             return np.zeros(3)
         if not self.armed:
             return self._fall_vel_m_s.copy()
-        return self.vehicle.vel_m_s[0] + self.drift_m_s
+        return self.vehicle.vel_m_s[0].copy()
+
+    @property
+    def reported_position_m(self) -> np.ndarray:
+        """What the estimator reports: the truth plus the injected drift (fault ``drift``)."""
+        return self.position_m + self.drift_offset_m
+
+    @property
+    def reported_velocity_m_s(self) -> np.ndarray:
+        return self.velocity_m_s + self.drift_m_s
 
     def param(self, name: str, default: float = 0.0) -> float:
         v = self.params.get(name)
@@ -458,11 +468,11 @@ class MockPX4:
                                                    self.yaw_rate_rad_s)
 
     def _msg_local_position(self) -> Any:
-        p, v = self.position_m, self.velocity_m_s
+        p, v = self.reported_position_m, self.reported_velocity_m_s
         return self._tx.local_position_ned_encode(self._time_boot_ms(), *p, *v)
 
     def _msg_odometry(self) -> Any:
-        p, v = self.position_m, self.velocity_m_s
+        p, v = self.reported_position_m, self.reported_velocity_m_s
         # MAVLink: velocity in the child frame (body FRD); the level-flight approximation
         # rotates by yaw only (roll and pitch stay small).
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
@@ -483,7 +493,7 @@ class MockPX4:
         return round(lat * 1e7), round(lon * 1e7), round((cfg.home_alt_m - p[2]) * 1000)
 
     def _msg_global_position(self) -> Any:
-        p, v = self.position_m, self.velocity_m_s
+        p, v = self.reported_position_m, self.reported_velocity_m_s
         lat, lon, alt = self._geodetic(p)
         hdg = round(math.degrees(self.yaw_rad) % 360 * 100) % 36000
         return self._tx.global_position_int_encode(
@@ -491,7 +501,7 @@ class MockPX4:
             round(v[0] * 100), round(v[1] * 100), round(v[2] * 100), hdg)
 
     def _msg_gps_raw(self) -> Any:
-        lat, lon, alt = self._geodetic(self.position_m)
+        lat, lon, alt = self._geodetic(self.reported_position_m)
         return self._tx.gps_raw_int_encode(
             int((time.monotonic() - self.t0_s) * 1e6), M.GPS_FIX_TYPE_3D_FIX, lat, lon, alt,
             80, 120, int(np.linalg.norm(self.velocity_m_s[:2]) * 100), 0, 12)
@@ -854,7 +864,7 @@ class MockPX4:
             self._t_armed_s = now
             self._took_off_since_arm = False
         else:
-            self._fall_vel_m_s = self.vehicle.vel_m_s[0] + self.drift_m_s
+            self._fall_vel_m_s = self.vehicle.vel_m_s[0].copy()
         log.info("%s (%s)", "armed" if armed else "disarmed", reason)
         self.truth.event(now, "armed" if armed else "disarmed", reason)
         self._heartbeat_now()
@@ -945,12 +955,12 @@ class MockPX4:
                 self._took_off_since_arm = True
             if not self.landed:
                 self.vehicle.step(cmd[None, :])
-                self.vehicle.pos_m[0] += self.drift_m_s * dt
             self._yaw_step(dt)
         elif not self.landed:
             # Disarmed in the air: motors off, the vehicle falls.
             self._fall_vel_m_s[2] += GRAVITY_M_S2 * dt
             self.vehicle.pos_m[0] += self._fall_vel_m_s * dt
+        self.drift_offset_m += self.drift_m_s * dt
         self._ground_contact(t_s)
         self._attitude(dt)
         self.truth.step(t_s, self.position_m, flying=not self.landed)
@@ -1042,6 +1052,7 @@ class MockPX4:
             return {
                 "mode": self.mode, "armed": self.armed, "landed": self.landed,
                 "position_m": self.position_m.tolist(), "velocity_m_s": self.velocity_m_s.tolist(),
+                "reported_position_m": self.reported_position_m.tolist(),
                 "yaw_rad": self.yaw_rad, "time_s": time.monotonic(), "t0_s": self.t0_s,
                 "last_setpoint_age_s": sp_age, "setpoints_received": self.truth.setpoints_total,
                 "faults": {"drop_all": self.drop_all, "drop_heartbeats": self.drop_heartbeats,
@@ -1088,6 +1099,8 @@ class MockPX4:
         return self.params[name][0]
 
     def _c_drift(self, vel_m_s: list[float]) -> None:
+        """The estimate drifts at ``vel_m_s``: telemetry reports a position moving away from
+        the truth (which the ground truth keeps); zero stops the drift, the offset stays."""
         v = np.asarray(vel_m_s, dtype=np.float64).reshape(-1)
         if v.shape != (3,) or not np.all(np.isfinite(v)):
             raise ValueError(f"vel_m_s: need 3 finite numbers, got {vel_m_s!r}")
@@ -1115,6 +1128,7 @@ class MockPX4:
         self.nacked.clear()
         self.ignored.clear()
         self.drift_m_s = np.zeros(3)
+        self.drift_offset_m = np.zeros(3)
         self.params = dict(self._boot_params)
         self._reset_state(np.zeros(3) if position_m is None else np.asarray(position_m))
         if hovering and not self.landed:
