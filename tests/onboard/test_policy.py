@@ -247,3 +247,13 @@ def test_act_rejects_wrong_observation_shape(tmp_path):
         with pytest.raises(PolicyError, match=r"observation: expected .* shape \(5,\)"):
             p.act(bad)
     assert p.act([0.1, 0.2, 0.3, 0.4, 0.5]).shape == (3,)  # a list of numbers is fine
+
+
+def test_garbage_manifest(tmp_path):
+    path = _write(tmp_path / "p.onnx", SC_3D)
+    manifest_path_for(path).write_text('{"sha256": ')
+    _refused("is not valid JSON", path)
+    manifest_path_for(path).write_text("[1, 2]")
+    _refused("expected a JSON object, found list", path)
+    manifest_path_for(path).write_text("{}")
+    _refused("manifest has no sha256", path)
