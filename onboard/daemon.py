@@ -243,7 +243,7 @@ class Daemon:
         self._open_log()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
-            with contextlib.suppress(NotImplementedError, RuntimeError):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, self._on_signal, sig.name)
         code = EXIT_INTERNAL
         try:
@@ -257,7 +257,7 @@ class Daemon:
             code = EXIT_INTERNAL
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
-                with contextlib.suppress(NotImplementedError, RuntimeError):
+                with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                     loop.remove_signal_handler(sig)
             if self.watchdog is not None:
                 self.watchdog.stop()
@@ -758,14 +758,8 @@ class Daemon:
         t_end = time.perf_counter_ns()
         _bounded_append(self.counters.tick_us, (t_end - t0) / 1e3)
         assert self.flightlog is not None
-        self.flightlog.write({
-            "kind": "tick", "t": now, "phase": self.phase, "mode": self.mode,
-            "pos": [float(x) for x in pos], "vel": [float(x) for x in vel],
-            "meas": [m.as_list() for m in meas], "sp": list(out.velocity_m_s), "sent": sent,
-            "hold": out.hold, "reason": out.reason, "coast": out.coasting, "target": out.target,
-            "obs": out.obs, "act": out.action, "age": out.detection_age_s, "codes": out.codes,
-            "est": out.gate_est_m, "lat": {**out.latency_us, "tick": (t_end - t0) / 1e3},
-        })
+        self.flightlog.write(flightlog.tick_record(now, self.phase, self.mode, pos, vel, meas, out,
+                                                   sent, (t_end - t0) / 1e3))
 
     def _maybe_stall(self, now: float) -> None:
         f = self.faults

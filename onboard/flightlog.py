@@ -203,6 +203,22 @@ def plot(directory: Path | str, out: Path | str | None = None) -> Path:
     return out_path
 
 
+def tick_record(t_s: float, phase: str, mode: str | None, pos: Any, vel: Any, meas: list[Any],
+                out: Any, sent: bool, tick_us: float | None = None) -> dict[str, Any]:
+    """One "tick" line: the pipeline's inputs (``t``, ``pos``, ``vel``, ``meas``) and outputs."""
+    lat = dict(out.latency_us)
+    if tick_us is not None:
+        lat["tick"] = tick_us
+    return {
+        "kind": "tick", "t": t_s, "phase": phase, "mode": mode,
+        "pos": [float(x) for x in pos], "vel": [float(x) for x in vel],
+        "meas": [m.as_list() for m in meas], "sp": list(out.velocity_m_s), "sent": sent,
+        "hold": out.hold, "reason": out.reason, "coast": out.coasting, "target": out.target,
+        "obs": out.obs, "act": out.action, "age": out.detection_age_s, "codes": out.codes,
+        "est": out.gate_est_m, "lat": lat,
+    }
+
+
 def header_for(course_source: str | None, model_path: str, model_sha256: str, scenario: str,
                safety_cfg: Any, tracker_cfg: Any, v_max_m_s: float, gate_x_m: list[float],
                extra: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -1,0 +1,75 @@
+"""Expected parameters: the bundled file parses; each difference is listed with both values."""
+
+from __future__ import annotations
+
+import pytest
+
+from onboard.params import (
+    PARAM_TYPE_INT32,
+    ParamsError,
+    compare,
+    load_params,
+    parse_params,
+    velocity_limits,
+)
+
+
+def test_bundled_file_parses_with_types() -> None:
+    p = load_params(None)
+    assert p["COM_OBL_RC_ACT"].param_type == PARAM_TYPE_INT32
+    assert isinstance(p["COM_OBL_RC_ACT"].value, int)
+    assert isinstance(p["MPC_XY_VEL_MAX"].value, float)
+    lim = velocity_limits(p)
+    assert lim.xy_m_s == p["MPC_XY_VEL_MAX"].value
+    assert lim.down_m_s == p["MPC_Z_VEL_MAX_DN"].value
+
+
+def _vehicle_values(expected: dict) -> dict:
+    # What MAVSDK returns: ints for INT32, float32-rounded floats for REAL32.
+    import numpy as np
+
+    return {n: (e.value if e.param_type == PARAM_TYPE_INT32 else float(np.float32(e.value)))
+            for n, e in expected.items()}
+
+
+def test_identical_vehicle_has_no_differences_despite_float32_rounding() -> None:
+    expected = load_params(None)
+    assert compare(expected, _vehicle_values(expected)) == []
+
+
+def test_each_difference_is_reported_with_name_expected_found() -> None:
+    expected = load_params(None)
+    found = _vehicle_values(expected)
+    found["MPC_XY_VEL_MAX"] = 12.0
+    found["COM_OBL_RC_ACT"] = 0
+    del found["NAV_DLL_ACT"]
+    diffs = {d.name: d for d in compare(expected, found)}
+    assert set(diffs) == {"MPC_XY_VEL_MAX", "COM_OBL_RC_ACT", "NAV_DLL_ACT"}
+    assert diffs["MPC_XY_VEL_MAX"].found == 12.0
+    assert diffs["MPC_XY_VEL_MAX"].expected == expected["MPC_XY_VEL_MAX"].value
+    assert diffs["NAV_DLL_ACT"].found is None
+    assert "missing" in str(diffs["NAV_DLL_ACT"])
+    assert "expected" in str(diffs["COM_OBL_RC_ACT"]) and "found 0" in str(diffs["COM_OBL_RC_ACT"])
+
+
+def test_int_param_reported_as_float_is_a_difference() -> None:
+    expected = parse_params("1\t1\tCOM_OBL_RC_ACT\t5\t6\n")
+    assert compare(expected, {"COM_OBL_RC_ACT": 5.0}) != []
+    assert compare(expected, {"COM_OBL_RC_ACT": 5}) == []
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("1 1 A 1\n", "5 columns"),
+        ("1 1 A 1.5 6\n", "does not fit"),
+        ("1 1 A nan 9\n", "does not fit"),
+        ("1 1 A 1 4\n", "type 4"),
+        ("1 1 A 1 6\n1 1 A 2 6\n", "twice"),
+        ("1 1 AVERYLONGPARAMNAME 1 6\n", "16 characters"),
+    ],
+)
+def test_bad_lines_are_refused_naming_the_line(text: str, needle: str) -> None:
+    with pytest.raises(ParamsError, match=needle) as e:
+        parse_params(text, "f.params")
+    assert "f.params:" in str(e.value)
