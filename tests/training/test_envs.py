@@ -240,3 +240,16 @@ def test_rgb_array_render() -> None:
     assert img.shape == first.shape and img.shape[0] > 100 and img.shape[1] > 100
     assert not np.array_equal(img, first)  # the trajectory and the swinging gates moved
     assert GatesEnv().render() is None
+
+
+def test_demo_saves_the_oracle_trajectory(tmp_path, capsys) -> None:
+    import cv2
+
+    from training.envs.demo import main
+
+    out = tmp_path / "demo.png"
+    assert main(["--scenario", "3d-RSP_DG-continuous", "--seed", "1", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[2] == 3
+    printed = capsys.readouterr().out
+    assert "success=True" in printed and "steps=" in printed

@@ -227,8 +227,11 @@ class GatesCore:
     def vel_m_s(self) -> np.ndarray:
         return self.vehicle.vel_m_s
 
-    def true_centres_m(self, t_s: np.ndarray) -> np.ndarray:
-        """True gate centres (N, G, 3) at per-gate times ``t_s`` (N, G); 2D: z = the drone's z."""
+    def true_centres_m(
+        self, t_s: np.ndarray, with_velocity: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """True gate centres and velocities (N, G, 3) at per-gate times ``t_s`` (N, G); 2D: z is
+        the drone's z (and the z velocity 0)."""
         n, g = self.n, self.n_gates
         flat = GateMotions(
             self.gates.pivot_m.reshape(n * g, 1, 3),
@@ -239,10 +242,11 @@ class GatesCore:
         )
         tt = np.asarray(t_s, dtype=np.float64).reshape(n * g)
         c = flat.centres_m(tt).reshape(n, g, 3)
-        v = flat.velocities_m_s(tt).reshape(n, g, 3)
+        v = flat.velocities_m_s(tt).reshape(n, g, 3) if with_velocity else None
         if self.is_2d:
             c[..., 2] = self.vehicle.pos_m[:, None, 2]
-            v[..., 2] = 0.0
+            if v is not None:
+                v[..., 2] = 0.0
         return c, v
 
     def observation(self) -> np.ndarray:
@@ -306,7 +310,7 @@ class GatesCore:
         rel_after = self.rel_true_m[idx, target]
         miss = _segment_origin_distance(rel_before, rel_after)
         reached = miss <= self._reach_m
-        d_all = np.linalg.norm(self.rel_pos_m, axis=2)
+        d_all = np.sqrt((self.rel_pos_m * self.rel_pos_m).sum(axis=2))
         d_old_target = d_all[idx, target]
         reward = self.d_prev_m - d_old_target
 
@@ -332,13 +336,17 @@ class GatesCore:
 
     def _refresh_truth(self, mask: np.ndarray) -> None:
         t = np.broadcast_to(self.t_s[:, None], (self.n, self.n_gates))
-        c, _ = self.true_centres_m(t)
-        self.centres_m[mask] = c[mask]
-        self.rel_true_m[mask] = c[mask] - self.vehicle.pos_m[mask, None, :]
+        c, _ = self.true_centres_m(t, with_velocity=False)
+        rel = c - self.vehicle.pos_m[:, None, :]
+        if mask.all():  # the step: no fancy indexing needed
+            self.centres_m, self.rel_true_m = c, rel
+        else:
+            self.centres_m[mask] = c[mask]
+            self.rel_true_m[mask] = rel[mask]
 
     def _in_fov(self, rel: np.ndarray) -> np.ndarray:
         x = rel[..., 0]
-        dist = np.sqrt(np.sum(rel * rel, axis=-1))
+        dist = np.sqrt((rel * rel).sum(axis=-1))
         return (
             (x > 0.0)
             & (np.abs(rel[..., 1]) <= x * self._tan_h)
@@ -352,7 +360,7 @@ class GatesCore:
         pos = self.vehicle.pos_m
         code = np.zeros(self.n, dtype=np.int8)
         rel = self.rel_true_m[idx, self.target]
-        dist = np.sqrt(np.sum(rel * rel, axis=1))
+        dist = np.sqrt((rel * rel).sum(axis=1))
         lost = candidates & (dist > FOV_NEAR_FIELD_M) & ~self._in_fov(rel)
         code[lost] = COLLISION_FOV
         code[candidates & (rel[:, 0] < 0.0)] = COLLISION_PASSED_OFF_CENTRE
@@ -380,7 +388,7 @@ class GatesCore:
         cfg = self.cfg
         n, g = self.n, self.n_gates
         rel = self.rel_true_m
-        dist = np.sqrt(np.sum(rel * rel, axis=2))
+        dist = np.sqrt((rel * rel).sum(axis=2))
         eps, u = self._draw_noise(mask)
         detected = self._in_fov(rel) & (u >= cfg.detection_dropout) & mask[:, None]
         sigma = cfg.detection_noise_m + cfg.detection_noise_per_m * dist
@@ -415,8 +423,11 @@ class GatesCore:
         if self.is_2d:
             rel_pos[..., 2] = 0.0
             rel_vel[..., 2] = 0.0
-        self.rel_pos_m[mask] = rel_pos[mask]
-        self.rel_vel_m_s[mask] = rel_vel[mask]
+        if mask.all():
+            self.rel_pos_m, self.rel_vel_m_s = rel_pos, rel_vel
+        else:
+            self.rel_pos_m[mask] = rel_pos[mask]
+            self.rel_vel_m_s[mask] = rel_vel[mask]
 
     def _predict_kf(self, mask: np.ndarray) -> None:
         n, g = self.n, self.n_gates
@@ -456,7 +467,7 @@ class GatesCore:
 def _segment_origin_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distance (N,) from the origin to the segments a -> b (N, 3)."""
     d = b - a
-    dd = np.sum(d * d, axis=1)
-    s = np.clip(-np.sum(a * d, axis=1) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
+    dd = (d * d).sum(axis=1)
+    s = np.clip(-(a * d).sum(axis=1) / np.where(dd > 0.0, dd, 1.0), 0.0, 1.0)
     p = a + s[:, None] * d
-    return np.sqrt(np.sum(p * p, axis=1))
+    return np.sqrt((p * p).sum(axis=1))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -26,19 +25,27 @@ def action_space(cfg: EnvConfig) -> spaces.Space:
     return spaces.Box(-1.0, 1.0, shape=(cfg.scenario.n_dims,), dtype=np.float32)
 
 
-def core_info(core: GatesCore, i: int) -> dict[str, Any]:
-    """The info dict of copy ``i`` (shared by the single and the vector env)."""
-    target = int(core.target[i])
-    passed = int(core.gates_passed[i])
-    rel = core.rel_true_m[i, target]
-    return {
-        "success": bool(core.success[i]),
-        "gate_index": target,
-        "gates_passed": passed,
-        "distance_to_true_centre_m": math.sqrt(float(rel @ rel)),
-        "collision": COLLISION_NAMES[int(core.collision[i])],
-        "miss_distance_m": [float(m) for m in core.miss_m[i, :passed]],
-    }
+def core_infos(core: GatesCore) -> list[dict[str, Any]]:
+    """The info dicts of all copies (shared by the single and the vector env). Built from
+    ``tolist()`` columns: at N = 1024 a per-copy numpy read would cost more than the step."""
+    rel = core.rel_true_m[np.arange(core.n), core.target]
+    dist = np.sqrt((rel * rel).sum(axis=1)).tolist()
+    passed = core.gates_passed.tolist()
+    miss = core.miss_m.tolist()
+    return [
+        {
+            "success": s,
+            "gate_index": t,
+            "gates_passed": p,
+            "distance_to_true_centre_m": d,
+            "collision": COLLISION_NAMES[c],
+            "miss_distance_m": m[:p],
+        }
+        for s, t, p, d, c, m in zip(
+            core.success.tolist(), core.target.tolist(), passed, dist, core.collision.tolist(),
+            miss, strict=True,
+        )
+    ]
 
 
 class GatesEnv(gym.Env):
@@ -127,7 +134,7 @@ class GatesEnv(gym.Env):
         obs = self.core.reset(self._all)
         if self.render_mode is not None:
             self._trajectory = [self.core.pos_m[0].copy()]
-        return obs[0], core_info(self.core, 0)
+        return obs[0], core_infos(self.core)[0]
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         a = np.asarray(action)
@@ -135,7 +142,7 @@ class GatesEnv(gym.Env):
         if self.render_mode is not None:
             self._trajectory.append(self.core.pos_m[0].copy())
         # Truncation is the registry's TimeLimit wrapper's job (register(max_episode_steps=...)).
-        return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), False, core_info(self.core, 0)
+        return r.obs[0], float(r.reward[0]), bool(r.terminated[0]), False, core_infos(self.core)[0]
 
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":

@@ -36,8 +36,21 @@ class OracleConfig:
             raise ValueError(f"iterations: must be in [1, 20], got {self.iterations}")
 
 
-def aim_points_m(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
+def core_of(world: object) -> GatesCore:
+    """The core behind a ``GatesCore``, ``GatesVecEnv`` or (wrapped) ``GatesEnv``."""
+    if isinstance(world, GatesCore):
+        return world
+    core = getattr(world, "core", None)
+    if core is None:
+        core = getattr(getattr(world, "unwrapped", None), "core", None)
+    if not isinstance(core, GatesCore):
+        raise TypeError(f"world: expected a GatesCore or a KFRL env, got {type(world).__name__}")
+    return core
+
+
+def aim_points_m(world: object, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
     """Where each copy should fly (N, 3): the true target centre at the predicted arrival."""
+    core = core_of(world)
     n, g = core.n, core.n_gates
     idx = np.arange(n)
     p = core.pos_m
@@ -46,14 +59,15 @@ def aim_points_m(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.ndar
     aim = core.centres_m[idx, core.target]
     for _ in range(cfg.iterations):
         times = np.broadcast_to((t0 + tau)[:, None], (n, g))
-        c, _ = core.true_centres_m(times)
+        c, _ = core.true_centres_m(times, with_velocity=False)
         aim = c[idx, core.target]
         tau = np.linalg.norm(aim - p, axis=1) / cfg.speed_m_s
     return aim
 
 
-def oracle_actions(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
-    """Contract actions (N, dims) continuous or (N,) discrete for all copies."""
+def oracle_actions(world: object, cfg: OracleConfig = OracleConfig()) -> np.ndarray:
+    """Contract actions (N, dims) continuous or (N,) discrete for all copies of a core or env."""
+    core = core_of(world)
     direction = aim_points_m(core, cfg) - core.pos_m
     sc = core.scenario
     d = direction[:, : sc.n_dims]
@@ -65,6 +79,6 @@ def oracle_actions(core: GatesCore, cfg: OracleConfig = OracleConfig()) -> np.nd
 
 def oracle_action(env: object, cfg: OracleConfig = OracleConfig()) -> np.ndarray | int:
     """The oracle's action for a single ``GatesEnv`` (wrappers allowed)."""
-    core: GatesCore = env.unwrapped.core  # type: ignore[attr-defined]
+    core = core_of(env)
     a = oracle_actions(core, cfg)
     return int(a[0]) if core.scenario.actions == "discrete" else a[0]

@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 from onboard.contract import MAX_EPISODE_STEPS
 from onboard.course import Course
 from training.envs.core import GatesCore, make_config
-from training.envs.gates_env import action_space, core_info, observation_space
+from training.envs.gates_env import action_space, core_infos, observation_space
 
 
 class GatesVecEnv(VecEnv):
@@ -70,7 +70,7 @@ class GatesVecEnv(VecEnv):
             if s is not None:
                 self.core.rngs[i] = seeding.np_random(s)[0]
         obs = self.core.reset(self._all)
-        self.reset_infos = [core_info(self.core, i) for i in range(self.num_envs)]
+        self.reset_infos = core_infos(self.core)
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -86,9 +86,9 @@ class GatesVecEnv(VecEnv):
         done = r.terminated | r.truncated
         time_limit = r.truncated & ~r.terminated
         core = self.core
-        infos = [core_info(core, i) for i in range(self.num_envs)]
-        for i, info in enumerate(infos):
-            info["TimeLimit.truncated"] = bool(time_limit[i])
+        infos = core_infos(core)
+        for info, tl in zip(infos, time_limit.tolist(), strict=True):
+            info["TimeLimit.truncated"] = tl
         obs = r.obs
         if np.any(done):
             rows = np.flatnonzero(done)
@@ -96,8 +96,9 @@ class GatesVecEnv(VecEnv):
                 infos[i]["terminal_observation"] = obs[i]
             new = core.reset(done)
             obs = np.where(done[:, None], new, obs)
+            fresh = core_infos(core)
             for i in rows:
-                self.reset_infos[i] = core_info(core, int(i))
+                self.reset_infos[i] = fresh[i]
         return obs, r.reward.astype(np.float32), done, infos
 
     def close(self) -> None:

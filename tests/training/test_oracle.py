@@ -1,0 +1,64 @@
+"""The world is solvable: the scripted oracle flies 3D dynamic gates from random starts."""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+import pytest
+
+from training.envs import GatesVecEnv
+from training.envs.oracle import OracleConfig, oracle_actions
+
+EPISODES = 1000
+RANDOM_EPISODES = 300  # hovering random episodes run to the 1000-step limit: keep the test short
+
+
+def first_episodes(
+    vec: GatesVecEnv, policy: Callable[[GatesVecEnv], np.ndarray]
+) -> tuple[np.ndarray, Counter]:
+    """Success of each copy's first episode, and how the failures ended."""
+    result = np.full(vec.num_envs, -1)
+    endings: Counter = Counter()
+    vec.reset()
+    while np.any(result < 0):
+        _, _, done, infos = vec.step(policy(vec))
+        for i in np.flatnonzero(done & (result < 0)):
+            result[i] = infos[i]["success"]
+            endings["truncated" if infos[i]["TimeLimit.truncated"] else infos[i]["collision"]] += 1
+    return result.astype(bool), endings
+
+
+@pytest.mark.slow
+def test_oracle_reaches_both_gates_in_99_percent() -> None:
+    vec = GatesVecEnv(EPISODES, dims="3d", gates="dynamic", start="random")  # px4, randomised
+    vec.seed(2026)
+    ok, endings = first_episodes(vec, oracle_actions)
+    rate = ok.mean()
+    print(f"oracle success {rate:.3f} over {EPISODES} RSP_DG 3D episodes; endings {dict(endings)}")
+    assert rate >= 0.99, endings
+
+
+@pytest.mark.slow
+def test_random_policy_success_is_measured() -> None:
+    vec = GatesVecEnv(RANDOM_EPISODES, dims="3d", gates="dynamic", start="random")
+    vec.seed(7)
+    rng = np.random.default_rng(7)
+    ok, endings = first_episodes(
+        vec, lambda v: rng.uniform(-1, 1, (v.num_envs, 3)).astype(np.float32)
+    )
+    print(f"random success {ok.mean():.3f} over {RANDOM_EPISODES} episodes; endings {dict(endings)}")
+    # Flailing does not fly through two swinging gates: the oracle's rate is not a given.
+    assert ok.mean() < 0.05
+
+
+def test_a_bad_oracle_fails_so_the_bar_means_something() -> None:
+    # Aiming where the gate is now (no prediction) at a crawl misses swinging gates often.
+    vec = GatesVecEnv(200, dims="3d", gates="dynamic", start="random", omega_rad_s=0.9)
+    vec.seed(1)
+    naive = OracleConfig(speed_m_s=100.0, lead_s=0.0, iterations=1)
+    ok_naive, _ = first_episodes(vec, lambda v: oracle_actions(v.core, naive))
+    vec.seed(1)
+    ok, _ = first_episodes(vec, oracle_actions)
+    assert ok.mean() > ok_naive.mean()
