@@ -34,10 +34,11 @@ c = pivot + L (0, sin th, -cos th) with th'' = -w^2 th; the state [th, th_dot, w
 with the exact harmonic-oscillator transition and the (y, z) measurement is linearised to first
 order. It predicts far better than CV over a long horizon once w has converged.
 
-Tuning. The ``TrackerConfig`` defaults (q = 1.5, initial velocity std 1.5 m/s) follow a gate that
-moves fast, but on the default course's pendulum gates with tau up to 2.7 s their noisy velocity
-makes the CV prediction at t + tau worse than the raw detection; ``SWINGING_GATE_CV`` is the CV
-setting that beats it there (``python -m tests.benchmarks.tracker_throughput --rmse``).
+Tuning. A fast CV filter (q = 1.5, initial velocity std 1.5 m/s, ``FAST_CV``) follows
+manoeuvres, but on the default course's pendulum gates with tau up to 2.7 s its noisy velocity makes
+the prediction at t + tau worse than the raw detection. The defaults (q = 0.03, 0.05 m/s) are the CV
+setting that beats the raw detection there (``python -m tests.benchmarks.tracker_throughput --rmse``);
+the pendulum EKF beats both by far once it has seen a swing.
 """
 
 from __future__ import annotations
@@ -84,10 +85,12 @@ class TrackerConfig:
     """Noise and track-management settings shared by every tracker kind."""
 
     dims: int = 3  # 2 or 3 spatial axes tracked (2D envs use 2: x, y)
-    accel_noise_m_s2: float = 1.5  # white-noise acceleration intensity q of the CV model
+    # q and the initial velocity std are tuned for the default course's swinging gates (see
+    # "Tuning" above): a slow, almost position-only smoother predicts best at t + tau there.
+    accel_noise_m_s2: float = 0.03  # white-noise acceleration intensity q of the CV model
     meas_noise_m: float = 0.03  # measurement 1-sigma at zero range
     meas_noise_per_m: float = 0.01  # sigma growth per metre of range: R = (s0 + k range)^2 I
-    init_vel_std_m_s: float = 1.5  # initial velocity std when a track starts
+    init_vel_std_m_s: float = 0.05  # initial velocity std when a track starts
     gate_chi2: float | None = None  # Mahalanobis^2 gate; None -> chi2 0.999 quantile, dims dof
     max_consecutive_rejects: int = 5  # gated rejects tolerated in a row; the next one re-inits
     max_coast_s: float = 1.0  # time since the last accepted update after which a track is lost
@@ -739,6 +742,7 @@ def make_tracker(
 
 #: CV settings tuned for the default course's swinging gates (tests/benchmarks/tracker_throughput
 #: --rmse): with tau up to 2.7 s a pendulum's curvature makes any velocity noise or lag cost more
-#: than it gains, so the best CV filter is a slow, almost position-only smoother. The API defaults
-#: (q = 1.5, 1.5 m/s) track fast manoeuvres but predict worse than the raw detection there.
+#: than it gains, so the best CV filter is a slow, almost position-only smoother. These are the
+#: defaults; ``FAST_CV`` tracks fast manoeuvres but predicts worse than the raw detection there.
 SWINGING_GATE_CV = TrackerConfig(accel_noise_m_s2=0.03, init_vel_std_m_s=0.05)
+FAST_CV = TrackerConfig(accel_noise_m_s2=1.5, init_vel_std_m_s=1.5)

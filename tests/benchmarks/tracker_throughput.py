@@ -27,7 +27,7 @@ from onboard.estimator import (
     BatchedTracker,
     GateTracker,
     PendulumEKF,
-    SWINGING_GATE_CV,
+    FAST_CV,
     TrackerConfig,
     make_tracker,
 )
@@ -177,8 +177,8 @@ def _print_rmse() -> None:
     print("| scenario | tracker RMSE (m) | raw detection RMSE (m) |")
     print("|---|---|---|")
     variants = (
-        ("CV, TrackerConfig() defaults", "cv", None),
-        ("CV, SWINGING_GATE_CV", "cv", SWINGING_GATE_CV),
+        ("CV, TrackerConfig() defaults (q = 0.03)", "cv", None),
+        ("CV, FAST_CV (q = 1.5)", "cv", FAST_CV),
         ("pendulum EKF", "pendulum_ekf", None),
     )
     for label, kind, cfg in variants:
