@@ -184,3 +184,39 @@ def test_cli_sigterm_stops_cleanly_and_bad_options_fail(tmp_path):
                        capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "api_port" in r.stderr
     assert free_udp_port() > 0
+
+
+@pytest.mark.integration
+def test_camera_only_renders_from_another_autopilots_pose(tmp_path):
+    """--camera-only listens to an autopilot's telemetry (here the mock's GCS stream stands in
+    for a real PX4) and streams the gates from that pose."""
+    import os
+    import subprocess
+    import sys
+
+    from tests.sitl.conftest import REPO, stop_process, wait_ready_file
+
+    gcs_port = free_udp_port()
+    cam_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    cam_sock.bind(("127.0.0.1", 0))
+    cam_sock.settimeout(0.1)
+    ready = tmp_path / "cam_ready.json"
+    cam = subprocess.Popen(
+        [sys.executable, "-m", "sitl.cli", "--camera-only", "--listen",
+         f"udpin:127.0.0.1:{gcs_port}", "--camera", "detections", "--camera-port",
+         str(cam_sock.getsockname()[1]), "--ready-file", str(ready), "--static-gates"],
+        cwd=REPO, env=dict(os.environ, PYTHONPATH=str(REPO)), stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL)
+    try:
+        wait_ready_file(ready, cam)
+        assert _datagrams(cam_sock, 0.5) == []  # no pose yet: nothing to render from
+        with mock_process(tmp_path, "--gcs-port", str(gcs_port)) as (_proc, info), \
+                MockControl(info["control_port"]) as ctl:
+            ctl.reset(position_m=[0.0, 0.0, -2.0], hovering=True)
+            _datagrams(cam_sock, 1.0)
+            got = _datagrams(cam_sock, 1.0)
+            assert len(got) == pytest.approx(20, abs=5) and all(_valid(d) for d in got)
+            assert any(struct.unpack_from("<H", d, HEADER.size)[0] >= 1 for d in got)
+    finally:
+        stop_process(cam)
+        cam_sock.close()
