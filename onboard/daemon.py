@@ -207,7 +207,8 @@ class Daemon:
             max_coast_s=1e4,
         )
         self.pipeline = Pipeline(self.course, self.policy.scenario, self.policy,
-                                 Safety(self.safety_cfg), self.tracker_cfg, cfg.limits.v_max_m_s)
+                                 Safety(self.safety_cfg), self.tracker_cfg, cfg.limits.v_max_m_s,
+                                 cfg.plan.stop_after_gate_s)
         if cfg.camera.source == "udp-frames" or cfg.camera.source == "opencv":
             self.detector: GateDetector | None = GateDetector(self.course)
         else:
@@ -220,6 +221,7 @@ class Daemon:
             self.safety_cfg, self.tracker_cfg, self.cfg.limits.v_max_m_s,
             [g.x_m for g in self.course.gates],
             {"config": self.cfg.source, "camera_source": self.cfg.camera.source,
+             "fly_through_s": self.cfg.plan.stop_after_gate_s,
              "contract": contract.metadata(self.policy.scenario)},
         )
         self.flightlog = flightlog.FlightLog(self.log_dir, header)

@@ -261,7 +261,8 @@ def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[
     s["world_min_m"] = tuple(s["world_min_m"])
     s["world_max_m"] = tuple(s["world_max_m"])
     pipe = Pipeline(course, policy.scenario, policy, Safety(SafetyConfig(**s)),
-                    TrackerConfig(**header["tracker"]), header["v_max_m_s"])
+                    TrackerConfig(**header["tracker"]), header["v_max_m_s"],
+                    header.get("fly_through_s", 0.0))
     n = mismatches = 0
     first_bad: int | None = None
     for r in records:

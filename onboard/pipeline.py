@@ -20,6 +20,8 @@ Stages per tick:
    its "detection age" counts from the moment it became the target.
 4. policy (anything with ``act(obs)``, normally ``OnnxPolicy``) -> velocity via
    ``contract.action_to_velocity`` -> :class:`onboard.safety.Safety`.
+5. after the last gate, the last command is kept for ``fly_through_s`` (still through the
+   safety layer), then ``done``: the switch can come up to ``reach_radius_m`` before the plane.
 
 Also here: :class:`PoseHistory`, the short ring of telemetry poses stamped on arrival, from which
 the daemon interpolates the vehicle pose at a camera frame's capture time.
@@ -97,12 +99,16 @@ class Pipeline:
         safety: Safety,
         tracker_cfg: TrackerConfig | None = None,
         v_max_m_s: float = contract.V_MAX_M_S,
+        fly_through_s: float = 0.0,
     ) -> None:
         self.course = course
         self.scenario = scenario
         self.policy = policy
         self.safety = safety
         self.v_max_m_s = v_max_m_s
+        self.fly_through_s = fly_through_s
+        self._last_command: np.ndarray | None = None
+        self._done_since_s: float | None = None
         self.n_gates = len(course.gates)
         self.tracker = BatchedTracker(
             self.n_gates,
@@ -220,9 +226,7 @@ class Pipeline:
         est[~self.tracker.initialized] = math.nan
         gate_est = [[float(x) for x in row] for row in est]
         if self.target >= self.n_gates:
-            return TickOutput((0.0, 0.0, 0.0), False, "done", False, self.target, True, passed,
-                              None, None, 0.0, codes, gate_est,
-                              {"tracker": (t1 - t0) / 1e3})
+            return self._after_last_gate(t_s, pos, vel, passed, codes, gate_est, (t1 - t0) / 1e3)
         rel_pos, rel_vel, age = self._relative(pos, vel)
         if not math.isfinite(age):
             assert self.target_since_s is not None
@@ -245,11 +249,29 @@ class Pipeline:
                 command = np.full(3, math.nan)
         t3 = time.perf_counter_ns()
         d = self.safety.decide(command, pos, vel, age)
+        if not d.hold and d.velocity_m_s != (0.0, 0.0, 0.0):
+            self._last_command = np.array(d.velocity_m_s)
         t4 = time.perf_counter_ns()
         lat = {"tracker": (t1 - t0) / 1e3, "policy": (t3 - t2) / 1e3, "safety": (t4 - t3) / 1e3,
                "total": (t4 - t0) / 1e3}
         return TickOutput(d.velocity_m_s, d.hold, d.reason, d.coasting, self.target, False, passed,
                           obs_l, act_l, age, codes, gate_est, lat)
+
+
+    def _after_last_gate(self, t_s: float, pos: np.ndarray, vel: np.ndarray, passed: list[int],
+                         codes: list[str], gate_est: list[list[float]],
+                         tracker_us: float) -> TickOutput:
+        """Keep the last command for ``fly_through_s``: the target switch may happen up to
+        ``reach_radius_m`` before the gate plane, and stopping there would stop short of it."""
+        if self._done_since_s is None:
+            self._done_since_s = t_s
+        lat = {"tracker": tracker_us}
+        if self._last_command is not None and t_s - self._done_since_s < self.fly_through_s:
+            d = self.safety.decide(self._last_command, pos, vel, 0.0)
+            return TickOutput(d.velocity_m_s, d.hold, "fly_through", False, self.target, False,
+                              passed, None, None, 0.0, codes, gate_est, lat)
+        return TickOutput((0.0, 0.0, 0.0), False, "done", False, self.target, True, passed,
+                          None, None, 0.0, codes, gate_est, lat)
 
 
 class PoseHistory:
