@@ -63,6 +63,8 @@ def test_sum_tree_update_keeps_parents_consistent_with_duplicates() -> None:
     tree.update(np.array([2, 2, 4]), np.array([5.0, 7.0, 0.0]))  # last write wins for slot 2
     np.testing.assert_array_equal(tree[np.arange(6)], [1, 1, 7, 1, 0, 1])
     assert tree.total == pytest.approx(11.0)
+    tree.update(5, 3.0)  # the scalar fast path keeps the parents too
+    assert tree.total == pytest.approx(13.0)
     for node in range(1, tree.n_leaves):
         assert tree.nodes[node] == pytest.approx(tree.nodes[2 * node] + tree.nodes[2 * node + 1])
 
@@ -344,3 +346,22 @@ def test_schedules() -> None:
     assert lr(0.0) == pytest.approx(2e-4)
     step = StepDecaySchedule(1.0, 0.5, step_every_steps=10, total_timesteps=100)
     assert [step(p) for p in (1.0, 0.91, 0.9, 0.75)] == pytest.approx([1.0, 1.0, 0.5, 0.25])
+
+
+def _kfrl_2d_env() -> gym.Env:
+    try:
+        import training.envs  # noqa: F401  (registers the ids)
+
+        return gym.make("kfrl/Gates2D-v0", actions="discrete")
+    except Exception as exc:  # the env is written in parallel; it must not block these tests
+        pytest.skip(f"kfrl/Gates2D-v0 unavailable: {exc}")
+
+
+@pytest.mark.parametrize("algo_name", ["d3qn", "per"])
+def test_learn_on_kfrl_gates_2d(algo_name: str) -> None:
+    env = _kfrl_2d_env()
+    kwargs = _small(thesis_hparams(algo_name, "2d", total_timesteps=300))
+    model = algo_class(algo_name)("MlpPolicy", env, seed=1, **kwargs)
+    model.learn(300)
+    action, _ = model.predict(env.observation_space.sample(), deterministic=True)
+    assert env.action_space.contains(int(action))
