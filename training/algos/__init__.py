@@ -8,6 +8,7 @@ from training.algos.dqn_family import (
     double_dqn_targets,
     dueling_aggregate,
 )
+from training.algos.hparams import DEVIATIONS, algo_class, thesis_hparams
 from training.algos.per import (
     PrioritizedReplayBuffer,
     PrioritizedReplayBufferSamples,
@@ -17,13 +18,16 @@ from training.algos.sum_tree import SumTree
 
 __all__ = [
     "D3QN",
+    "DEVIATIONS",
     "PERDQN",
     "DuelingDQNPolicy",
     "DuelingQNetwork",
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferSamples",
     "SumTree",
+    "algo_class",
     "double_dqn_targets",
     "dueling_aggregate",
     "importance_weights",
+    "thesis_hparams",
 ]
