@@ -10,8 +10,9 @@ What it emulates (shared/notes/MAVSDK4_AND_PX4_FACTS.md is the reference):
   UNSUPPORTED for the rest. Commands for another system or component are ignored.
 - Offboard: SET_POSITION_TARGET_LOCAL_NED with PX4's type_mask and frame rules; the switch to
   OFFBOARD (and arming while OFFBOARD is selected) needs a fresh setpoint stream (>2 Hz); in
-  OFFBOARD a setpoint older than COM_OF_LOSS_T triggers COM_OBL_RC_ACT (no-RC fallback: the
-  position/altitude/stabilized choices become RTL) and a STATUSTEXT.
+  OFFBOARD a setpoint older than COM_OF_LOSS_T triggers COM_OBL_RC_ACT and a STATUSTEXT (no-RC
+  fallback: the Position/Altitude/Stabilized choices hold, then return after
+  ``NO_RC_FALLBACK_DELAY_S``); the geofence (GF_*) and auto-disarm (COM_DISARM_*) work too.
 - Parameter protocol with PX4's bytewise INT32 encoding; a PARAM_SET whose type differs from the
   stored one gets no reply (PX4 does the same).
 - Telemetry at PX4's rates on the API link; TIMESYNC and PING answers.
@@ -109,6 +110,7 @@ _SENSORS = (
     | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS
     | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    | M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's health.is_armable reads this bit
 )
 
 # Position-loop gains of the mock's own controllers (Hold, Takeoff, Land, RTL, position setpoints)
@@ -118,6 +120,9 @@ _KP_YAW_1_S = 2.0
 _HOLD_LOOKAHEAD_S = 0.4  # Hold brakes to a point ahead of the vehicle instead of snapping back
 _TAKEOFF_DONE_M = 0.1
 _TAKEOFF_CLIMB_CMD_M_S = -0.1  # an upward command stronger than this lifts the vehicle off
+#: Without RC, PX4 cannot fall back to Position/Altitude/Stabilized on offboard loss: it holds,
+#: then returns (real SIH: RTL ~2 s after the setpoints stopped with COM_OF_LOSS_T = 1 s).
+NO_RC_FALLBACK_DELAY_S = 1.0
 _SETPOINT_STREAM_S = 0.5  # >2 Hz: the latest setpoint must be younger than this
 
 
@@ -310,6 +315,7 @@ class MockPX4:
         self._took_off_since_arm = False
         self._fence_breached = False
         self._failsafe_latched = False
+        self._fallback_rtl_at_s: float | None = None
         self.sim_t_s = time.monotonic()
         now = time.monotonic()
         self._streams = {}
@@ -348,6 +354,12 @@ class MockPX4:
 
     # ---------------------------------------------------------------------------------------
     # Lifecycle
+
+    def __enter__(self) -> MockPX4:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
 
     def start(self) -> MockPX4:
         """Run in a daemon thread; returns self so ``mock = MockPX4(cfg).start()`` reads well."""
@@ -849,6 +861,7 @@ class MockPX4:
             self._hold_target_m = self.position_m
         self._yaw_target_rad = self.yaw_rad
         self._failsafe_latched = False
+        self._fallback_rtl_at_s = None
         self.mode = name
         if old != name:
             log.info("mode %s -> %s (%s)", old, name, reason)
@@ -1009,21 +1022,24 @@ class MockPX4:
                 limit = self.param("COM_DISARM_PRFLT", 10.0)
                 if limit > 0 and t_s - self._t_armed_s > limit:
                     self._set_armed(False, "auto disarm: no takeoff")
+        if self._fallback_rtl_at_s is not None and t_s >= self._fallback_rtl_at_s:
+            self._set_mode("RTL", "failsafe: offboard loss, no RC fallback")
         if self.armed and not self.landed:
             self._geofence()
 
     def _offboard_loss(self) -> None:
         action = int(self.param("COM_OBL_RC_ACT", 0))
-        # No RC here: PX4 cannot fall back to Position/Altitude/Stabilized and returns instead.
-        mode = {0: "RTL", 1: "RTL", 2: "RTL", 3: "RTL", 4: "LAND", 5: "HOLD"}.get(action)
+        mode = {0: "HOLD", 1: "HOLD", 2: "HOLD", 3: "RTL", 4: "LAND", 5: "HOLD"}.get(action)
         self.statustext(M.MAV_SEVERITY_CRITICAL, "Failsafe: offboard signal lost")
         self.truth.event(time.monotonic(), "failsafe", f"offboard loss, COM_OBL_RC_ACT={action}")
-        self._failsafe_latched = True
         if mode is not None:
             self._set_mode(mode, "failsafe: offboard loss")
+            if action in (0, 1, 2):  # the RC-based modes: no RC, so hold and then return
+                self._fallback_rtl_at_s = time.monotonic() + NO_RC_FALLBACK_DELAY_S
         else:  # 6 terminate, 7 disarm
             self._set_armed(False, "failsafe: offboard loss")
             self._set_mode("HOLD", "failsafe: offboard loss")
+        self._failsafe_latched = True
 
     def _geofence(self) -> None:
         pos = self.position_m

@@ -262,3 +262,64 @@ def test_body_frame_velocity_rotates_with_yaw_and_setpoints_are_recorded(client,
     assert len(sps) == pytest.approx(40, abs=6)
     assert all(s["frame"] == M.MAV_FRAME_BODY_NED and s["type_mask"] == 3559 for s in sps)
     assert all(t_body <= s["t_s"] <= time.monotonic() for s in sps)
+
+
+def _stream_then_offboard(client, n: int = 4) -> None:
+    for _ in range(n):
+        client.velocity(0, 0, 0)
+        time.sleep(0.05)
+    ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+    assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+
+
+def test_offboard_loss_without_rc_holds_then_returns(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    mock.ctl.set_param("COM_OBL_RC_ACT", 0)  # Position: needs RC, which the mock has none of
+    _stream_then_offboard(client)
+    time.sleep(1.9)
+    changes = [m for m in mock.ctl.ground_truth()["mode_changes"]
+               if m["reason"].startswith("failsafe")]
+    last_sp = mock.ctl.setpoints()[-1]["t_s"]
+    assert [m["to"] for m in changes[-2:]] == ["HOLD", "RTL"]
+    assert changes[-2]["t_s"] - last_sp == pytest.approx(0.5, abs=0.1)
+    assert changes[-1]["t_s"] - changes[-2]["t_s"] == pytest.approx(1.0, abs=0.1)
+
+
+def test_geofence_breach_holds(client, mock):
+    mock.ctl.reset(position_m=[39.0, 0, -3], hovering=True)
+    _stream_then_offboard(client)
+    t0 = time.monotonic()
+    while mock.ctl.status()["mode"] == "OFFBOARD" and time.monotonic() - t0 < 4.0:
+        client.velocity(2.0, 0, 0)
+        time.sleep(0.05)
+    st = mock.ctl.status()
+    assert st["mode"] == "HOLD"  # GF_ACTION = 2
+    assert st["position_m"][0] == pytest.approx(40.0, abs=0.3)  # GF_MAX_HOR_DIST = 40 m
+    events = mock.ctl.ground_truth()["events"]
+    assert any(e["kind"] == "geofence" for e in events)
+
+
+def test_flying_through_a_gate_records_the_pass_against_the_true_centre(client, mock):
+    from sitl.world import GateMotions
+
+    gt = mock.ctl.ground_truth()
+    g0 = gt["gates"][0]
+    motions = GateMotions(*(np.array(v, dtype=float).reshape(s) for v, s in (
+        (g0["pivot_m"], (1, 1, 3)), (g0["rod_length_m"], (1, 1)), (g0["amplitude_rad"], (1, 1)),
+        (g0["omega_rad_s"], (1, 1)), (g0["phase_rad"], (1, 1)))))
+    mock.ctl.reset(position_m=[6.0, 0, -2.5], hovering=True)
+    _stream_then_offboard(client)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 2.5:
+        client.velocity(2.0, 0, 0)
+        time.sleep(0.05)
+    passes = [p for p in mock.ctl.ground_truth()["gate_passes"] if p["t_s"] > t0]
+    assert len(passes) == 1 and passes[0]["gate_index"] == 0 and passes[0]["direction"] == 1
+    p = passes[0]
+    centre = motions.centres_m(p["t_s"] - gt["t0_monotonic_s"])[0, 0]
+    assert p["centre_m"] == pytest.approx(centre.tolist(), abs=1e-9)
+    miss = float(np.linalg.norm(np.array(p["position_m"]) - centre))
+    assert p["miss_m"] == pytest.approx(miss, abs=1e-9)
+    assert p["position_m"][0] == pytest.approx(8.0, abs=1e-6)
+    assert p["inside_opening"] == (abs(p["position_m"][1] - centre[1]) <= 0.75
+                                   and abs(p["position_m"][2] - centre[2]) <= 0.75)
