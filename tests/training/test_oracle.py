@@ -8,6 +8,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from onboard.contract import THESIS_SCENARIOS, Scenario
 from training.envs import GatesVecEnv
 from training.envs.oracle import OracleConfig, oracle_actions
 
@@ -62,3 +63,14 @@ def test_a_bad_oracle_fails_so_the_bar_means_something() -> None:
     vec.seed(1)
     ok, _ = first_episodes(vec, oracle_actions)
     assert ok.mean() > ok_naive.mean()
+
+
+@pytest.mark.parametrize("scenario", THESIS_SCENARIOS, ids=lambda s: s.name)
+def test_oracle_solves_every_thesis_scenario(scenario: Scenario) -> None:
+    vec = GatesVecEnv(
+        200, dims=scenario.dims, gates=scenario.gates, start=scenario.start,
+        actions=scenario.actions,
+    )
+    vec.seed(11)
+    ok, endings = first_episodes(vec, oracle_actions)
+    assert ok.mean() >= 0.99, endings

@@ -175,6 +175,15 @@ class GatesCore:
         )
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
         self.gates: GateMotions = sample_gates(course, np.random.default_rng(0), n, dynamic=False)
+        # One gate per row, as views: GateMotions.assign writes in place, so they stay current.
+        gm = self.gates
+        self._flat_gates = GateMotions(
+            gm.pivot_m.reshape(n * g, 1, 3),
+            gm.rod_length_m.reshape(n * g, 1),
+            gm.amplitude_rad.reshape(n * g, 1),
+            gm.omega_rad_s.reshape(n * g, 1),
+            gm.phase_rad.reshape(n * g, 1),
+        )
         self.t_s = np.zeros(n)
         self.steps = np.zeros(n, dtype=np.int64)
         self.target = np.zeros(n, dtype=np.int64)
@@ -187,6 +196,8 @@ class GatesCore:
         self.rel_true_m = np.zeros((n, g, 3))  # true centre minus drone, now
         self.rel_pos_m = np.zeros((n, g, 3))  # the observation's predicted relative positions
         self.rel_vel_m_s = np.zeros((n, g, 3))
+        self._dist_true_m = np.zeros((n, g))  # |rel_true_m|, from the last frame
+        self._in_view = np.zeros((n, g), dtype=bool)  # true centre inside the FOV and range
         # Noise blocks: standard normals (B, G, 3) and uniforms (B, G) per copy.
         self._noise = np.zeros((n, NOISE_BLOCK_STEPS, g, 3))
         self._uniform = np.zeros((n, NOISE_BLOCK_STEPS, g))
@@ -233,13 +244,7 @@ class GatesCore:
         """True gate centres and velocities (N, G, 3) at per-gate times ``t_s`` (N, G); 2D: z is
         the drone's z (and the z velocity 0)."""
         n, g = self.n, self.n_gates
-        flat = GateMotions(
-            self.gates.pivot_m.reshape(n * g, 1, 3),
-            self.gates.rod_length_m.reshape(n * g, 1),
-            self.gates.amplitude_rad.reshape(n * g, 1),
-            self.gates.omega_rad_s.reshape(n * g, 1),
-            self.gates.phase_rad.reshape(n * g, 1),
-        )
+        flat = self._flat_gates
         tt = np.asarray(t_s, dtype=np.float64).reshape(n * g)
         c = flat.centres_m(tt).reshape(n, g, 3)
         v = flat.velocities_m_s(tt).reshape(n, g, 3) if with_velocity else None
@@ -335,8 +340,9 @@ class GatesCore:
     # Internals
 
     def _refresh_truth(self, mask: np.ndarray) -> None:
-        t = np.broadcast_to(self.t_s[:, None], (self.n, self.n_gates))
-        c, _ = self.true_centres_m(t, with_velocity=False)
+        c = self.gates.centres_m(self.t_s)
+        if self.is_2d:
+            c[..., 2] = self.vehicle.pos_m[:, None, 2]
         rel = c - self.vehicle.pos_m[:, None, :]
         if mask.all():  # the step: no fancy indexing needed
             self.centres_m, self.rel_true_m = c, rel
@@ -344,9 +350,8 @@ class GatesCore:
             self.centres_m[mask] = c[mask]
             self.rel_true_m[mask] = rel[mask]
 
-    def _in_fov(self, rel: np.ndarray) -> np.ndarray:
+    def _in_fov(self, rel: np.ndarray, dist: np.ndarray) -> np.ndarray:
         x = rel[..., 0]
-        dist = np.sqrt((rel * rel).sum(axis=-1))
         return (
             (x > 0.0)
             & (np.abs(rel[..., 1]) <= x * self._tan_h)
@@ -359,11 +364,12 @@ class GatesCore:
         idx = self._arange
         pos = self.vehicle.pos_m
         code = np.zeros(self.n, dtype=np.int8)
-        rel = self.rel_true_m[idx, self.target]
-        dist = np.sqrt((rel * rel).sum(axis=1))
-        lost = candidates & (dist > FOV_NEAR_FIELD_M) & ~self._in_fov(rel)
+        target = self.target
+        rel_x = self.rel_true_m[idx, target, 0]
+        dist = self._dist_true_m[idx, target]
+        lost = candidates & (dist > FOV_NEAR_FIELD_M) & ~self._in_view[idx, target]
         code[lost] = COLLISION_FOV
-        code[candidates & (rel[:, 0] < 0.0)] = COLLISION_PASSED_OFF_CENTRE
+        code[candidates & (rel_x < 0.0)] = COLLISION_PASSED_OFF_CENTRE
         outside = np.any((pos < self._world_lo) | (pos > self._world_hi), axis=1)
         code[candidates & outside] = COLLISION_WORLD_BOX
         return code
@@ -389,8 +395,10 @@ class GatesCore:
         n, g = self.n, self.n_gates
         rel = self.rel_true_m
         dist = np.sqrt((rel * rel).sum(axis=2))
+        in_view = self._in_fov(rel, dist)
+        self._dist_true_m, self._in_view = dist, in_view
         eps, u = self._draw_noise(mask)
-        detected = self._in_fov(rel) & (u >= cfg.detection_dropout) & mask[:, None]
+        detected = in_view & (u >= cfg.detection_dropout) & mask[:, None]
         sigma = cfg.detection_noise_m + cfg.detection_noise_per_m * dist
         z = self.centres_m + sigma[..., None] * eps
         if self.is_2d:

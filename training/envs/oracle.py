@@ -18,7 +18,7 @@ import numpy as np
 from onboard.contract import DISCRETE_MOVES, V_MAX_M_S
 from training.envs.core import GatesCore
 
-_DIRS = np.array([d for _, d in DISCRETE_MOVES], dtype=np.float64)
+_MOVE = {name: i for i, (name, _) in enumerate(DISCRETE_MOVES)}
 
 
 @dataclass(frozen=True)
@@ -26,6 +26,13 @@ class OracleConfig:
     speed_m_s: float = 0.8 * V_MAX_M_S  # speed used for tau (what the vehicle really reaches)
     lead_s: float = 0.25  # predict the gate this much later (the vehicle's dead time + lag)
     iterations: int = 3  # fixed-point iterations for tau
+    # Discrete (2D): side-step while the lateral error, less what the current sideways velocity
+    # will still cover over the lag, exceeds this share of the distance ahead (or the floor).
+    # Side-stepping only when |dy| > dx (the plain best-matching move) waits until the gate is at
+    # the FOV's 45 deg edge, which is too late for a swinging gate.
+    lateral_ratio: float = 0.1
+    lateral_floor_m: float = 0.1
+    lateral_lag_s: float | None = None  # None: 0.3 s for "px4" dynamics, 0 for "kinematic"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.speed_m_s <= 100.0:
@@ -34,6 +41,12 @@ class OracleConfig:
             raise ValueError(f"lead_s: must be in [0, 2], got {self.lead_s}")
         if not 1 <= self.iterations <= 20:
             raise ValueError(f"iterations: must be in [1, 20], got {self.iterations}")
+        if not 0.0 <= self.lateral_ratio <= 10.0:
+            raise ValueError(f"lateral_ratio: must be in [0, 10], got {self.lateral_ratio}")
+        if not 0.0 <= self.lateral_floor_m <= 10.0:
+            raise ValueError(f"lateral_floor_m: must be in [0, 10], got {self.lateral_floor_m}")
+        if self.lateral_lag_s is not None and not 0.0 <= self.lateral_lag_s <= 2.0:
+            raise ValueError(f"lateral_lag_s: must be None or in [0, 2], got {self.lateral_lag_s}")
 
 
 def core_of(world: object) -> GatesCore:
@@ -72,7 +85,14 @@ def oracle_actions(world: object, cfg: OracleConfig = OracleConfig()) -> np.ndar
     sc = core.scenario
     d = direction[:, : sc.n_dims]
     if sc.actions == "discrete":
-        return np.argmax(d @ _DIRS.T, axis=1).astype(np.int64)
+        lag_s = cfg.lateral_lag_s
+        if lag_s is None:
+            lag_s = 0.0 if core.cfg.dynamics == "kinematic" else 0.3
+        dy = d[:, 1] - core.vel_m_s[:, 1] * lag_s
+        lateral = np.abs(dy) > np.maximum(cfg.lateral_floor_m, cfg.lateral_ratio * np.abs(d[:, 0]))
+        forward = np.where(d[:, 0] >= 0.0, _MOVE["up"], _MOVE["down"])
+        side = np.where(dy >= 0.0, _MOVE["right"], _MOVE["left"])
+        return np.where(lateral, side, forward).astype(np.int64)
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     return (d / np.maximum(norm, 1e-9)).astype(np.float32)
 
