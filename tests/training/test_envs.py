@@ -253,3 +253,19 @@ def test_demo_saves_the_oracle_trajectory(tmp_path, capsys) -> None:
     assert img is not None and img.shape[2] == 3
     printed = capsys.readouterr().out
     assert "success=True" in printed and "steps=" in printed
+
+
+def test_tracker_option_is_used_and_checked() -> None:
+    from onboard.estimator import TrackerConfig
+
+    slow = TrackerConfig(dims=3, accel_noise_m_s2=0.2)
+    env = GatesEnv(tracker=slow)
+    assert env.core.tracker.cfg is slow
+    default = GatesEnv(detection_noise_m=0.05).core.tracker.cfg
+    assert default.meas_noise_m == 0.05 and default.dims == 3
+    with pytest.raises(ValueError, match=r"tracker\.dims"):
+        GatesEnv(dims="2d", tracker=slow)
+
+
+def test_gymnasium_render_check_passes() -> None:
+    gym_check_env(gym.make("kfrl/Gates3D-v0", render_mode="rgb_array").unwrapped)

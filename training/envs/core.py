@@ -80,6 +80,7 @@ class EnvConfig:
     detection_dropout: float = 0.05
     omega_rad_s: float | None = None  # fixes every gate's swing speed (sweeps)
     max_episode_steps: int = MAX_EPISODE_STEPS
+    tracker: TrackerConfig | None = None  # None: CV defaults with the detection noise above
 
     def __post_init__(self) -> None:
         if self.observation not in OBSERVATIONS:
@@ -100,6 +101,11 @@ class EnvConfig:
             math.isfinite(self.omega_rad_s) and 0.0 <= self.omega_rad_s <= 10.0
         ):
             raise ValueError(f"omega_rad_s: must be None or in [0, 10], got {self.omega_rad_s}")
+        if self.tracker is not None and self.tracker.dims != self.scenario.n_dims:
+            raise ValueError(
+                f"tracker.dims: must be {self.scenario.n_dims} for a {self.scenario.dims} "
+                f"scenario, got {self.tracker.dims}"
+            )
         if not 1 <= self.max_episode_steps <= 1_000_000:
             raise ValueError(
                 f"max_episode_steps: must be in [1, 1000000], got {self.max_episode_steps}"
@@ -120,6 +126,7 @@ def make_config(
     detection_dropout: float | None = None,
     omega_rad_s: float | None = None,
     max_episode_steps: int = MAX_EPISODE_STEPS,
+    tracker: TrackerConfig | None = None,
 ) -> EnvConfig:
     """Resolve the env keyword options: ``actions=None`` is discrete in 2D and continuous in 3D
     (the thesis), ``course`` a path or ``None`` (bundled default), noise defaults from the course."""
@@ -140,6 +147,20 @@ def make_config(
         detection_dropout=c.detection_dropout if detection_dropout is None else detection_dropout,
         omega_rad_s=omega_rad_s,
         max_episode_steps=max_episode_steps,
+        tracker=tracker,
+    )
+
+
+def tracker_config(cfg: EnvConfig) -> TrackerConfig:
+    """The tracker the env runs (what an export should record): the given one, or the CV
+    defaults with the env's own detection noise (a zero noise floor is raised to 1 mm so the
+    filter's R stays positive)."""
+    if cfg.tracker is not None:
+        return cfg.tracker
+    return TrackerConfig(
+        dims=cfg.scenario.n_dims,
+        meas_noise_m=max(cfg.detection_noise_m, 1e-3),
+        meas_noise_per_m=cfg.detection_noise_per_m,
     )
 
 
@@ -203,14 +224,7 @@ class GatesCore:
         self._uniform = np.zeros((n, NOISE_BLOCK_STEPS, g))
         self._ptr = np.full(n, NOISE_BLOCK_STEPS, dtype=np.int64)
         self._arange = np.arange(n)
-        self.tracker = BatchedTracker(
-            n * g,
-            TrackerConfig(
-                dims=sc.n_dims,
-                meas_noise_m=max(cfg.detection_noise_m, 1e-3),
-                meas_noise_per_m=cfg.detection_noise_per_m,
-            ),
-        )
+        self.tracker = BatchedTracker(n * g, tracker_config(cfg))
         # "raw": the latest and the previous detection (world frame) with their times.
         self._det_last = np.full((n, g, 3), math.nan)
         self._det_prev = np.full((n, g, 3), math.nan)

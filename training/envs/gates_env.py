@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from onboard.course import Course
+from onboard.estimator import TrackerConfig
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore, make_config
 from training.envs.render import render_world
 
@@ -100,6 +101,7 @@ class GatesEnv(gym.Env):
         detection_noise_per_m: float | None = None,
         detection_dropout: float | None = None,
         omega_rad_s: float | None = None,
+        tracker: TrackerConfig | None = None,
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -117,6 +119,7 @@ class GatesEnv(gym.Env):
             detection_noise_per_m=detection_noise_per_m,
             detection_dropout=detection_dropout,
             omega_rad_s=omega_rad_s,
+            tracker=tracker,
         )
         self.scenario = self.config.scenario
         self.render_mode = render_mode

@@ -19,6 +19,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices,
 
 from onboard.contract import MAX_EPISODE_STEPS
 from onboard.course import Course
+from onboard.estimator import TrackerConfig
 from training.envs.core import GatesCore, make_config
 from training.envs.gates_env import action_space, core_infos, observation_space
 
@@ -41,6 +42,7 @@ class GatesVecEnv(VecEnv):
         detection_noise_per_m: float | None = None,
         detection_dropout: float | None = None,
         omega_rad_s: float | None = None,
+        tracker: TrackerConfig | None = None,
         max_episode_steps: int = MAX_EPISODE_STEPS,
     ) -> None:
         self.config = make_config(
@@ -56,6 +58,7 @@ class GatesVecEnv(VecEnv):
             detection_noise_per_m=detection_noise_per_m,
             detection_dropout=detection_dropout,
             omega_rad_s=omega_rad_s,
+            tracker=tracker,
             max_episode_steps=max_episode_steps,
         )
         self.scenario = self.config.scenario
