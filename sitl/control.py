@@ -5,10 +5,11 @@ Protocol: one JSON object per line. Request ``{"cmd": "nack", "args": {"command_
 Lines are limited to 64 KiB; the server never trusts the input beyond that and answers a bad
 request with an error instead of dropping the connection.
 
-Faults and queries (``MockControl`` methods): ``status()``, ``drop_all(on)``,
+Faults and queries (``MockControl`` methods): ``status()``, ``drop_all(on)``, ``delay(seconds)``,
 ``drop_heartbeats(on)``, ``nack(command_id, on)``, ``ignore(command_id, on)``,
 ``set_mode(name)``, ``set_param(name, value)``, ``drift(vel_m_s)``, ``camera_blackout(on)``,
-``camera_garble(on)``, ``setpoints(since_s=None)``, ``ground_truth()``, ``reset()``,
+``camera_garble(on)``, ``setpoints(since_s=None)``, ``trajectory(since_s=None)``,
+``ground_truth()``, ``reset()``,
 ``shutdown()``.
 """
 
@@ -137,6 +138,10 @@ class MockControl:
     def drop_all(self, on: bool = True) -> None:
         self.call("drop_all", on=on)
 
+    def delay(self, seconds: float) -> None:
+        """Add ``seconds`` of one-way latency to all MAVLink traffic (0 = off)."""
+        self.call("delay", seconds=seconds)
+
     def drop_heartbeats(self, on: bool = True) -> None:
         self.call("drop_heartbeats", on=on)
 
@@ -163,6 +168,10 @@ class MockControl:
 
     def setpoints(self, since_s: float | None = None) -> list[dict[str, Any]]:
         return self.call("setpoints", since_s=since_s)
+
+    def trajectory(self, since_s: float | None = None) -> list[dict[str, Any]]:
+        """The true trajectory (50 Hz rows: t_s, x/y/z_m, vx/vy/vz_m_s, yaw_rad, mode, armed)."""
+        return self.call("trajectory", since_s=since_s)
 
     def ground_truth(self) -> dict[str, Any]:
         return self.call("ground_truth")

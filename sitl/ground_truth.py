@@ -131,6 +131,10 @@ class GroundTruth:
         rows = self.setpoints if since_s is None else (r for r in self.setpoints if r[0] >= since_s)
         return [_finite_dict(SETPOINT_FIELDS, r) for r in rows]
 
+    def trajectory_dicts(self, since_s: float | None = None) -> list[dict[str, Any]]:
+        rows = self.trajectory if since_s is None else (r for r in self.trajectory if r[0] >= since_s)
+        return [dict(zip(TRAJECTORY_FIELDS, r, strict=True)) for r in rows]
+
     def summary(self, extra: dict[str, Any] | None = None) -> dict[str, Any]:
         g = self.gates
         out: dict[str, Any] = {

@@ -265,6 +265,9 @@ class MockPX4:
         # faults (control interface)
         self.drop_all = False
         self.drop_heartbeats = False
+        self.delay_s = 0.0  # one-way latency added to all traffic, both directions
+        self._rx_delayed: deque[tuple[float, bytes, tuple[str, int]]] = deque(maxlen=100_000)
+        self._tx_delayed: deque[tuple[float, bytes, list[tuple[str, int]]]] = deque(maxlen=100_000)
         self.nacked: set[int] = set()
         self.ignored: set[int] = set()
         self.drift_m_s = np.zeros(3)
@@ -390,6 +393,8 @@ class MockPX4:
                 if ready:
                     self._drain()
                 now = time.monotonic()
+                if self._rx_delayed or self._tx_delayed:
+                    self._flush_delayed(now)
                 steps = 0
                 while now >= next_t and steps < 10:
                     with self._lock:
@@ -440,7 +445,13 @@ class MockPX4:
         with self._lock:
             buf = msg.pack(self._tx)
             self._tx.seq = (self._tx.seq + 1) % 256
-        for addr in dests or self._dests:
+        if self.delay_s > 0.0 or self._tx_delayed:
+            self._tx_delayed.append((time.monotonic() + self.delay_s, buf, dests or self._dests))
+            return
+        self._sendto(buf, dests or self._dests)
+
+    def _sendto(self, buf: bytes, dests: list[tuple[str, int]]) -> None:
+        for addr in dests:
             try:
                 self._sock.sendto(buf, addr)
             except OSError as e:  # nobody listening yet (ICMP refused) is normal
@@ -578,15 +589,30 @@ class MockPX4:
                 continue
             if self.drop_all:
                 continue
-            try:
-                msgs = self._rx.parse_buffer(data) or []
-            except Exception:  # a malformed datagram must never kill the autopilot
-                self.counters["rx_bad"] += 1
+            if self.delay_s > 0.0 or self._rx_delayed:
+                self._rx_delayed.append((time.monotonic() + self.delay_s, data, addr))
                 continue
-            t_rx = time.monotonic()
-            with self._lock:
-                for msg in msgs:
-                    self._handle(msg, addr, t_rx)
+            self._receive(data, addr)
+
+    def _flush_delayed(self, now: float) -> None:
+        """Fault ``delay``: release what has waited long enough, in order, both directions."""
+        while self._rx_delayed and self._rx_delayed[0][0] <= now:
+            _t, data, addr = self._rx_delayed.popleft()
+            self._receive(data, addr)
+        while self._tx_delayed and self._tx_delayed[0][0] <= now:
+            _t, buf, dests = self._tx_delayed.popleft()
+            self._sendto(buf, dests)
+
+    def _receive(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            msgs = self._rx.parse_buffer(data) or []
+        except Exception:  # a malformed datagram must never kill the autopilot
+            self.counters["rx_bad"] += 1
+            return
+        t_rx = time.monotonic()
+        with self._lock:
+            for msg in msgs:
+                self._handle(msg, addr, t_rx)
 
     def _for_us(self, target_system: int, target_component: int | None = None) -> bool:
         if target_system not in (0, self.config.sysid):
@@ -1072,6 +1098,7 @@ class MockPX4:
                 "yaw_rad": self.yaw_rad, "time_s": time.monotonic(), "t0_s": self.t0_s,
                 "last_setpoint_age_s": sp_age, "setpoints_received": self.truth.setpoints_total,
                 "faults": {"drop_all": self.drop_all, "drop_heartbeats": self.drop_heartbeats,
+                           "delay_s": self.delay_s,
                            "nack": sorted(self.nacked), "ignore": sorted(self.ignored),
                            "drift_m_s": self.drift_m_s.tolist()},
                 "counters": dict(self.counters), "mavlink_port": self.mavlink_port,
@@ -1091,6 +1118,12 @@ class MockPX4:
 
     def _c_drop_all(self, on: bool) -> None:
         self.drop_all = bool(on)
+
+    def _c_delay(self, seconds: float) -> None:
+        s = float(seconds)
+        if not 0.0 <= s <= 10.0:
+            raise ValueError(f"seconds: delay must be in [0, 10], got {seconds!r}")
+        self.delay_s = s
 
     def _c_drop_heartbeats(self, on: bool) -> None:
         self.drop_heartbeats = bool(on)
@@ -1133,6 +1166,9 @@ class MockPX4:
     def _c_setpoints(self, since_s: float | None = None) -> list[dict[str, Any]]:
         return self.truth.setpoint_dicts(since_s)
 
+    def _c_trajectory(self, since_s: float | None = None) -> list[dict[str, Any]]:
+        return self.truth.trajectory_dicts(since_s)
+
     def _c_ground_truth(self) -> dict[str, Any]:
         return self.truth.summary(self._summary_extra())
 
@@ -1141,6 +1177,7 @@ class MockPX4:
         cleared, the boot parameters restored; ``hovering=True`` puts it armed in Hold at
         ``position_m`` instead (fast tests). The ground-truth history is kept."""
         self.drop_all = self.drop_heartbeats = False
+        self.delay_s = 0.0
         self.nacked.clear()
         self.ignored.clear()
         self.drift_m_s = np.zeros(3)

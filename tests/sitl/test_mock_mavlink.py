@@ -313,6 +313,9 @@ def test_flying_through_a_gate_records_the_pass_against_the_true_centre(client, 
     while time.monotonic() - t0 < 2.5:
         client.velocity(2.0, 0, 0)
         time.sleep(0.05)
+    traj = mock.ctl.trajectory(since_s=t0)
+    assert len(traj) == pytest.approx(50 * (time.monotonic() - t0), rel=0.15)  # 50 Hz
+    assert traj[-1]["x_m"] > 8.0 and traj[-1]["mode"] == "OFFBOARD"
     passes = [p for p in mock.ctl.ground_truth()["gate_passes"] if p["t_s"] > t0]
     assert len(passes) == 1 and passes[0]["gate_index"] == 0 and passes[0]["direction"] == 1
     p = passes[0]
@@ -323,3 +326,28 @@ def test_flying_through_a_gate_records_the_pass_against_the_true_centre(client, 
     assert p["position_m"][0] == pytest.approx(8.0, abs=1e-6)
     assert p["inside_opening"] == (abs(p["position_m"][1] - centre[1]) <= 0.75
                                    and abs(p["position_m"][2] - centre[2]) <= 0.75)
+
+
+def _ping_round_trip_s(client, seq: int) -> float:
+    t0 = time.monotonic()
+    client.send(client.tx.ping_encode(1, seq, 0, 0))
+    arrivals = [t for t, m in client.recv(1.0, {"PING"}) if m.seq == seq]
+    assert arrivals
+    return arrivals[0] - t0
+
+
+def test_delay_adds_latency_both_ways(client, mock):
+    assert _ping_round_trip_s(client, 1) < 0.05
+    mock.ctl.delay(0.3)
+    assert _ping_round_trip_s(client, 2) == pytest.approx(0.6, abs=0.06)
+    # Telemetry still flows, just late: a LOCAL_POSITION_NED's stamp is ~0.3 s old on arrival.
+    msgs = client.recv(0.5, {"LOCAL_POSITION_NED"})
+    assert len(msgs) > 10
+    t0_s = mock.ctl.status()["t0_s"]
+    ages = [t - (t0_s + m.time_boot_ms / 1000.0) for t, m in msgs]
+    assert np.median(ages) == pytest.approx(0.3, abs=0.03)
+    mock.ctl.delay(0.0)
+    time.sleep(0.4)
+    assert _ping_round_trip_s(client, 3) < 0.05
+    with pytest.raises(Exception, match="delay must be in"):
+        mock.ctl.delay(-1)
