@@ -81,8 +81,18 @@ class GatesEnv(gym.Env):
     otherwise the progress ``d_prev - d`` towards the predicted target centre.
 
     ## Info
-    ``success``, ``gate_index``, ``gates_passed``, ``distance_to_true_centre_m``, ``collision``
-    (None, "world_box", "fov", "passed_off_centre"), ``miss_distance_m`` (per passed gate).
+    ``success``, ``gate_index`` (current target; stays on the last gate after success),
+    ``gates_passed``, ``distance_to_true_centre_m`` (to the target's true centre), ``collision``
+    (None, "world_box", "fov", "passed_off_centre"), ``miss_distance_m`` (per passed gate: the
+    closest approach to its true centre during the step that reached it, so at most
+    ``course.reach_radius_m``; the episode moves on to the next gate right there).
+
+    ## Options
+    ``dims``, ``gates``, ``start``, ``actions`` (the scenario); ``observation`` ("kf", "truth",
+    "raw"); ``course`` (None, a path or a ``Course``); ``dynamics`` ("px4" or "kinematic");
+    ``randomise`` (per-episode vehicle randomisation); ``detection_noise_m``,
+    ``detection_noise_per_m``, ``detection_dropout`` (default: the course's); ``omega_rad_s``
+    (fix the swing speed); ``tracker`` (a ``TrackerConfig``); ``render_mode``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
