@@ -606,11 +606,10 @@ class Daemon:
         try:
             if self.cfg.camera.source == "udp-frames":
                 msg = parse_frame_datagram(data)
-                img = decode_jpeg(msg.jpeg)
-                assert self.detector is not None
-                dets = await asyncio.get_running_loop().run_in_executor(
-                    self._executor, self.detector.detect, img)
-                found = [(d.gate_index, d.centre_cam_m) for d in dets]
+                # Decode and ArUco off the loop thread (OpenCV releases the GIL): a tick is
+                # never delayed by a frame.
+                found = await asyncio.get_running_loop().run_in_executor(
+                    self._executor, self._detect_jpeg, msg.jpeg)
             else:
                 dmsg = parse_detection_datagram(data, n_gates)
                 msg = dmsg  # type: ignore[assignment]
@@ -626,6 +625,10 @@ class Daemon:
             capture_s = arrival_s - self._latency_s()
         self._add_measurements(capture_s, found)
         _bounded_append(self.counters.detect_us, (time.perf_counter_ns() - t0) / 1e3)
+
+    def _detect_jpeg(self, jpeg: bytes) -> list[tuple[int, np.ndarray]]:
+        assert self.detector is not None
+        return [(d.gate_index, d.centre_cam_m) for d in self.detector.detect(decode_jpeg(jpeg))]
 
     def _latency_s(self) -> float:
         lat = self.cfg.camera.latency_s

@@ -1,0 +1,210 @@
+"""Per-stage latency of the onboard control tick, and setpoint interval jitter at the mock.
+
+Part 1 (in process, no MAVSDK): the daemon's per-tick work on a scripted approach to the two
+gates, ticking on absolute deadlines with asyncio at 20 Hz and 50 Hz, idle and with the other
+core burnt by a busy-loop subprocess, on the detections path (measurement in) and the image path
+(640x480 JPEG -> decode -> ArUco + solvePnP -> camera -> NED -> pipeline). Frames are
+pre-rendered so rendering is not measured. Stages (us): ``decode``, ``detect``, ``to_world``,
+``tracker``, ``policy`` (observation + ONNX + action_to_velocity), ``safety``, and
+``det->sp`` (from the measurement entering the pipeline, or the JPEG for the image path, to the
+safe setpoint; MAVSDK's send is measured in part 2). ``late`` is the tick's wake-up lateness (ms).
+
+Part 2 (real MAVSDK, the mock as a subprocess, detections path): one flight; at the mock, the
+arrival interval of each new setpoint value (ms) and MAVSDK's ``set_velocity_ned`` call (us).
+MAVSDK's own 20 Hz re-send is filtered out by only counting the first arrival of each value.
+
+Targets (issue 6): detections -> setpoint p50 <= 150 us, p99 <= 500 us; with 640x480 ArUco
+p50 <= 3 ms, p99 <= 8 ms.
+
+    .venv/bin/python tests/benchmarks/tick_latency.py [--seconds 6] [--no-mock]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from onboard import contract
+from onboard.course import load_course
+from onboard.demo import Mock, build_pursuit_onnx, flight_config
+from onboard.detection import GateDetector, body_to_ned, camera_to_body
+from onboard.estimator import TrackerConfig
+from onboard.params import load_params, velocity_limits
+from onboard.pipeline import Measurement, Pipeline
+from onboard.policy import OnnxPolicy
+from onboard.safety import Safety, SafetyConfig
+from onboard.wire import decode_jpeg
+from sitl.camera import GateCamera
+from sitl.world import sample_gates
+
+
+def _pct(v: list[float]) -> str:
+    if not v:
+        return "      -/-     "
+    a = np.asarray(v)
+    return f"{np.percentile(a, 50):7.1f}/{np.percentile(a, 99):<7.1f}"
+
+
+def _scene(n_frames: int, rate_hz: float):
+    """A straight approach at 2.5 m/s towards the gates, with the gates swinging."""
+    course = load_course(None)
+    gates = sample_gates(course, np.random.default_rng(0), 1)
+    t = np.arange(n_frames) / rate_hz
+    pos = np.stack([np.minimum(-1.0 + 2.5 * (t % 6.0), 14.0), 0.3 * np.sin(t),
+                    np.full_like(t, -2.5)], 1)
+    return course, gates, t, pos
+
+
+def _prerender(course, gates, t, pos, n: int) -> list[bytes]:
+    cam = GateCamera(course)
+    out = []
+    for k in range(n):
+        centres = gates.centres_m(t[k])[0]
+        angles = gates.angle_rad(t[k])[0]
+        out.append(cam.render_jpeg(pos[k], 0.0, centres, angles))
+    return out
+
+
+def _pipeline(course, model: Path) -> Pipeline:
+    policy = OnnxPolicy(model)
+    scfg = SafetyConfig.from_box(course.world, velocity_limits(load_params(None)), 3.0)
+    return Pipeline(course, policy.scenario, policy, Safety(scfg),
+                    TrackerConfig(dims=3, max_coast_s=1e4), 3.0, 1.0)
+
+
+async def _run(rate_hz: float, seconds: float, image: bool, model: Path,
+               jpegs: list[bytes] | None) -> dict[str, list[float]]:
+    n = int(rate_hz * seconds)
+    course, gates, t, pos = _scene(n, rate_hz)
+    pipe = _pipeline(course, model)
+    det = GateDetector(course)
+    stats: dict[str, list[float]] = {k: [] for k in
+                                     ("decode", "detect", "to_world", "tracker", "policy",
+                                      "safety", "det->sp", "late")}
+    rng = np.random.default_rng(1)
+    period = 1.0 / rate_hz
+    loop_t0 = time.monotonic()
+    for k in range(n):
+        deadline = loop_t0 + (k + 1) * period
+        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+        stats["late"].append((time.monotonic() - deadline) * 1e3)
+        t0 = time.perf_counter_ns()
+        meas = []
+        if image:
+            assert jpegs is not None
+            img = decode_jpeg(jpegs[k % len(jpegs)])
+            t1 = time.perf_counter_ns()
+            found = [(d.gate_index, d.centre_cam_m) for d in det.detect(img)]
+            t2 = time.perf_counter_ns()
+            stats["decode"].append((t1 - t0) / 1e3)
+            stats["detect"].append((t2 - t1) / 1e3)
+        else:
+            centres = gates.centres_m(t[k % len(t)])[0]
+            found = [(gi, np.array([c[1] - pos[k, 1], c[2] - pos[k, 2], c[0] - pos[k, 0]])
+                      + 0.02 * rng.standard_normal(3)) for gi, c in enumerate(centres)
+                     if c[0] > pos[k, 0]]
+        t3 = time.perf_counter_ns()
+        for gi, centre in found:
+            rel = body_to_ned(camera_to_body(centre, course.camera), 0.0)
+            z = pos[k] + rel
+            meas.append(Measurement(gi, time.monotonic() - 0.03, (z[0], z[1], z[2]),
+                                    float(np.linalg.norm(rel))))
+        t4 = time.perf_counter_ns()
+        out = pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
+        t5 = time.perf_counter_ns()
+        stats["to_world"].append((t4 - t3) / 1e3)
+        for key in ("tracker", "policy", "safety"):
+            if key in out.latency_us:
+                stats[key].append(out.latency_us[key])
+        stats["det->sp"].append(((t5 - t0) if image else (t5 - t3)) / 1e3)
+    return stats
+
+
+def part1(seconds: float, model: Path) -> None:
+    course, gates, t, pos = _scene(120, 20.0)
+    jpegs = _prerender(course, gates, t, pos, 120)
+    print("\nPart 1: per-stage latency, us (p50/p99); late in ms")
+    cols = ("decode", "detect", "to_world", "tracker", "policy", "safety", "det->sp", "late")
+    print(f"{'rate':>5} {'load':>6} {'path':>10} " + " ".join(f"{c:>15}" for c in cols))
+    for load in ("idle", "loaded"):
+        burner = None
+        if load == "loaded":
+            burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            for rate in (20.0, 50.0):
+                for image in (False, True):
+                    st = asyncio.run(_run(rate, seconds, image, model, jpegs))
+                    print(f"{rate:5.0f} {load:>6} {'image' if image else 'detections':>10} "
+                          + " ".join(f"{_pct(st[c]):>15}" for c in cols), flush=True)
+        finally:
+            if burner is not None:
+                burner.terminate()
+                burner.wait(timeout=5)
+
+
+def part2(model: Path, out: Path) -> None:
+    from onboard import daemon
+    from sitl.control import MockControl
+
+    print("\nPart 2: one flight through the mock (detections path), real MAVSDK")
+    for load in ("idle", "loaded"):
+        burner = None
+        if load == "loaded":
+            burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        mock = Mock(out / load, seed=7, camera="detections")
+        try:
+            ready = mock.wait_ready()
+            cfg = flight_config(ready["api_port"], mock.camera_port, model, out / load,
+                                "udp-detections", after_last_gate="hold")
+            code, d = daemon.run(cfg, log_dir=out / load / "log")
+            with MockControl(mock.control_port) as ctl:
+                sps = ctl.setpoints()
+        finally:
+            mock.stop()
+            if burner is not None:
+                burner.terminate()
+                burner.wait(timeout=5)
+        firsts = []
+        last = None
+        for sp in sps:
+            v = (sp["vx_m_s"], sp["vy_m_s"], sp["vz_m_s"])
+            if v != last:
+                firsts.append(sp["t_s"])
+                last = v
+        iv = np.diff(firsts) * 1e3
+        iv = iv[iv < 500]  # the gaps before offboard and after the flight are not ticks
+        c = d.counters
+        print(f"  {load:>6}: exit {code}, setpoint interval ms p50/p99/max "
+              f"{np.percentile(iv, 50):.2f}/{np.percentile(iv, 99):.2f}/{iv.max():.2f} "
+              f"(n={len(iv)}), set_velocity_ned us p50/p99 {_pct(c.send_us)}, whole tick us "
+              f"{_pct(c.tick_us)}, deadline misses {c.deadline_misses}", flush=True)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--seconds", type=float, default=6.0, help="per configuration")
+    p.add_argument("--no-mock", action="store_true")
+    a = p.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="kfrl-ticklat-"))
+    model = build_pursuit_onnx(tmp / "pursuit.onnx")
+    print(f"contract DT_S {contract.DT_S} s; model {model}; load average "
+          f"{open('/proc/loadavg').read().split()[:3]}")
+    part1(a.seconds, model)
+    if not a.no_mock:
+        part2(model, tmp)
+    return 0 if math.isfinite(0.0) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
