@@ -351,3 +351,67 @@ def test_delay_adds_latency_both_ways(client, mock):
     assert _ping_round_trip_s(client, 3) < 0.05
     with pytest.raises(Exception, match="delay must be in"):
         mock.ctl.delay(-1)
+
+
+def _offboard_send(client, mask: int, pos=(0.0, 0.0, 0.0), vel=(0.0, 0.0, 0.0), yaw=0.0,
+                   yaw_rate=0.0, duration_s: float = 1.0) -> None:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < duration_s:
+        client.send(client.tx.set_position_target_local_ned_encode(
+            0, 1, 1, M.MAV_FRAME_LOCAL_NED, mask, *pos, *vel, 0, 0, 0, yaw, yaw_rate))
+        time.sleep(0.05)
+
+
+def test_position_and_yaw_rate_setpoints(client, mock):
+    mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
+    _stream_then_offboard(client)
+    # Position only (velocity, acceleration, yaw and yaw rate ignored): 3576.
+    _offboard_send(client, 3576, pos=(2.0, -1.0, -4.0), duration_s=6.0)
+    st = mock.ctl.status()
+    assert st["position_m"] == pytest.approx([2.0, -1.0, -4.0], abs=0.15)
+    # Yaw rate only (yaw ignored): 0.5 rad/s for 1 s, then 3 rad/s clipped to MPC_YAWRAUTO_MAX.
+    y0 = mock.ctl.status()["yaw_rad"]
+    _offboard_send(client, 1024 | 0b111111111, yaw_rate=0.5, duration_s=1.0)
+    y1 = mock.ctl.status()["yaw_rad"]
+    assert y1 - y0 == pytest.approx(0.5, abs=0.1)
+    _offboard_send(client, 1024 | 0b111111111, yaw_rate=3.0, duration_s=1.0)
+    y2 = mock.ctl.status()["yaw_rad"]
+    assert (y2 - y1) % (2 * math.pi) == pytest.approx(math.radians(45.0), abs=0.12)
+    # An unknown frame is not a setpoint (counted, and does not keep offboard alive).
+    before = mock.ctl.status()["counters"]["setpoints_rejected"]
+    client.send(client.tx.set_position_target_local_ned_encode(
+        0, 1, 1, M.MAV_FRAME_GLOBAL, 2503, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0))
+    time.sleep(0.1)
+    assert mock.ctl.status()["counters"]["setpoints_rejected"] == before + 1
+
+
+def test_camera_frames_stream_decodable_jpegs():
+    import cv2
+
+    from tests.sitl.conftest import InProcessMock
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.2)
+    m = InProcessMock(camera="frames", camera_port=sock.getsockname()[1], static_gates=True)
+    try:
+        m.ctl.reset(position_m=[0, 0, -2.5], hovering=True)
+        got = []
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            try:
+                data = sock.recv(70_000)
+                got.append((time.monotonic(), data))
+            except TimeoutError:
+                pass
+        assert len(got) == pytest.approx(20, abs=5)
+        t_rx, d = got[-1]
+        magic, _v, _f, _r, _fid, t_cap, length = struct.unpack_from("<4sBBHIdI", d)
+        assert magic == b"KFRF" and length == len(d) - 24
+        assert 0.0 <= t_rx - t_cap < 0.1  # capture time is the shared monotonic clock
+        img = cv2.imdecode(np.frombuffer(d[24:], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img is not None and img.shape[:2] == (480, 640)
+        assert img.std() > 5  # a scene, not a blank frame: the gates are in view
+    finally:
+        m.close()
+        sock.close()
