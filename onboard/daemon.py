@@ -699,7 +699,7 @@ class Daemon:
             if last_tick_s is not None and self.phase == "fly":
                 _bounded_append(self.counters.interval_ms, (now - last_tick_s) * 1e3)
             last_tick_s = now
-            await self._tick(now)
+            self._tick(now)
 
     def _finish_flight(self, outcome: str) -> None:
         self.commanding = False
@@ -721,11 +721,13 @@ class Daemon:
             return f"hold:{out.reason}"
         return None
 
-    async def _tick(self, now: float) -> None:
+    def _tick(self, now: float) -> None:
         latest = self.poses.latest()
         if latest is None:
             return
         _, pos, vel, _ = latest
+        if self.watchdog is not None and self.commanding:
+            self.watchdog.kick()  # the loop is alive; a send that hangs stops the next kick
         self._maybe_stall(now)
         t0 = time.perf_counter_ns()
         meas = list(self.pending.values())
@@ -751,15 +753,13 @@ class Daemon:
                 assert self.vehicle is not None
                 t1 = time.perf_counter_ns()
                 try:
-                    await self.vehicle.set_velocity_ned(out.velocity_m_s)
+                    self.vehicle.set_velocity_ned_now(out.velocity_m_s)
                     sent = True
                     self.counters.setpoints += 1
                 except VehicleError as e:
                     log.error("setpoint not sent: %s", e)
                 t2 = time.perf_counter_ns()
                 _bounded_append(self.counters.send_us, (t2 - t1) / 1e3)
-                if self.watchdog is not None:
-                    self.watchdog.kick()
         t_end = time.perf_counter_ns()
         _bounded_append(self.counters.tick_us, (t_end - t0) / 1e3)
         assert self.flightlog is not None

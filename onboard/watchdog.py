@@ -8,7 +8,9 @@ control loop refreshes every tick (``kick``). Stale for longer than ``limit_s`` 
 periods by default) -> ``on_trip`` once: the daemon passes ``Vehicle.emergency_zero_and_hold``,
 which sends a zero velocity setpoint through MAVSDK's sync plugin and then requests Hold.
 
-The thread polls at ``limit_s / 4`` so it trips within ~1.25 limits at worst. Time comes from the
+The thread polls every 10 ms (or ``limit_s / 4`` if shorter), so it trips within
+``limit_s + 10 ms``. The loop kicks at the *start* of each tick, so a send that hangs is caught
+as well as a loop that never wakes. Time comes from the
 injected monotonic clock (F17: a wall-clock jump changes nothing).
 """
 
@@ -65,7 +67,7 @@ class Watchdog:
             self._thread.join(timeout=2.0)
 
     def _run(self) -> None:
-        period = self.limit_s / 4.0
+        period = min(self.limit_s / 4.0, 0.01)
         while not self._stop.wait(period):
             if not self._armed or self.tripped:
                 continue

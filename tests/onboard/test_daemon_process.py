@@ -136,20 +136,20 @@ def test_watchdog_zeroes_a_stalled_loop_then_holds(tmp_path: Path, model_paths) 
         t = truth(mock)
     assert code == daemon.EXIT_FAILSAFE, (tmp_path / "daemon.err").read_text()[-3000:]
     _, records = flightlog.read_log(log_dir)
+    # The stalled tick kicked the watchdog at its start (its "t"), then blocked the loop.
     stall = next(r for r in records if r.get("event") == "fault_stall")
-    last_sent = max(r["t"] for r in records
-                    if r.get("kind") == "tick" and r["sent"] and r["t"] <= stall["t"])
+    last_kick = stall["t"]
     assert any(r.get("event") == "finish" and r["outcome"] == "watchdog" for r in records)
     # MAVSDK re-sends the stale command at 20 Hz; the watchdog's zero must arrive within two
-    # control periods of the last tick (plus its poll period and delivery), and after that no
+    # control periods of the last kick (plus its 10 ms poll and delivery), and after that no
     # non-zero setpoint may arrive while the loop is still blocked.
-    after = [sp for sp in sps if last_sent < sp["t_s"] < stall["t"] + stall_s]
+    after = [sp for sp in sps if last_kick < sp["t_s"] < stall["t"] + stall_s]
     zero = [sp for sp in after if sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0]
     assert zero, "no zero setpoint during the stall"
     t_zero = zero[0]["t_s"]
-    assert t_zero - last_sent <= 2 * DT_S + DT_S / 2 + 0.02
+    assert 2 * DT_S <= t_zero - last_kick <= 2 * DT_S + 0.01 + 0.02
     assert all(sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0
                for sp in after if sp["t_s"] >= t_zero)
-    hold = [m for m in t["mode_changes"] if m["t_s"] > last_sent and m["to"] == "HOLD"]
+    hold = [m for m in t["mode_changes"] if m["t_s"] > last_kick and m["to"] == "HOLD"]
     assert hold and hold[0]["t_s"] < stall["t"] + stall_s  # Hold while the loop was still blocked
     assert velocity_setpoints_finite(sps)
