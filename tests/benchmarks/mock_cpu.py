@@ -7,6 +7,7 @@ stream from a pymavlink client (what MAVSDK sends). Prints a table; not a timed 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -16,6 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 REPO = Path(__file__).resolve().parents[2]
@@ -33,7 +35,8 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
-def measure(extra: list[str], seconds: float) -> tuple[float, int, dict]:
+def measure(extra: list[str], seconds: float) -> tuple[float, int, list[float]]:
+    """CPU fraction of one core, MAVLink datagrams received, LOCAL_POSITION_NED arrival times."""
     api_port = _free_port(socket.SOCK_DGRAM)
     api = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     api.bind(("127.0.0.1", api_port))
@@ -53,8 +56,15 @@ def measure(extra: list[str], seconds: float) -> tuple[float, int, dict]:
                 time.sleep(0.05)
             info = json.loads(ready.read_text())
             tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
+            rx = mavlink.MAVLink(None)
+            lpn_t: list[float] = []
             dest = ("127.0.0.1", info["mavlink_port"])
             time.sleep(1.0)  # let imports and the first frames settle
+            api.setblocking(False)
+            with contextlib.suppress(BlockingIOError):
+                while True:  # drop what queued up meanwhile, or it counts as a burst
+                    api.recv(4096)
+            api.settimeout(0.01)
             c0, t0 = _cpu_s(proc.pid), time.monotonic()
             n_rx, next_sp = 0, t0
             while time.monotonic() - t0 < seconds:
@@ -64,8 +74,11 @@ def measure(extra: list[str], seconds: float) -> tuple[float, int, dict]:
                     api.sendto(msg.pack(tx), dest)
                     next_sp += 0.05
                 try:
-                    api.recv(4096)
+                    data = api.recv(4096)
                     n_rx += 1
+                    for m in rx.parse_buffer(data) or []:
+                        if m.get_type() == "LOCAL_POSITION_NED":
+                            lpn_t.append(time.monotonic())
                 except TimeoutError:
                     pass
                 try:
@@ -79,7 +92,7 @@ def measure(extra: list[str], seconds: float) -> tuple[float, int, dict]:
             proc.wait(10)
     api.close()
     cam.close()
-    return cpu, n_rx, info
+    return cpu, n_rx, lpn_t
 
 
 def main() -> None:
@@ -92,10 +105,15 @@ def main() -> None:
         ("camera detections 20 Hz", ["--camera", "detections"]),
         ("camera frames 20 Hz 640x480", ["--camera", "frames"]),
     ]
-    print(f"{'configuration':<32} {'CPU % of one core':>18} {'MAVLink msgs/s':>15}")
+    print(f"{'configuration':<32} {'CPU % of one core':>18} {'MAVLink msgs/s':>15} "
+          f"{'LPN Hz':>7} {'LPN gap p50/p99 ms':>19}")
     for name, extra in rows:
-        cpu, n, _ = measure(extra, args.seconds)
-        print(f"{name:<32} {cpu * 100:>18.1f} {n / args.seconds:>15.0f}")
+        cpu, n, lpn_t = measure(extra, args.seconds)
+        gaps = np.diff(lpn_t) * 1e3
+        hz = (len(lpn_t) - 1) / (lpn_t[-1] - lpn_t[0]) if len(lpn_t) > 1 else float("nan")
+        p50, p99 = (np.percentile(gaps, [50, 99]) if gaps.size else (float("nan"),) * 2)
+        print(f"{name:<32} {cpu * 100:>18.1f} {n / args.seconds:>15.0f} {hz:>7.2f} "
+              f"{p50:>9.1f} / {p99:<7.1f}")
 
 
 if __name__ == "__main__":
