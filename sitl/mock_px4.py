@@ -1145,6 +1145,7 @@ class MockPX4:
             raise ValueError(f"name: unknown parameter {name!r}")
         self.params[name] = (px.check_value(name, value, stored[1]), stored[1])
         self._apply_params()
+        self._send(self._param_value_msg(name))  # PX4 announces a changed value on every link
         return self.params[name][0]
 
     def _c_drift(self, vel_m_s: list[float]) -> None:
