@@ -73,7 +73,9 @@ EXIT_OFFBOARD = 9
 EXIT_FAILSAFE = 10
 EXIT_TAKEOVER = 11
 
-_MAX_DATAGRAM = 65_535
+# Heartbeats come at 1 Hz (plus one on each change): OFFBOARD must show up within this.
+_OFFBOARD_CONFIRM_S = 3.0
+_MAX_EXTRAPOLATION_S = 0.1  # older telemetry is not extrapolated further (link trouble)
 
 
 class FlightAbort(Exception):
@@ -709,8 +711,12 @@ class Daemon:
     def _flight_checks(self, now: float, out: TickOutput) -> str | None:
         if self.watchdog is not None and self.watchdog.tripped:
             return "watchdog"
-        if self.seen_offboard and self.mode != OFFBOARD:
+        if self.mode == OFFBOARD:
+            self.seen_offboard = True
+        elif self.seen_offboard:
             return "takeover"
+        elif self.flight_t0_s is not None and now - self.flight_t0_s > _OFFBOARD_CONFIRM_S:
+            return "hold:offboard_not_confirmed"  # start() was acked, the mode never showed
         if now - self.last_telemetry_s > self.cfg.failsafe.link_lost_s:
             return "link_lost"
         if self.counters.miss_streak >= self.cfg.limits.max_deadline_misses:
@@ -725,7 +731,10 @@ class Daemon:
         latest = self.poses.latest()
         if latest is None:
             return
-        _, pos, vel, _ = latest
+        t_pose, pos, vel, _ = latest
+        # The pipeline wants the drone *now*: telemetry is up to one sample (33 ms) old.
+        age_s = min(max(now - t_pose, 0.0), _MAX_EXTRAPOLATION_S)
+        pos = pos + vel * age_s
         if self.watchdog is not None and self.commanding:
             self.watchdog.kick()  # the loop is alive; a send that hangs stops the next kick
         self._maybe_stall(now)
