@@ -644,17 +644,20 @@ class Daemon:
         roll = pitch = 0.0
         if not self.cfg.camera.stabilised:
             roll, pitch = self.roll_rad, self.pitch_rad
-        for gi, centre in found:
-            body = camera_to_body(np.asarray(centre, dtype=np.float64), self.course.camera)
-            rel = body_to_ned(body, yaw, roll, pitch)
-            z = pos + rel
-            if not np.all(np.isfinite(z)):
+        if not found:
+            return
+        # One conversion for the whole frame: both helpers take (..., 3) arrays.
+        centres = np.array([c for _, c in found], dtype=np.float64).reshape(-1, 3)
+        rels = body_to_ned(camera_to_body(centres, self.course.camera), yaw, roll, pitch)
+        zs = pos + rels
+        ranges = np.linalg.norm(rels, axis=1)
+        for (gi, _), z, rng in zip(found, zs, ranges, strict=True):
+            if not (math.isfinite(z[0]) and math.isfinite(z[1]) and math.isfinite(z[2])):
                 self.counters.bad_datagrams += 1
                 continue
             self.counters.detections += 1
             self.pending[int(gi)] = Measurement(
-                int(gi), float(capture_s), (float(z[0]), float(z[1]), float(z[2])),
-                float(np.linalg.norm(rel)))
+                int(gi), float(capture_s), (float(z[0]), float(z[1]), float(z[2])), float(rng))
 
     async def _camera_opencv(self) -> None:
         import cv2

@@ -1,7 +1,8 @@
 """Per-stage latency of the onboard control tick, and setpoint interval jitter at the mock.
 
 Part 1 (in process, no MAVSDK): the daemon's per-tick work on a scripted approach to the two
-gates, ticking on absolute deadlines with asyncio at 20 Hz and 50 Hz, idle and with the other
+gates, ticking on absolute deadlines with asyncio at 20 Hz and 50 Hz (and "hot": back to back, the
+warm-cache lower bound), idle and with the other
 core burnt by a busy-loop subprocess, on the detections path (measurement in) and the image path
 (640x480 JPEG -> decode -> ArUco + solvePnP -> camera -> NED -> pipeline). Frames are
 pre-rendered so rendering is not measured. Stages (us): ``decode``, ``detect``, ``to_world``,
@@ -83,7 +84,8 @@ def _pipeline(course, model: Path) -> Pipeline:
 
 
 async def _run(rate_hz: float, seconds: float, image: bool, model: Path,
-               jpegs: list[bytes] | None) -> dict[str, list[float]]:
+               jpegs: list[bytes] | None, hot_rate_hz: float = 1e4) -> dict[str, list[float]]:
+    """``rate_hz >= hot_rate_hz``: back to back, no sleeping (warm caches: the lower bound)."""
     n = int(rate_hz * seconds)
     course, gates, t, pos = _scene(n, rate_hz)
     pipe = _pipeline(course, model)
@@ -95,9 +97,10 @@ async def _run(rate_hz: float, seconds: float, image: bool, model: Path,
     period = 1.0 / rate_hz
     loop_t0 = time.monotonic()
     for k in range(n):
-        deadline = loop_t0 + (k + 1) * period
-        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
-        stats["late"].append((time.monotonic() - deadline) * 1e3)
+        if rate_hz < hot_rate_hz:
+            deadline = loop_t0 + (k + 1) * period
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+            stats["late"].append((time.monotonic() - deadline) * 1e3)
         t0 = time.perf_counter_ns()
         meas = []
         if image:
@@ -114,11 +117,15 @@ async def _run(rate_hz: float, seconds: float, image: bool, model: Path,
                       + 0.02 * rng.standard_normal(3)) for gi, c in enumerate(centres)
                      if c[0] > pos[k, 0]]
         t3 = time.perf_counter_ns()
-        for gi, centre in found:
-            rel = body_to_ned(camera_to_body(centre, course.camera), 0.0)
-            z = pos[k] + rel
-            meas.append(Measurement(gi, time.monotonic() - 0.03, (z[0], z[1], z[2]),
-                                    float(np.linalg.norm(rel))))
+        if found:  # as the daemon does it: one conversion and one capture time per frame
+            capture_s = time.monotonic() - 0.03
+            rel = body_to_ned(camera_to_body(np.array([c for _, c in found]), course.camera), 0.0)
+            zs = pos[k] + rel
+            ranges = np.linalg.norm(rel, axis=1)
+            for j, (gi, _) in enumerate(found):
+                z = zs[j]
+                meas.append(Measurement(gi, capture_s, (float(z[0]), float(z[1]), float(z[2])),
+                                        float(ranges[j])))
         t4 = time.perf_counter_ns()
         out = pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
         t5 = time.perf_counter_ns()
@@ -141,10 +148,12 @@ def part1(seconds: float, model: Path) -> None:
         if load == "loaded":
             burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
-            for rate in (20.0, 50.0):
+            for rate in (20.0, 50.0, 1e4):
                 for image in (False, True):
-                    st = asyncio.run(_run(rate, seconds, image, model, jpegs))
-                    print(f"{rate:5.0f} {load:>6} {'image' if image else 'detections':>10} "
+                    st = asyncio.run(_run(rate, seconds if rate < 1e4 else 0.05, image, model,
+                                          jpegs))
+                    label = "hot" if rate >= 1e4 else f"{rate:.0f}"
+                    print(f"{label:>5} {load:>6} {'image' if image else 'detections':>10} "
                           + " ".join(f"{_pct(st[c]):>15}" for c in cols), flush=True)
         finally:
             if burner is not None:
