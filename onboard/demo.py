@@ -6,9 +6,10 @@ prints progress (connected, armed, offboard, gate k passed at t, hold/landed) an
 gates passed, flight time, miss distances from the mock's ground truth, latency p50/p99. The
 flight log, the mock's ground truth and the plot land in ``--out`` (default ``runs/demo``).
 
-No policy bundled yet? ``--pursuit`` (or the automatic fallback) builds a "pursuit" ONNX model
-(action = obs[0:3]: fly at the predicted gate centre). That needs the ``onnx`` package (a training
-dependency): the onboard daemon itself never does.
+No trained policy bundled yet? ``--pursuit`` (or the automatic fallback) flies
+``onboard/data/pursuit.onnx``, a baseline whose action is obs[0:3] (fly at the predicted gate
+centre), pre-built by :func:`build_pursuit_onnx` (which needs the ``onnx`` package, a training
+and test dependency; the demo and the daemon never do).
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ import os
 import socket
 import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -167,11 +167,11 @@ def main(argv: list[str] | None = None) -> int:
 
     out = a.out.resolve()
     model = a.model
-    bundled = Path(__file__).resolve().parent / "data" / "policy.onnx"
-    if model is None and (a.pursuit or not bundled.exists()):
+    data = Path(__file__).resolve().parent / "data"
+    if model is None and (a.pursuit or not (data / "policy.onnx").exists()):
         if not a.pursuit:
-            print(f"{bundled} not found: flying the pursuit baseline instead")
-        model = build_pursuit_onnx(Path(tempfile.mkdtemp(prefix="kfrl-demo-")) / "pursuit.onnx")
+            print(f"{data / 'policy.onnx'} not found: flying the pursuit baseline instead")
+        model = data / "pursuit.onnx"
     mock = Mock(out, seed=a.seed, camera=a.camera)
     try:
         ready = mock.wait_ready()
