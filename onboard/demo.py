@@ -8,8 +8,8 @@ flight log, the mock's ground truth and the plot land in ``--out`` (default ``ru
 
 No trained policy bundled yet? ``--pursuit`` (or the automatic fallback) flies
 ``onboard/data/pursuit.onnx``, a baseline whose action is obs[0:3] (fly at the predicted gate
-centre), pre-built by :func:`build_pursuit_onnx` (which needs the ``onnx`` package, a training
-and test dependency; the demo and the daemon never do).
+centre), pre-built by ``tests/onboard/pursuit_model.py`` (which needs the ``onnx`` package, a
+training and test dependency; the demo and the daemon never do).
 """
 
 from __future__ import annotations
@@ -26,10 +26,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from onboard import contract
 from onboard.config import CameraConfig, FlightConfig, LinkConfig, PlanConfig, load_config
 from onboard.flightlog import plot
-from onboard.policy import write_manifest
 
 log = logging.getLogger(__name__)
 
@@ -42,46 +40,21 @@ def free_udp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def build_pursuit_onnx(
-    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: bool = False
-) -> Path:
-    """A policy whose action is obs[0:n]; ``nan=True`` makes every output NaN (for tests)."""
-    import onnx
-    from onnx import TensorProto, helper
-
-    sc = contract.Scenario.from_name(scenario)
-    n = sc.n_dims
-    nodes = [
-        helper.make_node("Constant", [], ["starts"], value=helper.make_tensor(
-            "s", TensorProto.INT64, [1], [0])),
-        helper.make_node("Constant", [], ["ends"], value=helper.make_tensor(
-            "e", TensorProto.INT64, [1], [n])),
-        helper.make_node("Constant", [], ["axes"], value=helper.make_tensor(
-            "a", TensorProto.INT64, [1], [1])),
-        helper.make_node("Slice", ["obs", "starts", "ends", "axes"],
-                         ["sliced" if nan else "action"]),
-    ]
-    if nan:
-        nodes += [
-            helper.make_node("Constant", [], ["nanv"], value=helper.make_tensor(
-                "n", TensorProto.FLOAT, [1], [float("nan")])),
-            helper.make_node("Add", ["sliced", "nanv"], ["action"]),
-        ]
-    graph = helper.make_graph(
-        nodes, "pursuit",
-        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, sc.obs_dim])],
-        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, n])],
-    )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    meta = contract.metadata(sc)
-    for k, v in meta.items():
-        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
-    onnx.checker.check_model(model)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(model.SerializeToString())
-    write_manifest(path, meta, {"kind": "pursuit-nan" if nan else "pursuit"})
-    return path
+def control_call(port: int, cmd: str, timeout_s: float = 5.0, **args: Any) -> Any:
+    """One request to the mock's JSON-lines control port (``onboard`` may not import ``sitl``,
+    so this is the few lines of ``sitl.control.MockControl`` the demo needs)."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as s:
+        s.sendall(json.dumps({"cmd": cmd, "args": args}).encode() + b"\n")
+        buf = b""
+        while not buf.endswith(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            buf += chunk
+    reply = json.loads(buf)
+    if not reply.get("ok"):
+        raise RuntimeError(f"mock refused {cmd}: {reply.get('error')}")
+    return reply.get("result")
 
 
 class Mock:
@@ -163,7 +136,6 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from onboard import daemon
-    from sitl.control import MockControl
 
     out = a.out.resolve()
     model = a.model
@@ -182,8 +154,7 @@ def main(argv: list[str] | None = None) -> int:
                              progress=lambda m: print(f"[{time.monotonic() - t0:6.2f} s] {m}",
                                                       flush=True))
         try:
-            with MockControl(mock.control_port) as ctl:
-                truth = ctl.ground_truth()
+            truth = control_call(mock.control_port, "ground_truth")
         except Exception as e:  # the summary is still useful without the mock's view
             truth = {}
             print(f"(no ground truth from the mock: {e})")

@@ -24,7 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from onboard import daemon
 from onboard.course import load_course
-from onboard.demo import Mock, build_pursuit_onnx, flight_config
+from onboard.demo import Mock, flight_config
+from tests.onboard.pursuit_model import build_pursuit_onnx
 from sitl.control import MockControl
 
 

@@ -37,7 +37,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from onboard import contract
 from onboard.course import load_course
-from onboard.demo import Mock, build_pursuit_onnx, flight_config
+from onboard.demo import Mock, flight_config
+from tests.onboard.pursuit_model import build_pursuit_onnx
 from onboard.detection import GateDetector, body_to_ned, camera_to_body
 from onboard.estimator import TrackerConfig
 from onboard.params import load_params, velocity_limits

@@ -11,8 +11,10 @@ from pathlib import Path
 from typing import Any
 
 from onboard.config import FlightConfig, TimeoutsConfig
-from onboard.demo import Mock, build_pursuit_onnx, flight_config
+from onboard.demo import Mock, flight_config
 from sitl.control import MockControl
+
+from .pursuit_model import build_pursuit_onnx
 
 # Short bounds: a test that waits is a test that failed.
 FAST_TIMEOUTS = TimeoutsConfig(connect_s=10.0, ready_s=10.0, params_s=10.0, track_wait_s=8.0,

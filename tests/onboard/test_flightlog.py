@@ -18,7 +18,7 @@ from onboard.pipeline import Measurement, Pipeline
 from onboard.safety import Safety, SafetyConfig
 
 pytest.importorskip("onnx")  # the pursuit model is built with onnx.helper (tests only)
-from onboard.demo import build_pursuit_onnx
+from .pursuit_model import build_pursuit_onnx
 from onboard.policy import OnnxPolicy
 
 
