@@ -1,0 +1,303 @@
+"""Held-out evaluation of a run directory (SB3 checkpoint) or an exported ONNX policy.
+
+Episode ``k`` of an evaluation is the episode ``GatesEnv.reset(seed=seed_base + k)`` produces:
+the episodes are run as copies of one ``GatesVecEnv`` (copy ``k`` seeded ``seed_base + k``, which
+the env guarantees is that same episode), each until its first episode ends. Training seeds its
+copies ``seed .. seed + n_envs - 1`` (small numbers), so with the default ``seed_base`` of 10**6
+no evaluation episode is a training episode's start; a run whose seeds would overlap is refused.
+
+An ONNX file is flown through ``onboard.policy.OnnxPolicy``, the runtime the daemon flies,
+one observation at a time; a checkpoint through SB3's deterministic ``predict`` on the batch
+(with its VecNormalize statistics when the run has them).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import pickle
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.contract import Scenario
+
+log = logging.getLogger(__name__)
+
+EVAL_SEED_BASE = 1_000_000
+#: The thesis sweeps 0.45-0.90 rad/s; we go on to 1.35 to see where a policy breaks.
+OMEGA_SWEEP_RAD_S = tuple(round(0.45 + 0.15 * i, 2) for i in range(7))
+#: Copies stepped at once: bounds memory, and keeps a batch-1 ONNX loop's latency per step low.
+CHUNK = 500
+
+Actor = Callable[[np.ndarray], np.ndarray]  # (N, obs_dim) -> (N, act_dim) or (N,)
+
+
+class EvalError(ValueError):
+    """Bad evaluation input (missing files, overlapping seeds, ...); names the field."""
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """kfrl-eval: held-out evaluation of a run directory or an exported ONNX policy."""
+
+    source: str = ""
+    """a run directory (config.json + model.zip) or an exported policy.onnx"""
+    episodes: int = 1000
+    """held-out episodes (seeds seed_base .. seed_base + episodes - 1)"""
+    seed_base: int = EVAL_SEED_BASE
+    """first held-out seed; must not overlap the run's training seeds"""
+    omega_sweep: bool = False
+    """also evaluate with every gate's swing fixed at each ω in 0.45..1.35 rad/s"""
+    omega_episodes: int = 200
+    """episodes per ω of the sweep"""
+    observation: str = ""
+    """override the observation kind (default: the run's, or kf for an ONNX file)"""
+    dynamics: str = ""
+    """override the vehicle model (default: the run's, or px4)"""
+    randomise: bool = True
+    """domain-randomise the vehicle (for an ONNX file; a run uses its own setting)"""
+    onnx: bool = False
+    """for a run directory: evaluate RUN_DIR/policy.onnx through OnnxPolicy instead of model.zip"""
+    json_out: str = ""
+    """write the results as JSON here (default: RUN_DIR/eval.json, or <file>.eval.json)"""
+    md_out: str = ""
+    """write the results as Markdown here (default: next to the JSON, .md)"""
+
+    def __post_init__(self) -> None:
+        if not self.source:
+            raise EvalError("source: give a run directory or an .onnx file")
+        if not 1 <= self.episodes <= 1_000_000:
+            raise EvalError(f"episodes: must be in [1, 1e6], got {self.episodes}")
+        if not 1 <= self.omega_episodes <= 100_000:
+            raise EvalError(f"omega_episodes: must be in [1, 1e5], got {self.omega_episodes}")
+        if self.seed_base < 0:
+            raise EvalError(f"seed_base: must be >= 0, got {self.seed_base}")
+
+
+@dataclass
+class Target:
+    """What is evaluated: an actor, its scenario and the env options it was trained under."""
+
+    actor: Actor
+    scenario: Scenario
+    env_kwargs: dict[str, Any]
+    kind: str  # "onnx" or "sb3"
+    path: Path
+    run_dir: Path | None
+    train_seeds: tuple[int, int] | None  # [first, last] training seed of the vec env's copies
+
+
+def onnx_actor(path: Path, scenario: Scenario | None = None) -> tuple[Actor, Scenario]:
+    from onboard.policy import OnnxPolicy, PolicyError
+
+    try:
+        policy = OnnxPolicy(path, expected_scenario=scenario)
+    except PolicyError as e:
+        raise EvalError(f"source: {e}") from None
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(policy.act(o)) for o in obs])
+
+    return act, policy.scenario
+
+
+def sb3_actor(run_dir: Path, conf: dict[str, Any]) -> Actor:
+    from training.train import algo_class
+
+    zip_path = run_dir / "model.zip"
+    if not zip_path.is_file():
+        raise EvalError(f"source: {zip_path} not found")
+    model = algo_class(conf["algo"]).load(str(zip_path), device="cpu")
+    norm = None
+    vn_path = run_dir / "vecnormalize.pkl"
+    if vn_path.is_file():
+        with vn_path.open("rb") as f:
+            norm = pickle.load(f)  # our own run's statistics (trusted)
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        o = norm.normalize_obs(obs) if norm is not None else obs
+        a, _ = model.predict(o, deterministic=True)
+        return np.asarray(a)
+
+    return act
+
+
+def load_target(cfg: EvalConfig) -> Target:
+    src = Path(cfg.source)
+    if src.is_dir():
+        conf_path = src / "config.json"
+        if not conf_path.is_file():
+            raise EvalError(f"source: {src} has no config.json")
+        conf = json.loads(conf_path.read_text())
+        sc = Scenario.from_name(conf["scenario"])
+        env_kwargs = dict(conf["env_kwargs"])
+        seed, n_envs = int(conf["seed"]), int(conf.get("n_envs", 1))
+        if cfg.onnx:
+            actor, _ = onnx_actor(src / "policy.onnx", sc)
+            kind, path = "onnx", src / "policy.onnx"
+        else:
+            actor, kind, path = sb3_actor(src, conf), "sb3", src / "model.zip"
+        target = Target(actor, sc, env_kwargs, kind, path, src, (seed, seed + n_envs - 1))
+    elif src.is_file() and src.suffix == ".onnx":
+        actor, sc = onnx_actor(src)
+        env_kwargs = {"gates": sc.gates, "start": sc.start, "observation": "kf",
+                      "dynamics": "px4", "randomise": cfg.randomise}
+        if sc.dims == "2d":
+            env_kwargs["actions"] = sc.actions
+        target = Target(actor, sc, env_kwargs, "onnx", src, None, None)
+    else:
+        raise EvalError(f"source: {src} is neither a run directory nor an .onnx file")
+    if cfg.observation:
+        target.env_kwargs["observation"] = cfg.observation
+    if cfg.dynamics:
+        target.env_kwargs["dynamics"] = cfg.dynamics
+    return target
+
+
+def check_disjoint(train_seeds: tuple[int, int] | None, seed_base: int, episodes: int) -> None:
+    if train_seeds is None:
+        return
+    lo, hi = train_seeds
+    if lo <= seed_base + episodes - 1 and seed_base <= hi:
+        raise EvalError(f"seed_base: held-out seeds [{seed_base}, {seed_base + episodes - 1}] "
+                        f"overlap the run's training seeds [{lo}, {hi}]")
+
+
+def run_episodes(actor: Actor, scenario: Scenario, env_kwargs: dict[str, Any], episodes: int,
+                 seed_base: int, omega_rad_s: float | None = None) -> dict[str, np.ndarray]:
+    """Per-episode arrays: score, steps, success, gates_passed, collision (name or "")."""
+    from training.envs import GatesVecEnv
+
+    out: dict[str, list[Any]] = {k: [] for k in ("score", "steps", "success", "gates_passed",
+                                                 "collision")}
+    for start in range(0, episodes, CHUNK):
+        n = min(CHUNK, episodes - start)
+        venv = GatesVecEnv(num_envs=n, dims=scenario.dims, omega_rad_s=omega_rad_s, **env_kwargs)
+        venv.seed(seed_base + start)
+        obs = venv.reset()
+        live = np.ones(n, dtype=bool)
+        score = np.zeros(n)
+        steps = np.zeros(n, dtype=np.int64)
+        final: list[dict[str, Any] | None] = [None] * n
+        while live.any():
+            actions = actor(obs)
+            obs, rewards, dones, infos = venv.step(actions)
+            score[live] += rewards[live]
+            steps[live] += 1
+            for i in np.flatnonzero(dones & live):
+                final[i] = infos[i]
+                live[i] = False
+        venv.close()
+        for i in range(n):
+            info = final[i] or {}
+            out["score"].append(score[i])
+            out["steps"].append(steps[i])
+            out["success"].append(bool(info.get("success", False)))
+            out["gates_passed"].append(int(info.get("gates_passed", 0)))
+            out["collision"].append(info.get("collision") or "")
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def summarise(ep: dict[str, np.ndarray], n_gates: int) -> dict[str, Any]:
+    """The thesis' per-run metrics (ch. 5.1.1) over evaluation episodes."""
+    n = len(ep["score"])
+    success = float(np.mean(ep["success"]))
+    avg_rps = float(np.mean(ep["score"] / np.maximum(ep["steps"], 1)))
+    collisions = {str(k): int(v) for k, v in zip(*np.unique(ep["collision"], return_counts=True),
+                                                  strict=True) if k}
+    return {
+        "episodes": n,
+        "success_rate": success,
+        "avg_reward_per_step": avg_rps,
+        "success_x_avg_reward": success * avg_rps,
+        "mean_episode_steps": float(np.mean(ep["steps"])),
+        "mean_score": float(np.mean(ep["score"])),
+        "gate_pass_rates": [float(np.mean(ep["gates_passed"] >= g + 1)) for g in range(n_gates)],
+        "collisions": collisions,
+        # 95 % Wilson interval: 1000 episodes at 99 % success are 97.8-99.5 %, say so.
+        "success_ci95": list(wilson_interval(int(np.sum(ep["success"])), n)),
+    }
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def to_markdown(res: dict[str, Any]) -> str:
+    m = res["metrics"]
+    lines = [
+        f"## Evaluation of `{res['source']}` ({res['kind']}, {res['scenario']})",
+        "",
+        f"{m['episodes']} held-out episodes, seeds {res['seed_base']}..."
+        f"{res['seed_base'] + m['episodes'] - 1}; env {json.dumps(res['env_kwargs'])}",
+        "",
+        "| metric | value |",
+        "|---|---|",
+        f"| success rate | {m['success_rate']:.3f} (95 % CI {m['success_ci95'][0]:.3f}-"
+        f"{m['success_ci95'][1]:.3f}) |",
+        f"| avg reward per step | {m['avg_reward_per_step']:.4f} |",
+        f"| success x avg reward | {m['success_x_avg_reward']:.4f} |",
+        f"| mean episode length (steps) | {m['mean_episode_steps']:.1f} |",
+    ]
+    lines += [f"| gate {g + 1} pass rate | {r:.3f} |" for g, r in enumerate(m["gate_pass_rates"])]
+    lines += [f"| collisions: {k} | {v} |" for k, v in sorted(m["collisions"].items())]
+    if res.get("omega_sweep"):
+        lines += ["", "### Gate speed sweep", "", "| ω (rad/s) | success | mean steps |",
+                  "|---|---|---|"]
+        lines += [f"| {row['omega_rad_s']:.2f} | {row['success_rate']:.3f} | "
+                  f"{row['mean_episode_steps']:.1f} |" for row in res["omega_sweep"]]
+    return "\n".join(lines) + "\n"
+
+
+def evaluate(target: Target, episodes: int, seed_base: int, omega_sweep: bool = False,
+             omega_episodes: int = 200) -> dict[str, Any]:
+    check_disjoint(target.train_seeds, seed_base, episodes)
+    from onboard.course import load_course
+
+    n_gates = len(load_course().gates)
+    ep = run_episodes(target.actor, target.scenario, target.env_kwargs, episodes, seed_base)
+    res: dict[str, Any] = {
+        "source": str(target.path), "kind": target.kind, "scenario": target.scenario.name,
+        "env_kwargs": target.env_kwargs, "seed_base": seed_base, "metrics": summarise(ep, n_gates),
+    }
+    if omega_sweep:
+        if target.scenario.gates != "dynamic":
+            raise EvalError("omega_sweep: the scenario has static gates")
+        rows = []
+        for omega in OMEGA_SWEEP_RAD_S:
+            e = run_episodes(target.actor, target.scenario, target.env_kwargs, omega_episodes,
+                             seed_base, omega_rad_s=omega)
+            rows.append({"omega_rad_s": omega, **summarise(e, n_gates)})
+        res["omega_sweep"] = rows
+    return res
+
+
+def run_eval(cfg: EvalConfig) -> dict[str, Any]:
+    """Evaluate, write JSON + Markdown, return the results (with the Markdown under "markdown")."""
+    target = load_target(cfg)
+    res = evaluate(target, cfg.episodes, cfg.seed_base, cfg.omega_sweep, cfg.omega_episodes)
+    md = to_markdown(res)
+    if cfg.json_out:
+        json_path = Path(cfg.json_out)
+    elif target.run_dir is not None:
+        json_path = target.run_dir / ("eval_onnx.json" if target.kind == "onnx" else "eval.json")
+    else:
+        json_path = target.path.with_name(target.path.name + ".eval.json")
+    md_path = Path(cfg.md_out) if cfg.md_out else json_path.with_suffix(".md")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(res, indent=2) + "\n")
+    md_path.write_text(md)
+    res["markdown"] = md
+    res["files"] = [str(json_path), str(md_path)]
+    return res

@@ -1,0 +1,148 @@
+"""Warm start: DAgger from the scripted oracle, before reinforcement learning.
+
+Why: from a random initialisation the actors' mean action is ~0, so the first policies fly in
+random directions, crash into the gates' -30 often, and settle in a local optimum that drifts
+towards the gate and dithers in front of it until the time limit (measured: PPO 0 % success
+after 1e6 steps on 3d-RSP_DG). The scripted oracle (``training.envs.oracle``) flies 100 % of
+those episodes but reads the world's truth; the policy only sees the contract observation (the
+Kalman prediction). DAgger (Ross et al. 2011) trains the actor to imitate the oracle *on the
+states the actor itself visits*: each round rolls out a mix of oracle and actor (the oracle's
+share ``beta`` decays to 0), labels every visited state with the oracle's action, and regresses
+the actor's deterministic action onto the aggregated labels. RL then fine-tunes the result.
+
+Works for PPO (Gaussian mean), SAC (tanh-squashed mean) and TD3/DDPG (deterministic actor) on
+continuous scenarios, and for discrete PPO through a cross-entropy on the oracle's move.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from onboard.contract import Scenario
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """How much imitation before RL."""
+
+    steps: int = 200_000  # environment steps collected over all rounds
+    rounds: int = 8
+    n_envs: int = 64
+    epochs: int = 4  # passes over the aggregated data set per round
+    batch_size: int = 512
+    learning_rate: float = 1e-3
+    beta0: float = 1.0  # oracle share in round 0, decaying linearly to 0 in the last round
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < self.rounds * self.n_envs:
+            raise ValueError(f"steps: must be >= rounds x n_envs = {self.rounds * self.n_envs}, "
+                             f"got {self.steps}")
+        if not 1 <= self.rounds <= 1000:
+            raise ValueError(f"rounds: must be in [1, 1000], got {self.rounds}")
+        if not 0.0 <= self.beta0 <= 1.0:
+            raise ValueError(f"beta0: must be in [0, 1], got {self.beta0}")
+
+
+def _actor_parts(model: Any) -> tuple[list[nn.Parameter], Any]:
+    """(parameters to train, obs tensor -> deterministic action tensor or logits)."""
+    policy = model.policy
+    if hasattr(policy, "mlp_extractor"):  # on-policy ActorCriticPolicy (PPO)
+        def forward(obs: torch.Tensor) -> torch.Tensor:
+            features = policy.extract_features(obs, policy.pi_features_extractor)
+            latent = policy.mlp_extractor.forward_actor(features)
+            return policy.action_net(latent)
+
+        params = [*policy.pi_features_extractor.parameters(),
+                  *policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
+        return list(dict.fromkeys(params)), forward
+    actor = policy.actor
+    if hasattr(actor, "action_dist"):  # SAC: mean through tanh
+
+        def forward_sac(obs: torch.Tensor) -> torch.Tensor:
+            mean, _log_std, _ = actor.get_action_dist_params(obs)
+            return torch.tanh(mean)
+
+        return list(actor.parameters()), forward_sac
+    return list(actor.parameters()), actor  # TD3/DDPG: tanh-ended deterministic actor
+
+
+def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
+                    cfg: DaggerConfig) -> dict[str, Any]:
+    """Imitate the oracle in place on ``model``'s actor; returns per-round oracle-agreement."""
+    from training.envs import GatesVecEnv
+    from training.envs.oracle import oracle_actions
+
+    discrete = scenario.actions == "discrete"
+    params, forward = _actor_parts(model)
+    opt = torch.optim.Adam(params, lr=cfg.learning_rate)
+    rng = np.random.default_rng(cfg.seed)
+    venv = GatesVecEnv(num_envs=cfg.n_envs, dims=scenario.dims, **env_kwargs)
+    # Seeds far from the RL run's (seed .. seed + n_envs) and the evaluation's (1e6 + k).
+    venv.seed(500_000 + 1000 * cfg.seed)
+    obs = venv.reset()
+    per_round = cfg.steps // (cfg.rounds * cfg.n_envs)
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    history = []
+    successes = episodes = 0
+    for r in range(cfg.rounds):
+        beta = cfg.beta0 * (1.0 - r / max(cfg.rounds - 1, 1))
+        for _ in range(per_round):
+            teacher = oracle_actions(venv.core)
+            with torch.no_grad():
+                out = forward(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            student = out.argmax(axis=1) if discrete else np.clip(out, -1.0, 1.0)
+            use_teacher = rng.random(cfg.n_envs) < beta
+            if discrete:
+                act = np.where(use_teacher, teacher, student)
+            else:
+                act = np.where(use_teacher[:, None], teacher, student)
+            xs.append(obs.copy())
+            ys.append(np.asarray(teacher))
+            obs, _rew, dones, infos = venv.step(act)
+            for i in np.flatnonzero(dones):
+                episodes += 1
+                successes += bool(infos[i].get("success", False))
+        loss = _fit(forward, params, opt, np.concatenate(xs), np.concatenate(ys), cfg, rng, discrete)
+        history.append({"round": r, "beta": round(beta, 3), "loss": loss,
+                        "rollout_success": successes / max(episodes, 1)})
+        log.info("dagger round %d: beta %.2f, loss %.4g, rollout success %.3f (%d episodes)",
+                 r, beta, loss, successes / max(episodes, 1), episodes)
+        successes = episodes = 0
+    venv.close()
+    if hasattr(model.policy, "actor_target"):
+        model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
+    return {"rounds": history, "samples": int(sum(len(x) for x in xs))}
+
+
+def _fit(forward: Any, params: list[nn.Parameter], opt: torch.optim.Optimizer, x: np.ndarray,
+         y: np.ndarray, cfg: DaggerConfig, rng: np.random.Generator, discrete: bool) -> float:
+    xt = torch.as_tensor(x, dtype=torch.float32)
+    yt = torch.as_tensor(y, dtype=torch.int64 if discrete else torch.float32)
+    n = len(xt)
+    last = float("nan")
+    for _ in range(cfg.epochs):
+        perm = torch.as_tensor(rng.permutation(n))
+        total = 0.0
+        for start in range(0, n, cfg.batch_size):
+            idx = perm[start:start + cfg.batch_size]
+            pred = forward(xt[idx])
+            if discrete:
+                loss = nn.functional.cross_entropy(pred, yt[idx])
+            else:
+                loss = nn.functional.mse_loss(pred, yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss.detach()) * len(idx)
+        last = total / n
+    return last

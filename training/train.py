@@ -1,0 +1,502 @@
+"""Training runs: one (algorithm, scenario, seed) -> one run directory.
+
+    runs/<run_id>/config.json        resolved config: algo, scenario, run_id, seed, hparams, env
+    runs/<run_id>/model.zip          the final SB3 checkpoint (what ``kfrl-export`` reads)
+    runs/<run_id>/vecnormalize.pkl   only with ``normalize=True``
+    runs/<run_id>/episodes.csv       one row per finished training episode (thesis ch. 5.1.1)
+    runs/<run_id>/checkpoints/       periodic checkpoints (``checkpoint_every``)
+    runs/<run_id>/tb/                TensorBoard logs
+    runs/<run_id>/done               written last: the sweep skips runs that have it
+
+Hyperparameters come from ``training.algos.hparams.thesis_hparams`` (the thesis' listings) when
+that module is importable, else from :data:`FALLBACK_HPARAMS` (the same numbers from the spec's
+section 5); ``hparams`` overrides win over both. Torch runs on one thread: on these 2-core shared
+machines two threads were measured slower for every algorithm (PERFORMANCE_FACTS.md).
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import importlib
+import json
+import logging
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from onboard import contract
+from onboard.contract import ContractError, Scenario
+
+log = logging.getLogger(__name__)
+
+ALGOS = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
+CONTINUOUS_ALGOS = ("ddpg", "td3", "sac")
+DISCRETE_ALGOS = ("dqn", "d3qn", "per")
+OBSERVATIONS = ("kf", "truth", "raw")
+DYNAMICS = ("kinematic", "px4")
+EPISODE_FIELDS = (
+    "episode", "score", "goal_reached", "steps", "elapsed_s", "avg_reward_per_step", "seed",
+)
+DONE_MARKER = "done"
+
+#: The spec's section 5 numbers, used until ``training.algos.hparams`` exists (and for any algo it
+#: does not cover). Networks 128x128, gamma 0.99 throughout.
+FALLBACK_HPARAMS: dict[str, dict[str, Any]] = {
+    "ddpg": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.001,
+             "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
+    "td3": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.005,
+            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
+    "sac": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.005,
+            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
+    "ppo": {"learning_rate": 3e-4, "n_steps": 2048, "batch_size": 64, "n_epochs": 10,
+            "clip_range": 0.1, "target_kl": 0.02, "ent_coef": 0.015, "gae_lambda": 0.97,
+            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
+    "dqn": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
+            "target_update_interval": 1000, "exploration_fraction": 0.2,
+            "policy_kwargs": {"net_arch": [64, 64]}},
+    "d3qn": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
+             "target_update_interval": 1000, "exploration_fraction": 0.2},
+    "per": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
+            "target_update_interval": 1000, "exploration_fraction": 0.2},
+}
+
+
+class TrainError(ValueError):
+    """A training configuration is invalid; the message names the field."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """kfrl-train: train one algorithm on one scenario for one or more seeds."""
+
+    algo: str = "sac"
+    """algorithm: ddpg, td3, sac, ppo (both action kinds), dqn, d3qn, per (2D discrete only)"""
+    scenario: str = ""
+    """scenario name, e.g. 3d-RSP_DG-continuous; overrides --dims/--gates/--start/--actions"""
+    dims: str = "3d"
+    """2d or 3d (ignored with --scenario)"""
+    gates: str = "dynamic"
+    """static or dynamic gates (ignored with --scenario)"""
+    start: str = "random"
+    """fixed or random starting point (ignored with --scenario)"""
+    actions: str = ""
+    """discrete or continuous; default: discrete in 2D for the DQN family, else continuous"""
+    seed: tuple[int, ...] = (0,)
+    """training seed(s); one run directory per seed"""
+    steps: int = 0
+    """budget in environment steps (summed over the vectorised copies)"""
+    episodes: int = 0
+    """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
+    n_envs: int = 1
+    """number of vectorised environment copies"""
+    observation: str = "kf"
+    """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
+    dynamics: str = "px4"
+    """vehicle model: px4 (PX4-like velocity response) or kinematic (the thesis)"""
+    randomise: bool = True
+    """domain-randomise the vehicle response per episode (px4 dynamics only)"""
+    net_arch: tuple[int, ...] = ()
+    """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
+    hparam: tuple[str, ...] = ()
+    """SB3 keyword overrides as key=JSON, e.g. learning_rate=1e-3 n_steps=256"""
+    normalize: bool = False
+    """wrap the training env in VecNormalize (observations only; exported into the ONNX)"""
+    checkpoint_every: int = 0
+    """save a checkpoint every this many environment steps (0: only the final model)"""
+    tensorboard: bool = True
+    """write TensorBoard logs to RUN_DIR/tb"""
+    progress_bar: bool = True
+    """show SB3's progress bar (tqdm/rich)"""
+    out: str = "runs"
+    """parent directory of the run directories"""
+    run_id: str = ""
+    """run directory name (default: <scenario>_<algo>_<observation>_s<seed>); gets _s<seed> with
+    several seeds"""
+    dagger_steps: int = 0
+    """warm start: environment steps of DAgger imitation of the scripted oracle before RL
+    (training/pretrain.py; 0: none)"""
+    dagger_rounds: int = 20
+    """DAgger rounds (the oracle's share decays from 1 to 0 over them)"""
+    torch_threads: int = 1
+    """torch intra-op threads (1 was measured fastest on these 2-core machines)"""
+    verbose: int = 0
+    """SB3 verbosity (0, 1, 2)"""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise TrainError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}")
+        if self.steps < 0 or self.episodes < 0:
+            raise TrainError(f"steps/episodes: must be >= 0, got {self.steps}/{self.episodes}")
+        if not 1 <= self.n_envs <= 1024:
+            raise TrainError(f"n_envs: must be in [1, 1024], got {self.n_envs}")
+        if self.observation not in OBSERVATIONS:
+            raise TrainError(f"observation: must be one of {OBSERVATIONS}, got {self.observation!r}")
+        if self.dynamics not in DYNAMICS:
+            raise TrainError(f"dynamics: must be one of {DYNAMICS}, got {self.dynamics!r}")
+        if not self.seed:
+            raise TrainError("seed: give at least one seed")
+        if any(n <= 0 for n in self.net_arch):
+            raise TrainError(f"net_arch: layer sizes must be > 0, got {self.net_arch}")
+        if self.checkpoint_every < 0:
+            raise TrainError(f"checkpoint_every: must be >= 0, got {self.checkpoint_every}")
+        if self.dagger_steps < 0 or not 1 <= self.dagger_rounds <= 1000:
+            raise TrainError(f"dagger_steps/dagger_rounds: must be >= 0 / in [1, 1000], got "
+                             f"{self.dagger_steps}/{self.dagger_rounds}")
+        if not 1 <= self.torch_threads <= 64:
+            raise TrainError(f"torch_threads: must be in [1, 64], got {self.torch_threads}")
+        parse_overrides(self.hparam)
+        sc = self.resolved_scenario()
+        if self.algo in CONTINUOUS_ALGOS and sc.actions != "continuous":
+            raise TrainError(f"algo: {self.algo} needs continuous actions, scenario is {sc.name}")
+        if self.algo in DISCRETE_ALGOS and sc.actions != "discrete":
+            raise TrainError(f"algo: {self.algo} needs discrete actions (2D), scenario is {sc.name}")
+
+    def resolved_scenario(self) -> Scenario:
+        try:
+            if self.scenario:
+                return Scenario.from_name(self.scenario)
+            actions = self.actions or (
+                "discrete" if self.dims == "2d" and self.algo in DISCRETE_ALGOS else "continuous"
+            )
+            return Scenario(dims=self.dims, gates=self.gates, start=self.start,  # type: ignore[arg-type]
+                            actions=actions)  # type: ignore[arg-type]
+        except ContractError as e:
+            raise TrainError(f"scenario: {e}") from None
+
+    def run_id_for(self, seed: int) -> str:
+        if self.run_id:
+            return self.run_id if len(self.seed) == 1 else f"{self.run_id}_s{seed}"
+        return default_run_id(self.resolved_scenario().name, self.algo, self.observation, seed)
+
+    def budget_steps(self) -> int:
+        """Upper bound of environment steps (an episode budget stops earlier, in a callback)."""
+        if self.steps:
+            return self.steps
+        return self.episodes_budget() * contract.MAX_EPISODE_STEPS
+
+    def episodes_budget(self) -> int:
+        if self.steps:
+            return self.episodes
+        return self.episodes or 1000
+
+
+def default_run_id(scenario: str, algo: str, observation: str, seed: int) -> str:
+    return f"{scenario}_{algo}_{observation}_s{seed}"
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
+    """``["learning_rate=1e-3", "policy_kwargs={\\"net_arch\\": [64]}"]`` -> dict; a value that is
+    not JSON stays a string (``activation=tanh``)."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise TrainError(f"hparam: expected key=value, got {item!r}")
+        try:
+            out[key.strip()] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key.strip()] = raw
+    return out
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+def algo_class(algo: str) -> type:
+    import stable_baselines3 as sb3
+
+    builtin = {"ddpg": sb3.DDPG, "td3": sb3.TD3, "sac": sb3.SAC, "ppo": sb3.PPO, "dqn": sb3.DQN}
+    if algo in builtin:
+        return builtin[algo]
+    from training import algos
+
+    return {"d3qn": algos.D3QN, "per": algos.PERDQN}[algo]
+
+
+def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int
+                    ) -> tuple[dict[str, Any], str]:
+    """(SB3 kwargs, where they came from). The thesis' kwargs hold live objects (schedules,
+    action noise, torch classes): they go to the constructor as they are, and to config.json
+    through :func:`_json_safe`."""
+    try:
+        mod = importlib.import_module("training.algos.hparams")
+        hp = mod.thesis_hparams(algo, dims, total_timesteps=total_timesteps, n_envs=n_envs)
+        return dict(hp), "training.algos.hparams.thesis_hparams"
+    except ImportError:
+        log.warning("training.algos.hparams not importable; using the fallback hyperparameters")
+    except (KeyError, ValueError, TypeError) as e:
+        log.warning("thesis_hparams(%r, %r) failed (%s); using the fallback", algo, dims, e)
+    return copy.deepcopy(FALLBACK_HPARAMS[algo]), "training.train.FALLBACK_HPARAMS"
+
+
+def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
+    """The constructor kwargs of a run: thesis (or fallback), then --net-arch, then --hparam
+    overrides (``policy_kwargs`` merged key by key), then fitted to the budget."""
+    sc = cfg.resolved_scenario()
+    hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs)
+    overrides = parse_overrides(cfg.hparam)
+    pk = dict(hp.get("policy_kwargs") or {})
+    if cfg.net_arch:
+        pk["net_arch"] = list(cfg.net_arch)
+    pk.update(overrides.pop("policy_kwargs", None) or {})
+    if pk:
+        hp["policy_kwargs"] = pk
+    hp.update(overrides)
+    return _materialise(fit_to_budget(cfg.algo, hp, cfg.n_envs, cfg.budget_steps())), source
+
+
+def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int) -> dict[str, Any]:
+    """Shrink what would overrun a tiny budget (a PPO rollout larger than the whole run, a replay
+    buffer larger than every transition the run will ever see)."""
+    hp = dict(hp)
+    if algo == "ppo":
+        n_steps = int(hp.get("n_steps", 2048))
+        cap = max(8, budget_steps // n_envs)
+        if n_steps > cap:
+            log.info("ppo n_steps %d -> %d (budget %d steps over %d envs)", n_steps, cap,
+                     budget_steps, n_envs)
+            hp["n_steps"] = cap
+        rollout = int(hp.get("n_steps", 2048)) * n_envs
+        if int(hp.get("batch_size", 64)) > rollout:
+            hp["batch_size"] = rollout
+    else:
+        buf = int(hp.get("buffer_size", 1_000_000))
+        hp["buffer_size"] = max(1000, min(buf, budget_steps + n_envs))
+        if int(hp.get("learning_starts", 100)) >= budget_steps:
+            hp["learning_starts"] = max(0, budget_steps // 4)
+    return hp
+
+
+def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool) -> dict[str, Any]:
+    """The ``kfrl/Gates*-v0`` keyword arguments for a scenario."""
+    kw: dict[str, Any] = {"gates": sc.gates, "start": sc.start, "observation": observation,
+                          "dynamics": dynamics, "randomise": randomise}
+    if sc.dims == "2d":
+        kw["actions"] = sc.actions
+    return kw
+
+
+def env_id_for(sc: Scenario) -> str:
+    return f"kfrl/Gates{sc.dims.upper()}-v0"
+
+
+def make_vec_env(sc: Scenario, env_kwargs: dict[str, Any], n_envs: int, seed: int) -> Any:
+    """The numpy ``GatesVecEnv`` when it is there (one batched world, much faster), else SB3's
+    DummyVecEnv over ``gym.make`` copies."""
+    envs = importlib.import_module("training.envs")
+    GatesVecEnv = getattr(envs, "GatesVecEnv", None)
+    if GatesVecEnv is not None:
+        venv = GatesVecEnv(num_envs=n_envs, dims=sc.dims, **env_kwargs)
+        venv.seed(seed)
+        return venv
+    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
+
+    return sb3_make_vec_env(env_id_for(sc), n_envs=n_envs, seed=seed, env_kwargs=env_kwargs)
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float | int | str | bool) or obj is None:
+        return obj
+    if isinstance(obj, type):
+        return f"{obj.__module__}.{obj.__qualname__}"
+    return repr(obj)
+
+
+def _materialise(hp: dict[str, Any]) -> dict[str, Any]:
+    """JSON-level hparams -> SB3 objects (activation names to torch classes)."""
+    hp = copy.deepcopy(hp)
+    pk = hp.get("policy_kwargs")
+    if isinstance(pk, dict) and isinstance(pk.get("activation_fn"), str):
+        from torch import nn
+
+        name = pk["activation_fn"].rsplit(".", 1)[-1]
+        pk["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}.get(
+            name.lower(), getattr(nn, name, nn.ReLU))
+    return hp
+
+
+# --------------------------------------------------------------------------- callback
+
+
+class EpisodeLogger(BaseCallback):
+    """Writes one CSV row per finished episode of any of the vec env's copies, from the step's
+    rewards/dones/infos (the same locals on- and off-policy SB3 algorithms expose), and stops
+    training after ``max_episodes`` if set. ``elapsed_s`` is the episode's wall-clock time."""
+
+    def __init__(self, path: Path, seed: int, max_episodes: int = 0) -> None:
+        super().__init__(verbose=0)
+        self.path = Path(path)
+        self.seed = seed
+        self.max_episodes = max_episodes
+        self.n_episodes = 0
+        self.n_success = 0
+        self._file: Any = None
+
+    def _on_training_start(self) -> None:
+        n = self.training_env.num_envs
+        self._score = np.zeros(n)
+        self._steps = np.zeros(n, dtype=np.int64)
+        self._t0 = np.full(n, time.perf_counter())
+        self._file = self.path.open("w", newline="")
+        self._writer = csv.writer(self._file)
+        self._writer.writerow(EPISODE_FIELDS)
+
+    def _on_step(self) -> bool:
+        rewards = np.asarray(self.locals["rewards"], dtype=np.float64).reshape(-1)
+        dones = np.asarray(self.locals["dones"], dtype=bool).reshape(-1)
+        infos = self.locals["infos"]
+        self._score += rewards
+        self._steps += 1
+        now = time.perf_counter()
+        for i in np.flatnonzero(dones):
+            if self.max_episodes and self.n_episodes >= self.max_episodes:
+                break
+            self.n_episodes += 1
+            success = bool(infos[i].get("success", False))
+            self.n_success += success
+            steps = int(self._steps[i])
+            self._writer.writerow([
+                self.n_episodes, f"{self._score[i]:.6g}", int(success), steps,
+                f"{now - self._t0[i]:.6g}", f"{self._score[i] / max(steps, 1):.6g}", self.seed,
+            ])
+            self._score[i] = 0.0
+            self._steps[i] = 0
+            self._t0[i] = now
+        if dones.any():
+            self._file.flush()
+            self.logger.record("kfrl/episodes", self.n_episodes)
+            self.logger.record("kfrl/success_rate", self.n_success / max(self.n_episodes, 1))
+        return not (self.max_episodes and self.n_episodes >= self.max_episodes)
+
+    def _on_training_end(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+# --------------------------------------------------------------------------- driver
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    run_id: str
+    seed: int
+    total_timesteps: int
+    n_episodes: int
+    success_rate: float
+    wall_time_s: float
+    config: dict[str, Any] = field(repr=False, default_factory=dict)
+
+
+def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(everything a run is trained with, as written to config.json; the live SB3 kwargs)."""
+    sc = cfg.resolved_scenario()
+    hp, source = build_hparams(cfg)
+    import gymnasium
+    import stable_baselines3
+    import torch
+
+    conf = {
+        "algo": cfg.algo,
+        "scenario": sc.name,
+        "thesis_run": f"{sc.thesis_name}_{cfg.algo.upper()}",
+        "run_id": cfg.run_id_for(seed),
+        "seed": seed,
+        "env_id": env_id_for(sc),
+        "env_kwargs": env_kwargs_for(sc, cfg.observation, cfg.dynamics, cfg.randomise),
+        "observation": cfg.observation,
+        "n_envs": cfg.n_envs,
+        "budget": {"steps": cfg.steps, "episodes": cfg.episodes_budget(),
+                   "max_steps": cfg.budget_steps()},
+        "normalize": cfg.normalize,
+        "hparams": _json_safe(hp),
+        "hparams_source": source,
+        "contract": contract.CONSTANTS.as_dict(),
+        "train_args": _json_safe(asdict(cfg)),
+        "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                     "stable_baselines3": stable_baselines3.__version__,
+                     "gymnasium": gymnasium.__version__, "numpy": np.__version__},
+    }
+    return conf, hp
+
+
+def train_one(cfg: TrainConfig, seed: int) -> RunResult:
+    """Train one seed; returns after writing model.zip, episodes.csv, config.json and ``done``."""
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    torch.set_num_threads(cfg.torch_threads)
+    conf, hp = resolved_config(cfg, seed)
+    run_dir = Path(cfg.out) / conf["run_id"]
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / DONE_MARKER).unlink(missing_ok=True)
+    (run_dir / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+    sc = Scenario.from_name(conf["scenario"])
+
+    venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
+    if cfg.normalize:
+        venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
+    model = algo_class(cfg.algo)(
+        "MlpPolicy", venv, seed=seed, device="cpu", verbose=cfg.verbose,
+        tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
+        **hp,
+    )
+    if cfg.dagger_steps:
+        from training.pretrain import DaggerConfig, dagger_pretrain
+
+        t_dagger = time.perf_counter()
+        conf["dagger"] = dagger_pretrain(model, sc, conf["env_kwargs"], DaggerConfig(
+            steps=cfg.dagger_steps, rounds=cfg.dagger_rounds, seed=seed))
+        conf["dagger"]["wall_time_s"] = round(time.perf_counter() - t_dagger, 3)
+        model.save(run_dir / "model_dagger.zip")
+    episodes = EpisodeLogger(run_dir / "episodes.csv", seed,
+                             max_episodes=0 if cfg.steps else cfg.episodes_budget())
+    callbacks: list[Any] = [episodes]
+    if cfg.checkpoint_every:
+        callbacks.append(CheckpointCallback(max(1, cfg.checkpoint_every // cfg.n_envs),
+                                            str(run_dir / "checkpoints"), name_prefix="model"))
+    t0 = time.perf_counter()
+    log.info("training %s (%s, seed %d) for up to %d steps", conf["run_id"], cfg.algo, seed,
+             cfg.budget_steps())
+    model.learn(total_timesteps=cfg.budget_steps(), callback=CallbackList(callbacks),
+                progress_bar=cfg.progress_bar, tb_log_name="run")
+    wall_s = time.perf_counter() - t0
+    model.save(run_dir / "model.zip")
+    if cfg.normalize:
+        venv.save(str(run_dir / "vecnormalize.pkl"))
+    venv.close()
+    conf["result"] = {
+        "total_timesteps": int(model.num_timesteps), "n_episodes": episodes.n_episodes,
+        "success_rate": episodes.n_success / max(episodes.n_episodes, 1),
+        "wall_time_s": round(wall_s, 3),
+        "dagger_wall_time_s": conf.get("dagger", {}).get("wall_time_s", 0.0),
+        "steps_per_s": round(model.num_timesteps / max(wall_s, 1e-9), 1),
+    }
+    (run_dir / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+    (run_dir / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
+    log.info("%s: %d steps, %d episodes, success %.3f, %.1f s", conf["run_id"],
+             model.num_timesteps, episodes.n_episodes, conf["result"]["success_rate"], wall_s)
+    return RunResult(run_dir, conf["run_id"], seed, int(model.num_timesteps), episodes.n_episodes,
+                     conf["result"]["success_rate"], wall_s, conf)
+
+
+def train(cfg: TrainConfig) -> list[RunResult]:
+    """Every seed of ``cfg`` in turn."""
+    return [train_one(cfg, s) for s in cfg.seed]
+
+
+def is_done(run_dir: Path) -> bool:
+    return (Path(run_dir) / DONE_MARKER).is_file()
