@@ -15,6 +15,7 @@ extra (``pip install -e '.[ray]'``), imported only when asked for.
 from __future__ import annotations
 
 import logging
+import shlex
 import subprocess
 import sys
 import time
@@ -57,8 +58,8 @@ class SweepConfig:
     """local parallel processes (ignored with --ray-address)"""
     ray_address: str = ""
     """run on Ray: 'auto' or HOST:PORT of a running cluster (empty: local processes)"""
-    train_arg: tuple[str, ...] = ()
-    """extra kfrl-train arguments for every job, e.g. --train-arg=--net-arch=64 (one per flag)"""
+    train_args: str = ""
+    """extra kfrl-train arguments for every job as one string, e.g. --train-args='--net-arch 64 64'"""
 
     def __post_init__(self) -> None:
         bad = [a for a in self.algos if a not in ALGOS]
@@ -73,6 +74,10 @@ class SweepConfig:
             raise SweepError("seeds: give at least one seed")
         if not 1 <= self.workers <= 64:
             raise SweepError(f"workers: must be in [1, 64], got {self.workers}")
+        try:
+            shlex.split(self.train_args)
+        except ValueError as e:
+            raise SweepError(f"train_args: {e}") from None
         if self.steps < 0 or self.episodes < 0 or (self.steps == 0 and self.episodes == 0):
             raise SweepError(f"steps/episodes: give a positive budget, got {self.steps}/{self.episodes}")
 
@@ -106,7 +111,7 @@ def plan(cfg: SweepConfig) -> tuple[list[Job], list[str]]:
                 argv = ("--algo", algo, "--scenario", name, "--seed", str(seed),
                         "--steps", str(cfg.steps), "--episodes", str(cfg.episodes),
                         "--n-envs", str(cfg.n_envs), "--observation", cfg.observation,
-                        "--out", cfg.out, "--no-progress-bar", *cfg.train_arg)
+                        "--out", cfg.out, "--no-progress-bar", *shlex.split(cfg.train_args))
                 jobs.append(Job(run_id, Path(cfg.out) / run_id, argv))
     return jobs, incompatible
 

@@ -1,0 +1,103 @@
+"""kfrl-report: Tables 5.1/5.2 from episodes.csv, beside the thesis, and the plots."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from training.cli import report_main
+from training.report import ReportConfig, ReportError, moving_average, run_metrics, table_rows
+from training.thesis_results import BY_RUN, THESIS_ROWS, thesis_row
+from training.train import TrainConfig, train_one
+
+
+def fake_run(tmp_path, name, scenario, algo, goal, steps, score):
+    d = tmp_path / name
+    d.mkdir()
+    (d / "config.json").write_text(json.dumps({"scenario": scenario, "algo": algo,
+                                               "run_id": name, "seed": 0}))
+    with (d / "episodes.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["episode", "score", "goal_reached", "steps", "elapsed_s",
+                    "avg_reward_per_step", "seed"])
+        for i, (g, s, sc) in enumerate(zip(goal, steps, score, strict=True)):
+            w.writerow([i + 1, sc, g, s, 0.01 * s, sc / s, 0])
+    return d
+
+
+def test_metrics_follow_the_thesis_definitions():
+    goal = np.array([1, 0, 1, 1], dtype=float)
+    steps = np.array([100, 40, 120, 110], dtype=float)
+    score = np.array([45.0, -28.0, 44.0, 46.0])
+    ep = {"score": score, "goal_reached": goal, "steps": steps, "elapsed_s": steps * 0.01,
+          "avg_reward_per_step": score / steps}
+    m = run_metrics(ep, first=3)  # only the first three episodes count
+    assert m["total_episodes"] == 3 and m["goal_reached"] == 2
+    assert m["success_rate"] == pytest.approx(2 / 3)
+    assert m["avg_reward_per_step"] == pytest.approx(np.mean(score[:3] / steps[:3]))
+    assert m["success_x_avg_reward"] == pytest.approx(m["success_rate"] * m["avg_reward_per_step"])
+    assert m["avg_elapsed_s"] == pytest.approx(np.mean(steps[:3] * 0.01))
+
+
+def test_thesis_numbers_are_the_spec_table():
+    assert len(THESIS_ROWS) == 12
+    assert thesis_row("RSP_DG", "sac").goal_reached == 759
+    assert thesis_row("FSP_SG", "ppo").total_episodes == 984
+    assert thesis_row("RSP_DG", "td3") is None
+    for r in THESIS_ROWS:  # success = goal / episodes, up to the thesis' rounding
+        assert abs(r.goal_reached / r.total_episodes - r.success_rate) < 0.01, r.run
+    assert {r.table for r in THESIS_ROWS} == {"5.1", "5.2"}
+    assert BY_RUN["FSP_DG_DDPG"].table == "5.1"
+
+
+def test_seeds_are_averaged_with_their_spread(tmp_path):
+    a = fake_run(tmp_path, "a", "3d-RSP_DG-continuous", "sac", [1, 1, 0, 1], [10] * 4, [5.0] * 4)
+    b = fake_run(tmp_path, "b", "3d-RSP_DG-continuous", "sac", [0, 1, 0, 0], [10] * 4, [1.0] * 4)
+    c = fake_run(tmp_path, "c", "2d-FSP_SG-discrete", "dqn", [1, 1], [10, 10], [2.0, 2.0])
+    from training.report import find_runs
+
+    rows = {r["run"]: r for r in table_rows(find_runs((str(tmp_path),)), first=1000)}
+    sac = rows["RSP_DG_SAC"]
+    assert sac["seeds"] == 2 and sac["table"] == "5.2"
+    assert sac["success_rate"] == pytest.approx((0.75 + 0.25) / 2)
+    assert sac["success_rate_std"] == pytest.approx(0.25)
+    assert sac["thesis_goal_reached"] == 759
+    dqn = rows["FSP_SG_DQN"]
+    assert dqn["table"] == "5.1" and dqn["thesis_success_rate"] is None
+    assert a.exists() and b.exists() and c.exists()
+
+
+def test_moving_average_is_a_trailing_mean():
+    x = np.array([1.0, 0.0, 1.0, 1.0])
+    np.testing.assert_allclose(moving_average(x, 2), [1.0, 0.5, 0.5, 1.0])
+
+
+def test_report_on_a_tiny_run_writes_tables_and_plots(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    cfg = TrainConfig(algo="ppo", scenario="3d-RSP_DG-continuous", episodes=4, n_envs=2,
+                      dynamics="kinematic", out=str(runs), net_arch=(16, 16),
+                      progress_bar=False, tensorboard=False)
+    run_dir = train_one(cfg, seed=0).run_dir
+    (run_dir / "eval.json").write_text(json.dumps({"kind": "sb3", "omega_sweep": [
+        {"omega_rad_s": 0.45, "success_rate": 0.5}, {"omega_rad_s": 0.6, "success_rate": 0.25}]}))
+    out = tmp_path / "report"
+    assert report_main([str(runs), "--out", str(out), "--trajectories", "1"]) == 0
+    md = (out / "tables.md").read_text()
+    assert "Table 5.2" in md and "RSP_DG_PPO" in md and "726" in md  # the thesis' goal count
+    assert "Table 5.1" not in md  # no fixed-start run given
+    with (out / "tables.csv").open() as f:
+        (row,) = list(csv.DictReader(f))
+    assert float(row["total_episodes"]) == 4
+    for name in ("learning_curves.png", "speed_sweep.png",
+                 f"trajectories_{run_dir.name}.png"):
+        assert (out / name).stat().st_size > 1000, name
+    assert "wrote:" in capsys.readouterr().out
+
+
+def test_no_runs_is_an_error(tmp_path):
+    with pytest.raises(ReportError, match="run_dirs"):
+        ReportConfig()
+    assert report_main([str(tmp_path)]) == 2
