@@ -156,6 +156,7 @@ class Daemon:
         self.armed = False
         self.home_seen = False
         self.last_telemetry_s = -math.inf
+        self.connected = True
         self.pending: dict[int, Measurement] = {}
         self.phase = "preflight"
         self.commanding = False
@@ -374,6 +375,7 @@ class Daemon:
             tg.create_task(self._stream_modes(), name="modes"),
             tg.create_task(self._stream_armed(), name="armed"),
             tg.create_task(self._stream_home(), name="home"),
+            tg.create_task(self._stream_connection(), name="connection"),
             tg.create_task(self._camera(), name="camera"),
             tg.create_task(self._control_loop(), name="control"),
         ]
@@ -582,6 +584,15 @@ class Daemon:
             self.home_seen = True
             self._event("home").set()
 
+    async def _stream_connection(self) -> None:
+        # MAVSDK's connection state follows heartbeats only (3 s): this catches F2, heartbeats
+        # lost while telemetry still flows, which the telemetry-age check cannot see.
+        assert self.vehicle is not None
+        async for c in self.vehicle.connection_states():
+            if not c:
+                log.error("MAVSDK reports the autopilot disconnected (no heartbeat)")
+            self.connected = c
+
     async def _camera(self) -> None:
         src = self.cfg.camera
         if src.source == "opencv":
@@ -722,6 +733,8 @@ class Daemon:
             return "hold:offboard_not_confirmed"  # start() was acked, the mode never showed
         if now - self.last_telemetry_s > self.cfg.failsafe.link_lost_s:
             return "link_lost"
+        if not self.connected:
+            return "heartbeat_lost"
         if self.counters.miss_streak >= self.cfg.limits.max_deadline_misses:
             return "hold:deadline_misses"
         if out.done:

@@ -80,8 +80,34 @@ def test_link_loss_is_detected_and_offboard_never_resumed(tmp_path: Path, model_
         th.join(timeout=10)
         time.sleep(1.0)
         t = truth(mock)
-    assert code == daemon.EXIT_FAILSAFE and d.exit_reason == "link_lost"
+    assert code == daemon.EXIT_FAILSAFE
+    assert d.exit_reason in ("link_lost", "heartbeat_lost")  # whichever 3 s timer fires first
     finish = [r for r in flightlog.read_log(tmp_path / "log")[1] if r.get("event") == "finish"]
     assert finish[0]["t"] - dropped["t"] <= 3.5  # F1: detected within 3 s (+ one tick)
+    later = [m for m in t["mode_changes"] if m["t_s"] > dropped["t"]]
+    assert all(m["to"] != "OFFBOARD" for m in later)
+
+
+def test_heartbeat_loss_with_data_flowing_ends_the_flight(tmp_path: Path, model_paths) -> None:
+    with running_mock(tmp_path / "mock", seed=9, camera="detections") as mock:
+        cfg = config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections")
+        cfg = replace(cfg, timeouts=replace(cfg.timeouts, mode_s=2.0))
+        dropped: dict[str, float] = {}
+
+        def drop_heartbeats() -> None:
+            with MockControl(mock.control_port) as ctl:
+                wait_for(lambda: ctl.status()["mode"] == "OFFBOARD", 30.0, "offboard")
+                time.sleep(0.3)
+                dropped["t"] = ctl.status()["time_s"]
+                ctl.drop_heartbeats(True)
+
+        th = threading.Thread(target=drop_heartbeats, daemon=True)
+        th.start()
+        code, d = daemon.run(cfg, log_dir=tmp_path / "log")
+        th.join(timeout=10)
+        t = truth(mock)
+    assert code == daemon.EXIT_FAILSAFE and d.exit_reason == "heartbeat_lost"  # F2
+    finish = [r for r in flightlog.read_log(tmp_path / "log")[1] if r.get("event") == "finish"]
+    assert finish[0]["t"] - dropped["t"] <= 4.5  # MAVSDK's 3 s heartbeat timeout + a tick
     later = [m for m in t["mode_changes"] if m["t_s"] > dropped["t"]]
     assert all(m["to"] != "OFFBOARD" for m in later)
