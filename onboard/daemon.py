@@ -476,6 +476,8 @@ class Daemon:
         assert self.flightlog is not None
         self.flightlog.event(self.clock(), "finish", outcome=outcome)
         if outcome == "takeover":
+            log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
+                        self.mode)
             self._say("operator takeover: stopped commanding")
             return EXIT_TAKEOVER
         if outcome == "done":
@@ -487,6 +489,7 @@ class Daemon:
         await self._leave_offboard(action)
         if outcome in ("done", "signal"):
             return EXIT_OK
+        log.error("flight ended by failsafe: %s (vehicle mode %s)", outcome, self.mode)
         self._say(f"failsafe: {outcome}")
         return EXIT_FAILSAFE
 

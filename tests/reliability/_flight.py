@@ -1,0 +1,108 @@
+"""One daemon flight against the mock PX4 with a fault injected from a side thread, and the
+checks every fault row makes on what the mock received (setpoints) and did (modes, truth)."""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from onboard import daemon, flightlog, params
+from onboard.config import FlightConfig
+from onboard.demo import Mock
+from sitl.control import MockControl
+from tests.onboard._daemon_support import config_for, running_mock, wait_for
+
+LIMITS = params.velocity_limits(params.load_params(None))
+V_MAX_M_S = 3.0  # contract.V_MAX_M_S; the daemon refuses a config that differs
+
+
+@dataclass
+class Flight:
+    code: int
+    daemon: daemon.Daemon
+    setpoints: list[dict[str, Any]]
+    truth: dict[str, Any]
+    marks: dict[str, float] = field(default_factory=dict)  # mock times the fault thread noted
+    log_dir: Path | None = None
+
+    def records(self) -> list[dict[str, Any]]:
+        assert self.log_dir is not None
+        return flightlog.read_log(self.log_dir)[1]
+
+    def events(self, name: str) -> list[dict[str, Any]]:
+        return [r for r in self.records() if r.get("event") == name]
+
+    def modes_after(self, t_s: float) -> list[dict[str, Any]]:
+        return [m for m in self.truth["mode_changes"] if m["t_s"] > t_s]
+
+    def offboard_requests_after(self, t_s: float) -> list[dict[str, Any]]:
+        return [m for m in self.modes_after(t_s) if m["to"] == "OFFBOARD"]
+
+    @property
+    def final_mode(self) -> str:
+        return self.truth["final"]["mode"] if "final" in self.truth else self.truth["mode"]
+
+
+def wait_offboard(ctl: MockControl, timeout_s: float = 30.0) -> float:
+    """Block until the mock is in OFFBOARD; returns the mock's time then."""
+    wait_for(lambda: ctl.status()["mode"] == "OFFBOARD", timeout_s, "offboard")
+    return float(ctl.status()["time_s"])
+
+
+def fly(tmp: Path, model: Path, *, seed: int = 0,
+        fault: Callable[[Mock, MockControl, dict[str, float]], None] | None = None,
+        tweak: Callable[[FlightConfig], FlightConfig] | None = None,
+        log_dir: Path | None = None, mock_extra: list[str] | None = None,
+        settle_s: float = 0.5, **daemon_kw: Any) -> Flight:
+    """Fly the detections path with ``fault(mock, ctl, marks)`` running in a thread."""
+    log_dir = log_dir or tmp / "log"
+    with running_mock(tmp / "mock", seed=seed, camera="detections", extra=mock_extra) as mock:
+        cfg = config_for(mock, model, tmp, "udp-detections")
+        cfg = replace(cfg, timeouts=replace(cfg.timeouts, mode_s=2.0))
+        if tweak is not None:
+            cfg = tweak(cfg)
+        marks: dict[str, float] = {}
+        errors: list[BaseException] = []
+
+        def run_fault() -> None:
+            try:
+                with MockControl(mock.control_port) as ctl:
+                    assert fault is not None
+                    fault(mock, ctl, marks)
+            except BaseException as e:  # reported by the test, not lost in the thread
+                errors.append(e)
+
+        th = threading.Thread(target=run_fault, daemon=True) if fault else None
+        if th is not None:
+            th.start()
+        code, d = daemon.run(cfg, log_dir=log_dir, **daemon_kw)
+        if th is not None:
+            th.join(timeout=15)
+        if settle_s:
+            import time
+
+            time.sleep(settle_s)  # anything still in flight from the daemon arrives by now
+        with MockControl(mock.control_port) as ctl:
+            sps = ctl.setpoints()
+            truth = ctl.ground_truth()
+            truth["final"] = ctl.status()
+    assert not errors, f"fault thread failed: {errors[0]!r}"
+    return Flight(code, d, sps, truth, marks, log_dir)
+
+
+def assert_setpoints_safe(sps: list[dict[str, Any]]) -> None:
+    """Every velocity setpoint the mock received is finite and inside firmware_params."""
+    vh_max = min(V_MAX_M_S, LIMITS.xy_m_s) + 1e-6
+    for sp in sps:
+        v = (sp["vx_m_s"], sp["vy_m_s"], sp["vz_m_s"])
+        assert all(isinstance(x, int | float) and math.isfinite(x) for x in v), sp
+        assert math.hypot(v[0], v[1]) <= vh_max, sp
+        assert -LIMITS.up_m_s - 1e-6 <= v[2] <= LIMITS.down_m_s + 1e-6, sp
+
+
+def is_zero(sp: dict[str, Any]) -> bool:
+    return sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0
