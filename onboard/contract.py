@@ -27,6 +27,8 @@ Up (+x), Down (-x), Right (+y), Left (-y).
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -245,3 +247,54 @@ def metadata(scenario: Scenario) -> dict[str, str]:
         "kfrl.pos_scale_m": repr(c.pos_scale_m),
         "kfrl.vel_scale_m_s": repr(c.vel_scale_m_s),
     }
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-tick fast paths: the same arithmetic on plain floats, for the daemon's one observation per
+# tick (numpy's ~1 us per call on (1, 3) arrays is most of the cost there). Bit-identical to the
+# batched functions above (tests/onboard/test_contract.py checks it); training keeps using those.
+
+
+def observation_scalar(
+    scenario: Scenario, rel_pos_m: Sequence[float], rel_vel_m_s: Sequence[float] | None = None
+) -> np.ndarray:
+    """:func:`observation` for plain 3-sequences of floats; same float32 result, same errors."""
+    if len(rel_pos_m) != 3:
+        raise ContractError(f"rel_pos_m: expected shape (1, 3), got ({len(rel_pos_m)},)")
+    n = scenario.n_dims
+    vals = [float(rel_pos_m[i]) / POS_SCALE_M for i in range(n)]
+    if scenario.gates == "dynamic":
+        if rel_vel_m_s is None:
+            raise ContractError("rel_vel_m_s: dynamic-gate scenarios need the relative velocity")
+        if len(rel_vel_m_s) != 3:
+            raise ContractError(f"rel_vel_m_s: expected shape (1, 3), got ({len(rel_vel_m_s)},)")
+        vals.extend(float(rel_vel_m_s[i]) / VEL_SCALE_M_S for i in range(1, n))
+    if not all(math.isfinite(x) for x in vals):
+        raise ContractError("observation: non-finite input")
+    # Clip in float64, then one rounding to float32: what np.clip(...).astype(float32) does.
+    return np.array([min(max(x, -1.0), 1.0) for x in vals], dtype=np.float32)
+
+
+def action_to_velocity_scalar(
+    scenario: Scenario, action: Sequence[float], v_max_m_s: float = V_MAX_M_S
+) -> tuple[float, float, float]:
+    """:func:`action_to_velocity` for one continuous action given as ``n_dims`` floats. Discrete
+    scenarios and other lengths go through the batched function (same errors)."""
+    n = scenario.n_dims
+    if scenario.actions == "discrete" or len(action) != n:
+        v = action_to_velocity(scenario, np.asarray(action), v_max_m_s)
+        return (float(v[0]), float(v[1]), float(v[2]))
+    a = [float(x) for x in action]
+    if all(math.isfinite(x) for x in a):
+        a = [min(max(x, -1.0), 1.0) for x in a]
+    else:
+        a = [0.0] * n
+    sq = a[0] * a[0]
+    for i in range(1, n):  # np.linalg.norm(axis=1) sums the squares left to right
+        sq += a[i] * a[i]
+    norm = math.sqrt(sq)
+    out = [0.0, 0.0, 0.0]
+    if norm >= MIN_ACTION_NORM:
+        for i in range(n):
+            out[i] = a[i] / norm * v_max_m_s
+    return (out[0], out[1], out[2])

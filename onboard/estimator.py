@@ -510,6 +510,124 @@ class BatchedTracker:
         return rel_pos, rel_vel
 
 
+class ScalarCVTracker:
+    """One gate's CV filter in plain Python floats: :class:`BatchedTracker`'s arithmetic for a
+    single row, operation for operation and in the same order, so the results are bit-identical
+    (tested). For the daemon's per-tick path: with one or two gates and three axes, numpy's
+    ~1 us per call on tiny arrays costs more than the 2x2 algebra itself (~5 us here vs ~60).
+
+    State per axis: ``p``, ``v`` and P's ``ppp``, ``ppv``, ``pvv`` (lists of ``dims`` floats).
+    Before the first detection ``p`` and ``v`` are 0 and P is not propagated (the batched form
+    propagates it; either way initialisation overwrites it).
+    """
+
+    __slots__ = ("_gate", "_init_vvar", "_q", "_s0", "_sk", "cfg", "initialized",
+                 "last_accepted", "mahalanobis2", "p", "ppp", "ppv", "pvv", "rejects",
+                 "time_since_update_s", "v")
+
+    def __init__(self, cfg: TrackerConfig | None = None) -> None:
+        self.cfg = cfg or TrackerConfig()
+        self._q = float(self.cfg.accel_noise_m_s2)
+        self._s0 = float(self.cfg.meas_noise_m)
+        self._sk = float(self.cfg.meas_noise_per_m)
+        self._gate = self.cfg.gate
+        self._init_vvar = self.cfg.init_vel_std_m_s**2
+        self.reset()
+
+    def reset(self) -> None:
+        d = self.cfg.dims
+        self.p = [0.0] * d
+        self.v = [0.0] * d
+        self.ppp = [1.0] * d
+        self.ppv = [0.0] * d
+        self.pvv = [1.0] * d
+        self.initialized = False
+        self.time_since_update_s = math.inf
+        self.rejects = 0
+        self.mahalanobis2 = math.nan
+        self.last_accepted = False
+
+    def predict(self, dt_s: float) -> None:
+        dt = _check_dt(dt_s)
+        self.time_since_update_s += dt
+        if not self.initialized:
+            return
+        q = self._q
+        # The batched form's expressions, grouped exactly as numpy evaluates them.
+        c_pp = q * dt**3 / 3.0
+        c_pv = q * dt**2 / 2.0
+        c_vv = q * dt
+        two_dt = 2.0 * dt
+        dt2 = dt * dt
+        p, v, ppp, ppv, pvv = self.p, self.v, self.ppp, self.ppv, self.pvv
+        for i in range(len(p)):
+            p[i] += dt * v[i]
+            ppp[i] += two_dt * ppv[i] + dt2 * pvv[i] + c_pp
+            ppv[i] += dt * pvv[i] + c_pv
+            pvv[i] += c_vv
+
+    def update(self, z_m: tuple[float, ...] | list[float], range_m: float) -> int:
+        """Fuse one detection (world frame, ``dims`` or more values: extra ones are ignored;
+        all-NaN = no detection). Returns the ``CODE_*`` that ``BatchedTracker.update`` gives
+        this row."""
+        d = self.cfg.dims
+        z = [float(x) for x in z_m[:d]]
+        self.last_accepted = False
+        self.mahalanobis2 = math.nan
+        if all(math.isnan(x) for x in z):
+            return CODE_NONE
+        rng = float(range_m)
+        if not (math.isfinite(rng) and all(math.isfinite(x) for x in z)):
+            return CODE_NONFINITE
+        if rng < 0.0:
+            raise ValueError("range_m: must be >= 0 where a detection is given")
+        sigma = self._s0 + self._sk * rng
+        r_var = sigma * sigma  # numpy's x**2 is x*x; Python's float ** 2 may differ by an ulp
+        if not self.initialized:
+            self._start(z, r_var)
+            return CODE_INIT
+        p, ppp = self.p, self.ppp
+        y = [z[i] - p[i] for i in range(d)]
+        s = [ppp[i] + r_var for i in range(d)]
+        m2 = 0.0
+        for i in range(d):  # numpy sums the (n, d) rows left to right; so does this
+            m2 = m2 + y[i] * y[i] / s[i] if i else y[i] * y[i] / s[i]
+        self.mahalanobis2 = m2
+        if m2 > self._gate:
+            if self.rejects >= self.cfg.max_consecutive_rejects:
+                self._start(z, r_var)
+                return CODE_REINIT
+            self.rejects += 1
+            return CODE_GATED
+        v, ppv, pvv = self.v, self.ppv, self.pvv
+        for i in range(d):
+            si = s[i]
+            kp = ppp[i] / si
+            kv = ppv[i] / si
+            rs = r_var / si
+            p[i] += kp * y[i]
+            v[i] += kv * y[i]
+            pvv[i] -= kv * ppv[i]
+            ppv[i] *= rs
+            ppp[i] *= rs
+        self.rejects = 0
+        self.time_since_update_s = 0.0
+        self.last_accepted = True
+        return CODE_OK
+
+    def _start(self, z: list[float], r_var: float) -> None:
+        d = self.cfg.dims
+        self.p = list(z)
+        self.v = [0.0] * d
+        self.ppp = [r_var] * d
+        self.ppv = [0.0] * d
+        self.pvv = [self._init_vvar] * d
+        self.initialized = True
+        self.time_since_update_s = 0.0
+        self.rejects = 0
+        self.last_accepted = True
+
+
 def code_name(code: int) -> str:
     """``CODE_*`` -> the reason string of :class:`UpdateResult`."""
     return CODE_NAMES[int(code)]

@@ -41,7 +41,7 @@ import numpy as np
 from onboard import contract
 from onboard.contract import ContractError, Scenario
 from onboard.course import Course
-from onboard.estimator import CODE_NAMES, BatchedTracker, TrackerConfig
+from onboard.estimator import CODE_NAMES, ScalarCVTracker, TrackerConfig
 from onboard.safety import Safety
 
 
@@ -90,7 +90,23 @@ def nominal_centre(course: Course, gate_index: int) -> np.ndarray:
     return np.array([g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - rod])
 
 
+def _floats3(x: Any, name: str) -> list[float]:
+    """A 3-vector as plain floats (``np.asarray(x, float64).reshape(3)``'s values, ~10x faster
+    for the daemon's (3,) arrays)."""
+    if isinstance(x, np.ndarray) and x.shape == (3,):
+        return [float(v) for v in x.tolist()]
+    a = np.asarray(x, dtype=np.float64)
+    if a.size != 3:
+        raise ValueError(f"{name}: expected 3 values, got shape {a.shape}")
+    return [float(v) for v in a.reshape(3).tolist()]
+
+
 class Pipeline:
+    """Per-tick work in plain Python floats (one :class:`ScalarCVTracker` per gate, the contract's
+    scalar paths): with two gates and three axes numpy's per-call overhead was most of the tick.
+    The arithmetic is the batched one's, operation for operation (``tests/onboard/
+    test_pipeline.py`` checks the setpoints bit for bit against the numpy formulation)."""
+
     def __init__(
         self,
         course: Course,
@@ -107,24 +123,23 @@ class Pipeline:
         self.safety = safety
         self.v_max_m_s = v_max_m_s
         self.fly_through_s = fly_through_s
-        self._last_command: np.ndarray | None = None
+        self._last_command: tuple[float, float, float] | None = None
         self._done_since_s: float | None = None
         self.n_gates = len(course.gates)
-        self.tracker = BatchedTracker(
-            self.n_gates,
-            tracker_cfg
-            or TrackerConfig(
-                dims=scenario.n_dims,
-                meas_noise_m=max(course.detection_noise_m, 1e-3),
-                meas_noise_per_m=course.detection_noise_per_m,
-                max_coast_s=1e4,  # the safety layer owns detection-age decisions
-            ),
+        self.tracker_cfg = tracker_cfg or TrackerConfig(
+            dims=scenario.n_dims,
+            meas_noise_m=max(course.detection_noise_m, 1e-3),
+            meas_noise_per_m=course.detection_noise_per_m,
+            max_coast_s=1e4,  # the safety layer owns detection-age decisions
         )
-        self.gate_x_m = np.array([g.x_m for g in course.gates])
+        self.trackers = [ScalarCVTracker(self.tracker_cfg) for _ in range(self.n_gates)]
+        self.gate_x_m = [float(g.x_m) for g in course.gates]
+        self._nominal = [[float(c) for c in nominal_centre(course, k)]
+                         for k in range(self.n_gates)]
         self.target = 0
         self.target_since_s: float | None = None
         self.tracker_time_s: float | None = None
-        self._nan_row = np.full((self.n_gates, 3), math.nan)
+        self._nan_est = [math.nan] * self.tracker_cfg.dims
 
     # -- trackers -----------------------------------------------------------------------------
     def _advance(self, t_s: float) -> None:
@@ -133,12 +148,13 @@ class Pipeline:
             return
         dt = t_s - self.tracker_time_s
         if dt > 0.0:
-            self.tracker.predict(dt)
+            for tr in self.trackers:
+                tr.predict(dt)
             self.tracker_time_s = t_s
 
     def _fuse(self, measurements: list[Measurement]) -> list[str]:
-        """Fuse measurements in capture order; one tracker update per frame (same capture
-        time), since one batched update costs the same for one gate as for all."""
+        """Fuse measurements in capture order, one frame (same capture time) at a time: each
+        gate takes the frame's last measurement of it, every measurement gets its gate's code."""
         codes: list[str] = []
         frames: dict[float, list[Measurement]] = {}
         for m in sorted(measurements, key=lambda m: m.capture_s):
@@ -146,32 +162,50 @@ class Pipeline:
                 codes.append("bad_index")
                 continue
             frames.setdefault(m.capture_s, []).append(m)
+        d = self.tracker_cfg.dims
         for capture_s, ms in frames.items():
             self._advance(capture_s)
-            z = self._nan_row.copy()
-            rng = np.zeros(self.n_gates)
+            row: dict[int, tuple[list[float], float]] = {}
             for m in ms:
-                z[m.gate_index] = m.z_world_m
-                rng[m.gate_index] = m.range_m if math.isfinite(m.range_m) else math.inf
-            out = self.tracker.update(z, rng)
-            codes.extend(CODE_NAMES[int(out[m.gate_index])] for m in ms)
+                rng = float(m.range_m)
+                row[m.gate_index] = ([float(x) for x in m.z_world_m],
+                                     rng if math.isfinite(rng) else math.inf)
+            # A negative range refuses the whole frame before any filter changes, as the
+            # batched update did.
+            for z, rng in row.values():
+                if rng < 0.0 and all(math.isfinite(x) for x in z[:d]):
+                    raise ValueError("range_m: must be >= 0 where a detection is given")
+            got = {k: self.trackers[k].update(z, rng) for k, (z, rng) in row.items()}
+            codes.extend(CODE_NAMES[got[m.gate_index]] for m in ms)
         return codes
 
     def has_track(self, gate_index: int = 0) -> bool:
-        return bool(self.tracker.initialized[gate_index])
+        return self.trackers[gate_index].initialized
 
     # -- target -------------------------------------------------------------------------------
-    def _select_target(self, t_s: float, pos: np.ndarray) -> list[int]:
-        passed = []
+    def _near(self, k: int, pos: list[float]) -> bool:
+        tr = self.trackers[k]
+        if not tr.initialized:
+            return False
         d = self.scenario.n_dims
         r = self.course.reach_radius_m
+        d2 = 0.0
+        for i in range(d):
+            e = tr.p[i] - pos[i]
+            d2 += e * e
+        r2 = r * r
+        if abs(d2 - r2) > 1e-9 * max(d2, r2):
+            return d2 <= r2
+        # On the boundary: the previous formulation's exact rounding (a BLAS dot), so a
+        # replayed flight switches target at the very same tick.
+        diff = np.array(tr.p[:d]) - np.array(pos[:d])
+        return float(np.linalg.norm(diff)) <= r
+
+    def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
+        passed = []
         while self.target < self.n_gates:
             k = self.target
-            crossed = pos[0] >= self.gate_x_m[k]
-            near = bool(self.tracker.initialized[k]) and float(
-                np.linalg.norm(self.tracker.p[k, :d] - pos[:d])
-            ) <= r
-            if not (crossed or near):
+            if not (pos[0] >= self.gate_x_m[k] or self._near(k, pos)):
                 break
             passed.append(k)
             self.target += 1
@@ -180,28 +214,32 @@ class Pipeline:
             self.target_since_s = t_s
         return passed
 
-    def _relative(self, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """The target's ``relative_prediction`` (see ``BatchedTracker.relative_prediction``),
-        computed for the target row only: the batched call costs ~50 us for all rows, this ~5.
-        Same formula (tau = |p - drone| / v_max over the tracked axes); a test checks both agree.
-        """
+    def _relative(self, pos: list[float], vel: list[float]
+                  ) -> tuple[list[float], list[float], float]:
+        """The target's ``relative_prediction`` (see ``BatchedTracker.relative_prediction``):
+        tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12."""
         k = self.target
-        if self.tracker.initialized[k]:
+        tr = self.trackers[k]
+        if tr.initialized:
             d = self.scenario.n_dims
-            p = self.tracker.p[k]
-            v = self.tracker.v[k]
-            dist = math.sqrt(sum((float(p[i]) - float(pos[i])) ** 2 for i in range(d)))
+            p, v = tr.p, tr.v
+            dist = math.sqrt(sum((p[i] - pos[i]) ** 2 for i in range(d)))
             tau = dist / self.v_max_m_s
-            rel_pos = np.zeros(3)
-            rel_vel = np.zeros(3)
+            rel_pos = [0.0, 0.0, 0.0]
+            rel_vel = [0.0, 0.0, 0.0]
             for i in range(d):
-                rel_pos[i] = (float(p[i]) + tau * float(v[i])) - float(pos[i])
-                rel_vel[i] = float(v[i]) - float(vel[i])
-            return rel_pos, rel_vel, float(self.tracker.time_since_update_s[k])
-        rel = nominal_centre(self.course, k) - pos
+                rel_pos[i] = (p[i] + tau * v[i]) - pos[i]
+                rel_vel[i] = v[i] - vel[i]
+            return rel_pos, rel_vel, tr.time_since_update_s
+        c = self._nominal[k]
+        rel = [c[0] - pos[0], c[1] - pos[1], c[2] - pos[2]]
         if self.scenario.n_dims == 2:
             rel[2] = 0.0
-        return rel, -vel, math.inf
+        return rel, [-vel[0], -vel[1], -vel[2]], math.inf
+
+    def gate_estimates(self) -> list[list[float]]:
+        """Tracker position per gate (``dims`` values; NaN rows: never seen)."""
+        return [list(tr.p) if tr.initialized else list(self._nan_est) for tr in self.trackers]
 
     # -- the tick -----------------------------------------------------------------------------
     def begin_flight(self) -> None:
@@ -216,15 +254,13 @@ class Pipeline:
         measurements: list[Measurement],
     ) -> TickOutput:
         t0 = time.perf_counter_ns()
-        pos = np.asarray(drone_pos_m, dtype=np.float64).reshape(3)
-        vel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(3)
-        codes = self._fuse(measurements)
+        pos = _floats3(drone_pos_m, "drone_pos_m")
+        vel = _floats3(drone_vel_m_s, "drone_vel_m_s")
+        codes = self._fuse(measurements) if measurements else []
         self._advance(t_s)
         t1 = time.perf_counter_ns()
-        passed = self._select_target(t_s, pos) if np.all(np.isfinite(pos)) else []
-        est = self.tracker.p.copy()
-        est[~self.tracker.initialized] = math.nan
-        gate_est = [[float(x) for x in row] for row in est]
+        passed = self._select_target(t_s, pos) if all(map(math.isfinite, pos)) else []
+        gate_est = self.gate_estimates()
         if self.target >= self.n_gates:
             return self._after_last_gate(t_s, pos, vel, passed, codes, gate_est, (t1 - t0) / 1e3)
         rel_pos, rel_vel, age = self._relative(pos, vel)
@@ -232,33 +268,39 @@ class Pipeline:
             assert self.target_since_s is not None
             age = t_s - self.target_since_s
         obs_l = act_l = None
-        command: np.ndarray | None = None
+        command: tuple[float, float, float] | None = None
         try:
-            obs = contract.observation(self.scenario, rel_pos, rel_vel)
+            obs = contract.observation_scalar(self.scenario, rel_pos, rel_vel)
         except ContractError:
             obs = None
         t2 = time.perf_counter_ns()
         if obs is not None:
             action = self.policy.act(obs)
-            a = np.atleast_1d(np.asarray(action, dtype=np.float64))
-            obs_l = [float(x) for x in obs]
-            act_l = [float(x) for x in a]
-            if np.all(np.isfinite(a)):
-                command = contract.action_to_velocity(self.scenario, action, self.v_max_m_s)
+            if isinstance(action, np.ndarray) and action.ndim == 1:
+                act_l = [float(x) for x in action.tolist()]
             else:
-                command = np.full(3, math.nan)
+                act_l = [float(x) for x in np.atleast_1d(np.asarray(action, dtype=np.float64))]
+            obs_l = [float(x) for x in obs.tolist()]
+            if all(map(math.isfinite, act_l)):
+                if isinstance(action, int | np.integer):
+                    command = contract.action_to_velocity_scalar(self.scenario, [action],
+                                                                 self.v_max_m_s)
+                else:
+                    command = contract.action_to_velocity_scalar(self.scenario, act_l,
+                                                                 self.v_max_m_s)
+            else:
+                command = (math.nan, math.nan, math.nan)
         t3 = time.perf_counter_ns()
         d = self.safety.decide(command, pos, vel, age)
         if not d.hold and d.velocity_m_s != (0.0, 0.0, 0.0):
-            self._last_command = np.array(d.velocity_m_s)
+            self._last_command = d.velocity_m_s
         t4 = time.perf_counter_ns()
         lat = {"tracker": (t1 - t0) / 1e3, "policy": (t3 - t2) / 1e3, "safety": (t4 - t3) / 1e3,
                "total": (t4 - t0) / 1e3}
         return TickOutput(d.velocity_m_s, d.hold, d.reason, d.coasting, self.target, False, passed,
                           obs_l, act_l, age, codes, gate_est, lat)
 
-
-    def _after_last_gate(self, t_s: float, pos: np.ndarray, vel: np.ndarray, passed: list[int],
+    def _after_last_gate(self, t_s: float, pos: list[float], vel: list[float], passed: list[int],
                          codes: list[str], gate_est: list[list[float]],
                          tracker_us: float) -> TickOutput:
         """Keep the last command for ``fly_through_s``: the target switch may happen up to

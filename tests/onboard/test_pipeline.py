@@ -9,9 +9,11 @@ import pytest
 
 from onboard import contract
 from onboard.course import load_course
+from onboard.estimator import BatchedTracker
 from onboard.params import VelocityLimits
 from onboard.pipeline import Measurement, Pipeline, PoseHistory, nominal_centre
 from onboard.safety import Safety, SafetyConfig
+from tests.onboard._pipeline_reference import ReferencePipeline
 
 COURSE = load_course(None)
 SC = contract.Scenario("3d", "dynamic", "random", "continuous")
@@ -58,17 +60,120 @@ def test_flies_towards_the_detected_gate() -> None:
 
 def test_fast_relative_matches_the_tracker_api() -> None:
     p = _pipeline()
+    ref = BatchedTracker(2, p.tracker_cfg)
     t = 0.0
     for k in range(20):
         t = 0.05 * k
         z = (8.0, 0.5 * math.sin(t), -2.5 + 0.1 * t)
-        p.tick(t, np.array([0.1 * k, 0.0, -2.5]), np.array([1.0, 0.2, 0.0]),
-               [_meas(0, t - 0.01, z), _meas(1, t - 0.01, (16.0, 0.0, -2.4))])
+        ms = [_meas(0, t - 0.01, z), _meas(1, t - 0.01, (16.0, 0.0, -2.4))]
+        p.tick(t, np.array([0.1 * k, 0.0, -2.5]), np.array([1.0, 0.2, 0.0]), ms)
+        if k:
+            ref.predict(0.04)
+        ref.update(np.array([z, (16.0, 0.0, -2.4)]), np.full(2, 8.0))
+        ref.predict(0.01)
     drone, vel = np.array([2.0, 0.1, -2.4]), np.array([1.0, 0.2, -0.1])
-    fast_pos, fast_vel, _ = p._relative(drone, vel)
-    rp, rv = p.tracker.relative_prediction(np.tile(drone, (2, 1)), np.tile(vel, (2, 1)), 3.0)
+    fast_pos, fast_vel, _ = p._relative(drone.tolist(), vel.tolist())
+    rp, rv = ref.relative_prediction(np.tile(drone, (2, 1)), np.tile(vel, (2, 1)), 3.0)
     np.testing.assert_allclose(fast_pos, rp[0], atol=1e-12)
     np.testing.assert_allclose(fast_vel, rv[0], atol=1e-12)
+
+
+class RandomPolicy:
+    """Deterministic in the observation (both pipelines must see the same obs to agree), with
+    an occasional NaN action and a stop."""
+
+    def __init__(self, act_dim: int, discrete: bool = False) -> None:
+        self.w = np.random.default_rng(5).standard_normal((act_dim, 5)).astype(np.float32)
+        self.discrete = discrete
+
+    def act(self, obs: np.ndarray):
+        x = np.zeros(5, dtype=np.float32)
+        x[: obs.shape[0]] = obs
+        a = np.tanh(self.w[:, : obs.shape[0]] @ obs + 0.3).astype(np.float32)
+        if self.discrete:
+            return int(np.argmax(a))
+        h = int(abs(float(obs.sum())) * 1e6) % 50
+        if h == 0:
+            a[:] = np.nan
+        elif h == 1:
+            a[:] = 0.0
+        return a
+
+
+def _random_measurements(rng: np.random.Generator, t: float, last_t: float,
+                         pos: np.ndarray) -> list[Measurement]:
+    ms = []
+    for _frame in range(int(rng.integers(0, 3))):
+        cap = float(rng.uniform(last_t - 0.08, t))  # some older than the trackers' clock
+        for gi in range(2):
+            u = rng.uniform()
+            if u < 0.2:
+                continue
+            c = np.array([8.0 * (gi + 1), 0.8 * math.sin(0.9 * cap + gi), -2.5])
+            z = c + 0.03 * rng.standard_normal(3)
+            rng_m = float(np.linalg.norm(c - pos))
+            if u < 0.25:
+                z = z + rng.normal(0.0, 4.0, 3)  # outlier
+            elif u < 0.27:
+                z[1] = math.nan
+            elif u < 0.29:
+                rng_m = math.nan
+            elif u < 0.3:
+                gi = 5  # bad index
+            ms.append(Measurement(gi, cap, (float(z[0]), float(z[1]), float(z[2])), rng_m))
+            if u > 0.97:  # the same gate twice in one frame: the last one counts
+                ms.append(Measurement(gi, cap, (float(z[0]) + 0.01, float(z[1]), float(z[2])),
+                                      rng_m))
+    rng.shuffle(ms)
+    return ms
+
+
+def _same(a, b) -> bool:
+    return np.array_equal(np.asarray(a, dtype=float), np.asarray(b, dtype=float), equal_nan=True)
+
+
+@pytest.mark.parametrize("scenario", ["3d-RSP_DG-continuous", "3d-FSP_SG-continuous",
+                                      "2d-RSP_DG-continuous", "2d-RSP_DG-discrete"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pipeline_is_bit_identical_to_the_numpy_reference(scenario: str, seed: int) -> None:
+    """The plain-float pipeline against the numpy formulation it replaced: every output of
+    every tick equal (velocities bit for bit), so old flight logs still replay exactly."""
+    sc = contract.Scenario.from_name(scenario)
+    lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
+    pipes = [cls(COURSE, sc, RandomPolicy(sc.act_dim, sc.actions == "discrete"),
+                 Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), None, 3.0, 0.3)
+             for cls in (Pipeline, ReferencePipeline)]
+    rng = np.random.default_rng(seed)
+    t, last_t = 10.0, 10.0
+    reasons: set[str] = set()
+    codes: set[str] = set()
+    for k in range(700):
+        t += float(rng.choice([0.05, rng.uniform(0.0, 0.12)]))
+        pos = np.array([-1.0 + 0.03 * (k % 600), 0.5 * math.sin(0.01 * k), -2.5])
+        pos = pos + 0.05 * rng.standard_normal(3)
+        vel = np.array([1.5, 0.1, 0.0]) + 0.1 * rng.standard_normal(3)
+        if rng.uniform() < 0.01:
+            pos[1] = math.nan
+        ms = _random_measurements(rng, t, last_t, pos)
+        last_t = t
+        if k == 600:
+            for p in pipes:  # a second flight on the same pipelines
+                p.begin_flight()
+        fast, ref = (p.tick(t, pos, vel, ms) for p in pipes)
+        assert fast.velocity_m_s == ref.velocity_m_s, k
+        assert (fast.hold, fast.reason, fast.coasting, fast.target, fast.done, fast.passed,
+                fast.codes) == (ref.hold, ref.reason, ref.coasting, ref.target, ref.done,
+                                ref.passed, ref.codes), k
+        assert _same(fast.detection_age_s, ref.detection_age_s)
+        assert fast.obs == ref.obs
+        assert (fast.action is None) == (ref.action is None)
+        assert fast.action is None or _same(fast.action, ref.action)
+        assert _same(fast.gate_est_m, ref.gate_est_m)
+        reasons.add(fast.reason)
+        codes.update(fast.codes)
+    # the flights went through the branches that matter
+    assert {"coasting", "done", "fly_through", "state_nonfinite"} <= reasons
+    assert {"init", "ok", "gated", "nonfinite", "bad_index"} <= codes
 
 
 def test_target_switches_when_the_drone_crosses_the_gate_plane() -> None:
