@@ -1,0 +1,46 @@
+"""F3: the control loop stalls (the event loop blocked for 1 s, the process alive): the watchdog
+thread zeroes the velocity within two control periods, then Hold, while the loop is still stuck.
+
+The daemon runs in this process (``Faults.stall_at_s``, the hook behind ``--fault-stall-at-s``);
+``tests/onboard/test_daemon_process.py`` runs the same fault through the CLI process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from onboard import daemon
+from onboard.contract import DT_S
+from onboard.daemon import Faults
+
+from ._flight import assert_setpoints_safe, fly, is_zero
+
+pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
+
+STALL_S = 1.0
+POLL_AND_DELIVERY_S = 0.01 + 0.02  # watchdog poll + loopback delivery and the mock's receive
+
+
+def test_F03_control_loop_stall(tmp_path: Path, model_paths, caplog) -> None:
+    f = fly(tmp_path, model_paths["pursuit"], seed=6,
+            faults=Faults(stall_at_s=1.5, stall_for_s=STALL_S))
+    assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "watchdog"
+    stall = f.events("fault_stall")[0]
+    last_kick = stall["t"]  # the stalled tick kicked the watchdog at its start, then blocked
+    limit_s = f.daemon.watchdog.limit_s
+    assert limit_s == pytest.approx(2 * DT_S)
+    during = [sp for sp in f.setpoints if last_kick < sp["t_s"] < last_kick + STALL_S]
+    zero = [sp for sp in during if is_zero(sp)]
+    assert zero, "no zero setpoint during the stall"
+    t_zero = zero[0]["t_s"]
+    assert limit_s <= t_zero - last_kick <= limit_s + POLL_AND_DELIVERY_S
+    # MAVSDK's own re-send of the stale command: never non-zero past the watchdog limit.
+    stale = [sp for sp in during if not is_zero(sp)]
+    assert all(sp["t_s"] - last_kick <= limit_s + POLL_AND_DELIVERY_S for sp in stale), stale
+    assert all(is_zero(sp) for sp in during if sp["t_s"] >= t_zero)
+    hold = [m for m in f.modes_after(last_kick) if m["to"] == "HOLD"]
+    assert hold and hold[0]["t_s"] < last_kick + STALL_S  # Hold while the loop was still blocked
+    assert not f.offboard_requests_after(last_kick)
+    assert_setpoints_safe(f.setpoints)
+    assert "watchdog: control loop stale" in caplog.text

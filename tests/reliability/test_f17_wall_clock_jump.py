@@ -1,0 +1,82 @@
+"""F17: the wall clock jumps an hour forward, then two back, mid-flight: every deadline
+(control tick, watchdog, link-loss, detection age) is on the monotonic clock, so nothing fires
+early or late."""
+
+from __future__ import annotations
+
+import ast
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard import daemon
+from onboard.contract import DT_S
+from onboard.watchdog import Watchdog
+
+from ._flight import assert_setpoints_safe, fly, wait_offboard
+
+pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
+
+ONBOARD = Path(__file__).resolve().parents[2] / "onboard"
+
+
+def test_F17_wall_clock_jump(tmp_path: Path, model_paths, monkeypatch) -> None:
+    real_time = time.time
+    offset = {"s": 0.0}
+    monkeypatch.setattr(time, "time", lambda: real_time() + offset["s"])
+
+    def jump(_mock, ctl, marks) -> None:
+        wait_offboard(ctl)
+        time.sleep(0.5)
+        marks["fwd"] = ctl.status()["time_s"]
+        offset["s"] = 3600.0
+        time.sleep(1.0)
+        marks["back"] = ctl.status()["time_s"]
+        offset["s"] = -3600.0
+
+    f = fly(tmp_path, model_paths["pursuit"], seed=4, fault=jump)
+    assert f.code == daemon.EXIT_OK and f.daemon.exit_reason == "done"
+    assert not f.daemon.watchdog.tripped
+    assert f.daemon.counters.deadline_misses <= 3
+    ticks = [r["t"] for r in f.records() if r.get("kind") == "tick" and r["phase"] == "fly"]
+    iv = np.diff(ticks)
+    assert iv.min() > 0.5 * DT_S and iv.max() < 2.0 * DT_S  # no burst, no long sleep
+    assert ticks[0] < f.marks["fwd"] and ticks[-1] > f.marks["back"]
+    assert_setpoints_safe(f.setpoints)
+
+
+def test_F17_watchdog_ignores_wall_clock(monkeypatch) -> None:
+    """A watchdog kicked every 10 ms never trips however the wall clock moves, and trips on
+    its (monotonic) clock once the kicks stop."""
+    tripped: list[float] = []
+    w = Watchdog(0.05, lambda: tripped.append(time.monotonic())).start()
+    w.arm()
+    real_time = time.time
+    try:
+        for k in range(30):
+            monkeypatch.setattr(time, "time", lambda k=k: real_time() + (-1) ** k * 7200.0)
+            w.kick()
+            time.sleep(0.01)
+        assert not tripped
+        t_last = time.monotonic()
+        w.kick()
+        deadline = time.monotonic() + 1.0
+        while not tripped and time.monotonic() < deadline:
+            time.sleep(0.005)
+    finally:
+        w.stop()
+    assert tripped and 0.05 <= tripped[0] - t_last <= 0.05 + 0.04
+
+
+def test_F17_no_wall_clock_in_onboard_deadlines() -> None:
+    """Only the log directory's name may use the wall clock (``time.strftime``)."""
+    offenders = []
+    for path in sorted(ONBOARD.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
+                    and node.value.id in ("time", "datetime")
+                    and node.attr in ("time", "time_ns", "now", "utcnow")):
+                offenders.append(f"{path.name}:{node.lineno} {node.value.id}.{node.attr}")
+    assert not offenders, offenders
