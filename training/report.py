@@ -163,7 +163,7 @@ def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
                 "| run | scenario | seeds | episodes | goal reached | avg elapsed (s) | "
                 "avg reward/step | success | success x reward | thesis: goal | thesis: elapsed |"
                 " thesis: reward/step | thesis: success | thesis: success x reward |",
-                "|" + "---|" * 15]
+                "|" + "---|" * 14]
         for r in sel:
             out.append("| " + " | ".join([
                 r["run"], r["scenario"], str(r["seeds"]),

@@ -432,8 +432,9 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
     return conf, hp
 
 
-def train_one(cfg: TrainConfig, seed: int) -> RunResult:
-    """Train one seed; returns after writing model.zip, episodes.csv, config.json and ``done``."""
+def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) -> RunResult:
+    """Train one seed; returns after writing model.zip, episodes.csv, config.json and ``done``.
+    ``extra_callbacks`` (SB3 callbacks) run after the episode logger (benchmarks stop early)."""
     import torch
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecNormalize
@@ -464,7 +465,7 @@ def train_one(cfg: TrainConfig, seed: int) -> RunResult:
         model.save(run_dir / "model_dagger.zip")
     episodes = EpisodeLogger(run_dir / "episodes.csv", seed,
                              max_episodes=0 if cfg.steps else cfg.episodes_budget())
-    callbacks: list[Any] = [episodes]
+    callbacks: list[Any] = [episodes, *extra_callbacks]
     if cfg.checkpoint_every:
         callbacks.append(CheckpointCallback(max(1, cfg.checkpoint_every // cfg.n_envs),
                                             str(run_dir / "checkpoints"), name_prefix="model"))

@@ -1,0 +1,128 @@
+"""Wall time to 95 % held-out success on random-start dynamic gates (3d-RSP_DG-continuous).
+
+    nice -n 10 .venv/bin/python -m tests.benchmarks.train_speed [--algos sac ppo] [--budget 3e6]
+
+Each algorithm trains with one torch thread; every ``--eval-every`` environment steps the
+deterministic policy flies ``--eval-episodes`` held-out episodes (seeds 10**6 + k, disjoint from
+training) and training stops once the success rate reaches ``--target``. Printed beside the
+thesis' per-episode elapsed times for RSP_DG (Table 5.2), with our own mean wall time per
+training episode. ``--dagger-steps`` gives the warm start from the scripted oracle
+(training/pretrain.py) before RL; its time is included in the wall time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from typing import Any
+
+from stable_baselines3.common.callbacks import BaseCallback
+
+from onboard.contract import Scenario
+from training.evaluate import EVAL_SEED_BASE, run_episodes, summarise
+from training.report import read_episodes
+from training.thesis_results import thesis_row
+from training.train import TrainConfig, train_one
+
+SCENARIO = "3d-RSP_DG-continuous"
+
+#: The settings each algorithm is timed with (small networks, 16 vectorised copies).
+ALGO_ARGS: dict[str, dict[str, Any]] = {
+    "ppo": {"n_envs": 16, "net_arch": (64, 64), "hparam": (
+        "n_steps=256", "batch_size=1024", "n_epochs=10", "learning_rate=1e-4", "clip_range=0.1",
+        "gae_lambda=0.95", "ent_coef=0.0", "target_kl=0.02", "clip_range_vf=null",
+        'policy_kwargs={"log_std_init": -1.5}')},
+    "sac": {"n_envs": 8, "net_arch": (64, 64), "hparam": (
+        "learning_rate=1e-3", "buffer_size=300000", "batch_size=256", "tau=0.005",
+        "gradient_steps=2", "learning_starts=2000")},
+}
+
+
+class StopAtSuccess(BaseCallback):
+    """Held-out evaluation every ``every`` steps; stops training at ``target`` success."""
+
+    def __init__(self, every: int, episodes: int, target: float, env_kwargs: dict[str, Any],
+                 t0: float) -> None:
+        super().__init__()
+        self.every, self.episodes, self.target = every, episodes, target
+        self.env_kwargs, self.t0 = env_kwargs, t0
+        self.next_eval = every
+        self.history: list[tuple[int, float, float]] = []  # (steps, wall s, success)
+        self.reached: tuple[int, float, float] | None = None
+
+    def _evaluate(self) -> bool:
+        def act(obs):
+            return self.model.predict(obs, deterministic=True)[0]
+
+        eval_t0 = time.perf_counter()
+        ep = run_episodes(act, Scenario.from_name(SCENARIO), self.env_kwargs, self.episodes,
+                          EVAL_SEED_BASE)
+        # The evaluation's own time is not training time: shift the clock by it.
+        self.t0 += time.perf_counter() - eval_t0
+        success = summarise(ep, 2)["success_rate"]
+        row = (self.num_timesteps, time.perf_counter() - self.t0, success)
+        self.history.append(row)
+        print(f"  {self.num_timesteps:>9d} steps {row[1]:7.1f} s  held-out success {success:.3f}",
+              flush=True)
+        if success >= self.target:
+            self.reached = row
+            return False
+        return True
+
+    def _on_training_start(self) -> None:
+        # A warm-started actor may already be good enough: look before the first RL step.
+        self._keep_going = self._evaluate()
+
+    def _on_step(self) -> bool:
+        if not self._keep_going:
+            return False
+        if self.num_timesteps >= self.next_eval:
+            self.next_eval += self.every
+            return self._evaluate()
+        return True
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--algos", nargs="+", default=["sac", "ppo"], choices=sorted(ALGO_ARGS))
+    p.add_argument("--budget", type=float, default=3e6, help="max environment steps per algo")
+    p.add_argument("--eval-every", type=int, default=250_000)
+    p.add_argument("--eval-episodes", type=int, default=200)
+    p.add_argument("--target", type=float, default=0.95)
+    p.add_argument("--dagger-steps", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+
+    rows = []
+    with tempfile.TemporaryDirectory() as out:
+        for algo in args.algos:
+            print(f"{algo}:", flush=True)
+            cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
+                              progress_bar=False, tensorboard=False, seed=(args.seed,),
+                              dagger_steps=args.dagger_steps, **ALGO_ARGS[algo])
+            t0 = time.perf_counter()
+            env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
+                          "dynamics": "px4", "randomise": True}
+            cb = StopAtSuccess(args.eval_every, args.eval_episodes, args.target, env_kwargs, t0)
+            res = train_one(cfg, args.seed, extra_callbacks=[cb])
+            ep = read_episodes(res.run_dir / "episodes.csv")
+            per_episode_s = float(ep["elapsed_s"].mean()) if len(ep["elapsed_s"]) else float("nan")
+            best = max((h[2] for h in cb.history), default=float("nan"))
+            rows.append((algo, cb.reached, res.total_timesteps, res.wall_time_s, best,
+                         per_episode_s, thesis_row("RSP_DG", algo)))
+
+    print()
+    print(f"| algo | warm start | steps to {args.target:.0%} | wall s to {args.target:.0%} | "
+          "best held-out | our s / training episode | thesis avg elapsed / episode |")
+    print("|---|---|---|---|---|---|---|")
+    for algo, reached, steps, wall, best, per_ep, th in rows:
+        warm = f"DAgger {args.dagger_steps}" if args.dagger_steps else "none"
+        got = (f"{reached[0]} | {reached[1]:.1f}" if reached
+               else f"not reached in {steps} | ({wall:.1f} s run)")
+        print(f"| {algo} | {warm} | {got} | {best:.3f} | {per_ep:.3f} | "
+              f"{th.avg_elapsed if th else '-'} |")
+
+
+if __name__ == "__main__":
+    main()
