@@ -98,6 +98,9 @@ class Faults:
 class Counters:
     frames: int = 0
     bad_datagrams: int = 0
+    datagrams_received: int = 0
+    datagrams_superseded: int = 0  # replaced by a newer one before it was parsed
+    bad_by_reason: dict[str, int] = field(default_factory=dict)  # WireError.reason: a fixed set
     detections: int = 0
     ticks: int = 0
     deadline_misses: int = 0
@@ -118,14 +121,18 @@ def _bounded_append(lst: list[float], v: float, limit: int = 200_000) -> None:
 class _LatestDatagram(asyncio.DatagramProtocol):
     """Keeps only the newest datagram (a stale frame is worth nothing: no growing queue)."""
 
-    def __init__(self, clock: Callable[[], float]) -> None:
+    def __init__(self, clock: Callable[[], float], counters: Counters | None = None) -> None:
         self.latest: tuple[bytes, float] | None = None
         self.event = asyncio.Event()
         self.received = 0
         self._clock = clock
+        self._counters = counters if counters is not None else Counters()
 
     def datagram_received(self, data: bytes, addr: Any) -> None:
         self.received += 1
+        self._counters.datagrams_received += 1
+        if self.latest is not None:
+            self._counters.datagrams_superseded += 1  # a flood cannot queue up: counted, gone
         self.latest = (data, self._clock())
         self.event.set()
 
@@ -603,7 +610,7 @@ class Daemon:
             return
         loop = asyncio.get_running_loop()
         transport, proto = await loop.create_datagram_endpoint(
-            lambda: _LatestDatagram(self.clock), local_addr=(src.bind, src.port))
+            lambda: _LatestDatagram(self.clock, self.counters), local_addr=(src.bind, src.port))
         try:
             while True:
                 await proto.event.wait()
@@ -632,6 +639,8 @@ class Daemon:
                 found = [(d.gate_index, d.centre_cam_m) for d in dmsg.detections]
         except WireError as e:
             self.counters.bad_datagrams += 1
+            br = self.counters.bad_by_reason
+            br[e.reason] = br.get(e.reason, 0) + 1
             log.debug("datagram dropped: %s", e)
             return
         self.counters.frames += 1
@@ -818,6 +827,9 @@ class Daemon:
             "n_gates": len(self.course.gates) if hasattr(self, "course") else None,
             "ticks": c.ticks, "setpoints": c.setpoints, "frames": c.frames,
             "detections": c.detections, "bad_datagrams": c.bad_datagrams,
+            "datagrams_received": c.datagrams_received,
+            "datagrams_superseded": c.datagrams_superseded,
+            "bad_by_reason": dict(c.bad_by_reason),
             "deadline_misses": c.deadline_misses, "coasting_ticks": c.coasting_ticks,
             "nonfinite_actions": self.pipeline.safety.nonfinite_total
             if hasattr(self, "pipeline") else 0,

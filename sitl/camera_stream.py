@@ -52,6 +52,10 @@ class CameraStreamer:
         self.render_s_total = 0.0
         self._rng = np.random.default_rng(seed + 1)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        if host.startswith("127."):
+            # An unbound sender gets 0.0.0.0:ephemeral on its first send and would accept
+            # datagrams from any interface (F20): to a loopback receiver, send from loopback.
+            self._sock.bind((host, 0))
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="mock-camera", daemon=True)
 

@@ -58,14 +58,14 @@ def fly(tmp: Path, model: Path, *, seed: int = 0,
         tweak: Callable[[FlightConfig], FlightConfig] | None = None,
         log_dir: Path | None = None, mock_extra: list[str] | None = None,
         settle_s: float = 0.5, camera: str = "detections",
-        before: Callable[[MockControl], None] | None = None, **daemon_kw: Any) -> Flight:
+        before: Callable[[Mock, MockControl], None] | None = None, **daemon_kw: Any) -> Flight:
     """Fly the detections path with ``fault(mock, ctl, marks)`` running in a thread
-    (``before(ctl)`` runs first, synchronously: faults that must be there at connect)."""
+    (``before(mock, ctl)`` runs first, synchronously: faults that must be there at connect)."""
     log_dir = log_dir or tmp / "log"
     with running_mock(tmp / "mock", seed=seed, camera=camera, extra=mock_extra) as mock:
         if before is not None:
             with MockControl(mock.control_port) as ctl:
-                before(ctl)
+                before(mock, ctl)
         cfg = config_for(mock, model, tmp, "udp-detections")
         cfg = replace(cfg, timeouts=replace(cfg.timeouts, mode_s=2.0))
         if tweak is not None:

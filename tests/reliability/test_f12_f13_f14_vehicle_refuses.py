@@ -17,7 +17,7 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 
 
 def test_F12_parameters_differ(tmp_path: Path, model_paths, caplog) -> None:
-    def change(ctl) -> None:
+    def change(_mock, ctl) -> None:
         ctl.set_param("MPC_XY_VEL_MAX", 12.0)
         ctl.set_param("MPC_Z_VEL_MAX_DN", 2.5)
 
@@ -34,7 +34,7 @@ def test_F12_parameters_differ(tmp_path: Path, model_paths, caplog) -> None:
 
 def test_F13_offboard_rejected(tmp_path: Path, model_paths, caplog) -> None:
     f = fly(tmp_path, model_paths["pursuit"], seed=1,
-            before=lambda ctl: ctl.nack(MAV_CMD_DO_SET_MODE, True))
+            before=lambda _m, ctl: ctl.nack(MAV_CMD_DO_SET_MODE, True))
     assert f.code == daemon.EXIT_OFFBOARD
     retries = f.daemon.cfg.plan.offboard_retries
     assert f"after {retries} attempts" in f.daemon.exit_reason
@@ -48,7 +48,7 @@ def test_F13_offboard_rejected(tmp_path: Path, model_paths, caplog) -> None:
 
 def test_F14_arming_refused(tmp_path: Path, model_paths, caplog) -> None:
     f = fly(tmp_path, model_paths["pursuit"], seed=1,
-            before=lambda ctl: ctl.nack(MAV_CMD_COMPONENT_ARM_DISARM, True))
+            before=lambda _m, ctl: ctl.nack(MAV_CMD_COMPONENT_ARM_DISARM, True))
     assert f.code == daemon.EXIT_ARM != 0
     assert f.daemon.exit_reason.startswith("arming refused: ")
     assert len(f.daemon.exit_reason) > len("arming refused: ")  # the reason is shown
