@@ -547,6 +547,15 @@ class ScalarCVTracker:
         self.mahalanobis2 = math.nan
         self.last_accepted = False
 
+    def copy(self) -> ScalarCVTracker:
+        """An independent copy (the state lists are copied)."""
+        out = ScalarCVTracker.__new__(ScalarCVTracker)
+        for name in self.__slots__:
+            setattr(out, name, getattr(self, name))
+        for name in ("p", "v", "ppp", "ppv", "pvv"):
+            setattr(out, name, list(getattr(self, name)))
+        return out
+
     def predict(self, dt_s: float) -> None:
         dt = _check_dt(dt_s)
         self.time_since_update_s += dt

@@ -30,6 +30,7 @@ the daemon interpolates the vehicle pose at a camera frame's capture time.
 from __future__ import annotations
 
 import bisect
+import copy
 import math
 import time
 from collections import deque
@@ -140,6 +141,7 @@ class Pipeline:
         self.target_since_s: float | None = None
         self.tracker_time_s: float | None = None
         self._nan_est = [math.nan] * self.tracker_cfg.dims
+        self._last_pose: tuple[list[float], list[float]] | None = None  # for warm()
 
     # -- trackers -----------------------------------------------------------------------------
     def _advance(self, t_s: float) -> None:
@@ -241,6 +243,22 @@ class Pipeline:
         """Tracker position per gate (``dims`` values; NaN rows: never seen)."""
         return [list(tr.p) if tr.initialized else list(self._nan_est) for tr in self.trackers]
 
+    def warm(self, t_s: float) -> None:
+        """A shadow tick at ``t_s`` (the coming deadline) on copies of the state: nothing of this
+        pipeline changes (trackers, target, safety counters, last command), but the tick's code,
+        the policy's weights and ONNX Runtime's working set are back in the caches that 50 ms of
+        sleep and the other core's work evicted. Call it ~1-2 ms before the tick; it costs about
+        one hot tick of CPU. Needs a policy whose ``act`` has no side effects (``OnnxPolicy``).
+        Does nothing before the first tick."""
+        if self._last_pose is None:
+            return
+        shadow = copy.copy(self)
+        shadow.trackers = [tr.copy() for tr in self.trackers]
+        shadow.safety = copy.copy(self.safety)
+        shadow._last_pose = None
+        pos, vel = self._last_pose
+        shadow.tick(t_s, pos, vel, [])
+
     # -- the tick -----------------------------------------------------------------------------
     def begin_flight(self) -> None:
         """Counters that must not carry over from the pre-flight ticks."""
@@ -256,6 +274,7 @@ class Pipeline:
         t0 = time.perf_counter_ns()
         pos = _floats3(drone_pos_m, "drone_pos_m")
         vel = _floats3(drone_vel_m_s, "drone_vel_m_s")
+        self._last_pose = (pos, vel)
         codes = self._fuse(measurements) if measurements else []
         self._advance(t_s)
         t1 = time.perf_counter_ns()

@@ -24,13 +24,16 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import math
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -38,8 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from onboard import contract
 from onboard.course import load_course
 from onboard.demo import Mock, flight_config
-from tests.onboard.pursuit_model import build_pursuit_onnx
-from onboard.detection import GateDetector, body_to_ned, camera_to_body
+from onboard.detection import GateDetector, body_to_ned, camera_to_body, camera_to_world
 from onboard.estimator import TrackerConfig
 from onboard.params import load_params, velocity_limits
 from onboard.pipeline import Measurement, Pipeline
@@ -48,6 +50,8 @@ from onboard.safety import Safety, SafetyConfig
 from onboard.wire import decode_jpeg
 from sitl.camera import GateCamera
 from sitl.world import sample_gates
+from tests.onboard._pipeline_reference import ReferencePipeline
+from tests.onboard.pursuit_model import build_pursuit_onnx
 
 
 def _pct(v: list[float]) -> str:
@@ -77,85 +81,179 @@ def _prerender(course, gates, t, pos, n: int) -> list[bytes]:
     return out
 
 
-def _pipeline(course, model: Path) -> Pipeline:
+@dataclass(frozen=True)
+class Variant:
+    """One way of running the tick; variants run interleaved in blocks, so a shared machine's
+    drift hits them alike and their ratios mean something."""
+
+    name: str
+    reference: bool = False  # the numpy pipeline the plain-float one replaced
+    gc_off: bool = False  # gc.freeze() + gc.disable() around the block (collect after it)
+    spin_ms: float = 0.0  # sleep until deadline - spin_ms, then busy-wait to the deadline
+    warm: bool = False  # with spin_ms: Pipeline.warm() first, then spin
+    cv_threads: int | None = None  # cv2.setNumThreads for the block (None: OpenCV's default)
+    fast_world: bool = False  # detection.camera_to_world instead of the numpy frame helpers
+
+
+VARIANTS = {v.name: v for v in (
+    Variant("numpy", reference=True),  # before: the numpy pipeline, numpy frame helpers
+    Variant("float"),
+    Variant("float+gc", gc_off=True),
+    Variant("float+spin", spin_ms=1.0),
+    Variant("float+warm", spin_ms=1.5, warm=True),
+    Variant("float+world", fast_world=True),
+    Variant("fw+warm", fast_world=True, spin_ms=1.5, warm=True),
+    Variant("fw+warm+cv1", fast_world=True, spin_ms=1.5, warm=True, cv_threads=1),
+    Variant("fw+cv1", fast_world=True, cv_threads=1),
+    Variant("float+cv1", cv_threads=1),
+)}
+
+
+def _pipeline(course, model: Path, reference: bool = False):
     policy = OnnxPolicy(model)
     scfg = SafetyConfig.from_box(course.world, velocity_limits(load_params(None)), 3.0)
-    return Pipeline(course, policy.scenario, policy, Safety(scfg),
-                    TrackerConfig(dims=3, max_coast_s=1e4), 3.0, 1.0)
+    cls = ReferencePipeline if reference else Pipeline
+    return cls(course, policy.scenario, policy, Safety(scfg),
+               TrackerConfig(dims=3, max_coast_s=1e4), 3.0, 1.0)
+
+
+STAGES = ("decode", "detect", "to_world", "tracker", "policy", "safety", "det->sp", "late")
+
+
+class _State:
+    """One variant's pipeline and scene position, kept across its blocks."""
+
+    def __init__(self, v: Variant, rate_hz: float, n: int, model: Path) -> None:
+        self.v = v
+        self.course, self.gates, self.t, self.pos = _scene(n, rate_hz)
+        self.pipe = _pipeline(self.course, model, v.reference)
+        self.det = GateDetector(self.course)
+        self.rng = np.random.default_rng(1)
+        self.k = 0
+        self.stats: dict[str, list[float]] = {k: [] for k in STAGES}
+
+
+async def _wait(deadline: float, st: _State) -> None:
+    v = st.v
+    wake = deadline - v.spin_ms / 1e3
+    await asyncio.sleep(max(0.0, wake - time.monotonic()))
+    if v.warm:
+        st.pipe.warm(deadline)
+    while v.spin_ms and time.monotonic() < deadline:
+        pass
+
+
+def _one_tick(st: _State, image: bool, jpegs: list[bytes] | None) -> None:
+    k, pos, course, stats = st.k, st.pos, st.course, st.stats
+    st.k = (st.k + 1) % len(st.t)
+    t0 = time.perf_counter_ns()
+    meas = []
+    if image:
+        assert jpegs is not None
+        img = decode_jpeg(jpegs[k % len(jpegs)])
+        t1 = time.perf_counter_ns()
+        found = [(d.gate_index, d.centre_cam_m) for d in st.det.detect(img)]
+        t2 = time.perf_counter_ns()
+        stats["decode"].append((t1 - t0) / 1e3)
+        stats["detect"].append((t2 - t1) / 1e3)
+    else:
+        centres = st.gates.centres_m(st.t[k])[0]
+        found = [(gi, np.array([c[1] - pos[k, 1], c[2] - pos[k, 2], c[0] - pos[k, 0]])
+                  + 0.02 * st.rng.standard_normal(3)) for gi, c in enumerate(centres)
+                 if c[0] > pos[k, 0]]
+    t3 = time.perf_counter_ns()
+    if found and st.v.fast_world:
+        capture_s = time.monotonic() - 0.03
+        for (gi, _), (z, r) in zip(found, camera_to_world([c for _, c in found], course.camera,
+                                                          pos[k], 0.0), strict=True):
+            meas.append(Measurement(gi, capture_s, z, r))
+    elif found:  # as the daemon does it: one conversion and one capture time per frame
+        capture_s = time.monotonic() - 0.03
+        rel = body_to_ned(camera_to_body(np.array([c for _, c in found]), course.camera), 0.0)
+        zs = pos[k] + rel
+        ranges = np.linalg.norm(rel, axis=1)
+        for j, (gi, _) in enumerate(found):
+            z = zs[j]
+            meas.append(Measurement(gi, capture_s, (float(z[0]), float(z[1]), float(z[2])),
+                                    float(ranges[j])))
+    t4 = time.perf_counter_ns()
+    out = st.pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
+    t5 = time.perf_counter_ns()
+    stats["to_world"].append((t4 - t3) / 1e3)
+    for key in ("tracker", "policy", "safety"):
+        if key in out.latency_us:
+            stats[key].append(out.latency_us[key])
+    stats["det->sp"].append(((t5 - t0) if image else (t5 - t3)) / 1e3)
+
+
+async def _block(st: _State, rate_hz: float, n_ticks: int, image: bool,
+                 jpegs: list[bytes] | None, hot: bool) -> None:
+    v = st.v
+    default_threads = cv2.getNumThreads()
+    if v.cv_threads is not None:
+        cv2.setNumThreads(v.cv_threads)
+    if v.gc_off:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+    try:
+        period = 1.0 / rate_hz
+        loop_t0 = time.monotonic()
+        for j in range(n_ticks):
+            if not hot:
+                deadline = loop_t0 + (j + 1) * period
+                await _wait(deadline, st)
+                st.stats["late"].append((time.monotonic() - deadline) * 1e3)
+            _one_tick(st, image, jpegs)
+    finally:
+        if v.gc_off:
+            gc.enable()
+            gc.unfreeze()
+            gc.collect()  # what the daemon would do between flights
+        cv2.setNumThreads(default_threads)
 
 
 async def _run(rate_hz: float, seconds: float, image: bool, model: Path,
-               jpegs: list[bytes] | None, hot_rate_hz: float = 1e4) -> dict[str, list[float]]:
-    """``rate_hz >= hot_rate_hz``: back to back, no sleeping (warm caches: the lower bound)."""
-    n = int(rate_hz * seconds)
-    course, gates, t, pos = _scene(n, rate_hz)
-    pipe = _pipeline(course, model)
-    det = GateDetector(course)
-    stats: dict[str, list[float]] = {k: [] for k in
-                                     ("decode", "detect", "to_world", "tracker", "policy",
-                                      "safety", "det->sp", "late")}
-    rng = np.random.default_rng(1)
-    period = 1.0 / rate_hz
-    loop_t0 = time.monotonic()
-    for k in range(n):
-        if rate_hz < hot_rate_hz:
-            deadline = loop_t0 + (k + 1) * period
-            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
-            stats["late"].append((time.monotonic() - deadline) * 1e3)
-        t0 = time.perf_counter_ns()
-        meas = []
-        if image:
-            assert jpegs is not None
-            img = decode_jpeg(jpegs[k % len(jpegs)])
-            t1 = time.perf_counter_ns()
-            found = [(d.gate_index, d.centre_cam_m) for d in det.detect(img)]
-            t2 = time.perf_counter_ns()
-            stats["decode"].append((t1 - t0) / 1e3)
-            stats["detect"].append((t2 - t1) / 1e3)
-        else:
-            centres = gates.centres_m(t[k % len(t)])[0]
-            found = [(gi, np.array([c[1] - pos[k, 1], c[2] - pos[k, 2], c[0] - pos[k, 0]])
-                      + 0.02 * rng.standard_normal(3)) for gi, c in enumerate(centres)
-                     if c[0] > pos[k, 0]]
-        t3 = time.perf_counter_ns()
-        if found:  # as the daemon does it: one conversion and one capture time per frame
-            capture_s = time.monotonic() - 0.03
-            rel = body_to_ned(camera_to_body(np.array([c for _, c in found]), course.camera), 0.0)
-            zs = pos[k] + rel
-            ranges = np.linalg.norm(rel, axis=1)
-            for j, (gi, _) in enumerate(found):
-                z = zs[j]
-                meas.append(Measurement(gi, capture_s, (float(z[0]), float(z[1]), float(z[2])),
-                                        float(ranges[j])))
-        t4 = time.perf_counter_ns()
-        out = pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
-        t5 = time.perf_counter_ns()
-        stats["to_world"].append((t4 - t3) / 1e3)
-        for key in ("tracker", "policy", "safety"):
-            if key in out.latency_us:
-                stats[key].append(out.latency_us[key])
-        stats["det->sp"].append(((t5 - t0) if image else (t5 - t3)) / 1e3)
-    return stats
+               jpegs: list[bytes] | None, variants: list[Variant], hot: bool = False,
+               blocks: int = 6) -> dict[str, dict[str, list[float]]]:
+    """Every variant ``seconds`` of ticks at ``rate_hz``, interleaved in ``blocks`` blocks.
+    ``hot``: back to back, no sleeping (warm caches: the lower bound)."""
+    n = max(int(rate_hz * seconds), blocks)
+    states = [_State(v, rate_hz, n, model) for v in variants]
+    for b in range(blocks):
+        order = states if b % 2 == 0 else states[::-1]  # neither variant always goes first
+        for st in order:
+            await _block(st, rate_hz, n // blocks, image, jpegs, hot)
+    return {st.v.name: st.stats for st in states}
 
 
-def part1(seconds: float, model: Path) -> None:
+def part1(seconds: float, model: Path, variants: list[Variant], loads: list[str]) -> None:
     course, gates, t, pos = _scene(120, 20.0)
     jpegs = _prerender(course, gates, t, pos, 120)
-    print("\nPart 1: per-stage latency, us (p50/p99); late in ms")
-    cols = ("decode", "detect", "to_world", "tracker", "policy", "safety", "det->sp", "late")
-    print(f"{'rate':>5} {'load':>6} {'path':>10} " + " ".join(f"{c:>15}" for c in cols))
-    for load in ("idle", "loaded"):
+    print("\nPart 1: per-stage latency, us (p50/p99); late in ms; variants interleaved; "
+          "ratio = det->sp p50/p99 over the first variant's")
+    print(f"{'rate':>5} {'load':>6} {'path':>10} {'variant':>11} "
+          + " ".join(f"{c:>15}" for c in STAGES) + "   ratio p50/p99")
+    for load in loads:
         burner = None
         if load == "loaded":
             burner = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
             for rate in (20.0, 50.0, 1e4):
                 for image in (False, True):
-                    st = asyncio.run(_run(rate, seconds if rate < 1e4 else 0.05, image, model,
-                                          jpegs))
-                    label = "hot" if rate >= 1e4 else f"{rate:.0f}"
-                    print(f"{label:>5} {load:>6} {'image' if image else 'detections':>10} "
-                          + " ".join(f"{_pct(st[c]):>15}" for c in cols), flush=True)
+                    hot = rate >= 1e4
+                    res = asyncio.run(_run(rate, 0.05 if hot else seconds, image, model, jpegs,
+                                           variants, hot=hot))
+                    base = np.asarray(res[variants[0].name]["det->sp"])
+                    for v in variants:
+                        st = res[v.name]
+                        d = np.asarray(st["det->sp"])
+                        r50 = np.percentile(d, 50) / np.percentile(base, 50)
+                        r99 = np.percentile(d, 99) / np.percentile(base, 99)
+                        label = "hot" if hot else f"{rate:.0f}"
+                        print(f"{label:>5} {load:>6} {'image' if image else 'detections':>10} "
+                              f"{v.name:>11} " + " ".join(f"{_pct(st[c]):>15}" for c in STAGES)
+                              + f"   {r50:.2f}/{r99:.2f}", flush=True)
         finally:
             if burner is not None:
                 burner.terminate()
@@ -205,12 +303,16 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=6.0, help="per configuration")
     p.add_argument("--no-mock", action="store_true")
+    p.add_argument("--variants", default="numpy,float,float+gc,float+warm",
+                   help=f"comma-separated, first = the ratios' base; from {sorted(VARIANTS)}")
+    p.add_argument("--loads", default="idle,loaded")
     a = p.parse_args()
+    variants = [VARIANTS[name] for name in a.variants.split(",")]
     tmp = Path(tempfile.mkdtemp(prefix="kfrl-ticklat-"))
     model = build_pursuit_onnx(tmp / "pursuit.onnx")
     print(f"contract DT_S {contract.DT_S} s; model {model}; load average "
           f"{open('/proc/loadavg').read().split()[:3]}")
-    part1(a.seconds, model)
+    part1(a.seconds, model, variants, a.loads.split(","))
     if not a.no_mock:
         part2(model, tmp)
     return 0 if math.isfinite(0.0) else 1

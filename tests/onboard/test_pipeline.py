@@ -176,6 +176,32 @@ def test_pipeline_is_bit_identical_to_the_numpy_reference(scenario: str, seed: i
     assert {"init", "ok", "gated", "nonfinite", "bad_index"} <= codes
 
 
+def test_warm_changes_nothing() -> None:
+    """A pipeline warmed before every tick gives exactly the outputs of one that is not."""
+    lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
+    pipes = [Pipeline(COURSE, SC, RandomPolicy(3), Safety(SafetyConfig.from_box(COURSE.world, lim,
+                                                                                3.0)), None, 3.0,
+                      0.3) for _ in range(2)]
+    pipes[0].warm(0.0)  # before any tick: nothing to do
+    rng = np.random.default_rng(3)
+    t = last_t = 10.0
+    n_warm_done = 0
+    for k in range(500):
+        t += 0.05
+        pos = np.array([-1.0 + 0.04 * k, 0.3, -2.5]) + 0.05 * rng.standard_normal(3)
+        vel = np.array([2.0, 0.0, 0.0])
+        ms = _random_measurements(rng, t, last_t, pos)
+        last_t = t
+        pipes[0].warm(t)
+        n_warm_done += pipes[0]._last_pose is not None
+        a, b = (p.tick(t, pos, vel, ms) for p in pipes)
+        assert (a.velocity_m_s, a.hold, a.reason, a.target, a.passed, a.codes) == (
+            b.velocity_m_s, b.hold, b.reason, b.target, b.passed, b.codes), k
+        assert _same(a.gate_est_m, b.gate_est_m)
+    assert pipes[0].target == pipes[1].target == 2 and n_warm_done == 499
+    assert pipes[0].safety.nonfinite_total == pipes[1].safety.nonfinite_total > 0
+
+
 def test_target_switches_when_the_drone_crosses_the_gate_plane() -> None:
     p = _pipeline()
     gates = [np.array([8.0, 0.0, -2.5]), np.array([16.0, 0.0, -2.5])]
