@@ -111,3 +111,33 @@ def assert_setpoints_safe(sps: list[dict[str, Any]]) -> None:
 
 def is_zero(sp: dict[str, Any]) -> bool:
     return sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0
+
+
+def tick_intervals_ms(sps: list[dict[str, Any]], t0_s: float, t1_s: float) -> list[float]:
+    """Arrival intervals of each *new* setpoint value at the mock between t0 and t1 (MAVSDK's
+    own 20 Hz re-send repeats the last value and is filtered out by taking first arrivals)."""
+    firsts: list[float] = []
+    last = None
+    for sp in sps:
+        if not t0_s <= sp["t_s"] <= t1_s:
+            continue
+        v = (sp["vx_m_s"], sp["vy_m_s"], sp["vz_m_s"])
+        if v != last:
+            firsts.append(sp["t_s"])
+            last = v
+    return [(b - a) * 1e3 for a, b in zip(firsts, firsts[1:], strict=False)]
+
+
+def burners(n: int = 2) -> list[Any]:
+    """``n`` busy-loop processes at normal priority (stop them with ``stop_burners``)."""
+    import subprocess
+    import sys
+
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+def stop_burners(procs: list[Any]) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        p.wait(timeout=5)
