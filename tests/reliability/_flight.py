@@ -3,6 +3,7 @@ checks every fault row makes on what the mock received (setpoints) and did (mode
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from collections.abc import Callable
@@ -125,7 +126,7 @@ def tick_intervals_ms(sps: list[dict[str, Any]], t0_s: float, t1_s: float) -> li
         if v != last:
             firsts.append(sp["t_s"])
             last = v
-    return [(b - a) * 1e3 for a, b in zip(firsts, firsts[1:], strict=False)]
+    return [(b - a) * 1e3 for a, b in itertools.pairwise(firsts)]
 
 
 def burners(n: int = 2) -> list[Any]:

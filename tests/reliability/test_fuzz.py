@@ -1,0 +1,114 @@
+"""Fuzzing every input the daemon parses from outside: camera frame datagrams, detection
+datagrams (and the JPEG inside a frame), course files, config files, parameter files, the model
+manifest. No crash (only the documented typed error), bounded memory, each bad datagram counted
+by the daemon. Example counts are modest for CI; ``tests/benchmarks/fuzz_inputs.py --n 100000``
+is the long run."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import resource
+import time
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from onboard import daemon
+from onboard.config import CameraConfig, load_config
+from onboard.wire import WireError, parse_detection_datagram, parse_frame_datagram
+
+from ._fuzz_inputs import FileTargets, Target, datagram_targets, valid_detection, valid_frame
+
+DATAGRAMS = {t.name: t for t in datagram_targets()}
+FILES = {t.name: t for t in FileTargets().targets()}
+FAST = settings(max_examples=150, deadline=None, derandomize=True,
+                suppress_health_check=[HealthCheck.too_slow])
+
+
+def _typed_or_accepted(t: Target, x: object) -> None:
+    try:
+        t.run(x)
+    except t.errors as e:
+        assert str(e), f"{t.name}: an error without a message"
+    # anything else propagates: Hypothesis reports it as the crash it is
+
+
+@pytest.mark.parametrize("name", sorted(DATAGRAMS))
+@FAST
+@given(seed=st.integers(0, 2**32 - 1))
+def test_fuzz_datagram_parsers_mutated(name: str, seed: int) -> None:
+    t = DATAGRAMS[name]
+    _typed_or_accepted(t, t.make(random.Random(seed)))
+
+
+@FAST
+@given(data=st.binary(max_size=70_000))
+def test_fuzz_datagram_parsers_raw_bytes(data: bytes) -> None:
+    for t in DATAGRAMS.values():
+        _typed_or_accepted(t, data)
+
+
+@pytest.mark.parametrize("name", sorted(FILES))
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(seed=st.integers(0, 2**32 - 1))
+def test_fuzz_files(name: str, seed: int) -> None:
+    t = FILES[name]
+    _typed_or_accepted(t, t.make(random.Random(seed)))
+
+
+def test_fuzz_seeds_are_accepted() -> None:
+    """The control: unmutated seeds parse (the rejections above are for the mutations)."""
+    rng = random.Random(0)
+    for _ in range(20):
+        parse_detection_datagram(valid_detection(rng), 2)
+        parse_frame_datagram(valid_frame(rng))
+    ft = FileTargets()
+    for t in ft.targets():
+        seed = {"course file": ft.course_seed, "config file": ft.config_seed,
+                "params file": ft.params_seed, "model manifest": ft.manifest_seed}[t.name]
+        t.run(seed)
+
+
+def _daemon_for_detections() -> daemon.Daemon:
+    cfg = load_config(None)
+    cfg = replace(cfg, camera=CameraConfig(source="udp-detections", port=5600))
+    d = daemon.Daemon(cfg)
+    d.load()
+    now = time.monotonic()
+    for k in range(10):  # a pose history, so good detections are placed in the world
+        d.poses.add(now - 0.5 + 0.05 * k, np.array([0.0, 0.0, -2.5]), np.zeros(3), 0.0)
+    return d
+
+
+def test_fuzz_daemon_counts_every_bad_datagram() -> None:
+    """Through the daemon's own handler: every datagram is either a frame or counted bad (by
+    reason); the pending measurements stay bounded by the number of gates; memory is flat."""
+    d = _daemon_for_detections()
+    rng = random.Random(21)
+    t = DATAGRAMS["detection datagram"]
+    loop = asyncio.new_event_loop()
+    n = 5000
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    n_bad = 0
+    try:
+        for _ in range(n):
+            x = t.make(rng)
+            try:
+                parse_detection_datagram(x, 2)
+            except WireError:
+                n_bad += 1
+            loop.run_until_complete(d._handle_datagram(x, time.monotonic()))
+            assert len(d.pending) <= len(d.course.gates)
+    finally:
+        loop.close()
+        d._executor.shutdown(wait=False)
+    c = d.counters
+    assert c.frames + c.bad_datagrams == n
+    assert c.bad_datagrams == n_bad > 0 and c.frames > 0
+    assert sum(c.bad_by_reason.values()) == c.bad_datagrams
+    grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
+    assert grown_kib < 20 * 1024
