@@ -151,14 +151,19 @@ class Target:
     errors: tuple[type[BaseException], ...]
 
     def reason(self, e: BaseException) -> str:
+        """A short, bounded label: the wire reason, or the field (or first words) the error
+        names after its file path."""
         if isinstance(e, WireError):
             return e.reason
-        msg = re.sub(r"/\S+", "<path>", str(e))
-        # "<path>: field.sub: ..." -> the first field-looking token after the path
-        for part in msg.split(": ")[1:3]:
-            if re.fullmatch(r"[A-Za-z_][\w.\[\]]*", part) and len(part) < 40:
-                return part
-        return (msg.split(": ")[1] if ": " in msg else msg)[:28]
+        parts = [q for q in str(e).split(": ") if "/" not in q and not q.startswith("<")]
+        if not parts:
+            return type(e).__name__
+        head = parts[0]
+        if re.fullmatch(r"[A-Za-z_][\w.\[\]]*", head) and len(head) < 40 and len(parts) > 1:
+            return head  # a field name (config/course) or a parameter name
+        if head.startswith(("not valid TOML", "not UTF-8")):
+            return head.split(" (")[0][:24]
+        return " ".join(head.split()[:3])[:28]
 
 
 class FileTargets:

@@ -1,0 +1,109 @@
+"""Flights through the mock PX4 with both cores loaded by busy-loop processes (F11).
+
+The daemon ticks at 1 / contract.DT_S = 20 Hz: the tick rate is part of the policy contract
+(the policy was trained at DT_S = 0.05 s), so there is no 50 Hz mode to benchmark. Per
+condition (idle, N burners at normal priority, N burners with the daemon at a higher priority
+via ``os.nice`` on the burners) and flight: exit and outcome, setpoint interval at the mock
+(first arrival of each new value, MAVSDK's own re-send filtered) p50/p99, its deviation from
+the period p50/p99, the daemon's deadline misses, and its own tick interval p99.
+
+Target (issue 7): p99 deviation <= 3 ms (stated for 50 Hz; applied here at 20 Hz), or the
+daemon ends the flight in Hold and says why (``hold:deadline_misses`` / ``watchdog``).
+
+    .venv/bin/python tests/benchmarks/cpu_load_flight.py [--flights 2] [--burners 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from onboard import daemon, flightlog
+from onboard.contract import DT_S
+from onboard.demo import Mock, flight_config
+from sitl.control import MockControl
+from tests.onboard.pursuit_model import build_pursuit_onnx
+from tests.reliability._flight import tick_intervals_ms
+
+TARGET_P99_DEV_MS = 3.0
+
+
+def burn(n: int, nice: int) -> list[subprocess.Popen]:
+    code = f"import os; os.nice({nice})\nwhile True: pass"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
+
+
+def one_flight(model: Path, out: Path, seed: int) -> dict:
+    mock = Mock(out / "mock", seed=seed, camera="detections")
+    try:
+        ready = mock.wait_ready()
+        cfg = flight_config(ready["api_port"], mock.camera_port, model, out,
+                            "udp-detections", after_last_gate="hold")
+        code, d = daemon.run(cfg, log_dir=out / "log")
+        with MockControl(mock.control_port) as ctl:
+            sps = ctl.setpoints()
+    finally:
+        mock.stop()
+    rec = flightlog.read_log(out / "log")[1]
+    begin = next(r["t"] for r in rec if r.get("event") == "begin_flight")
+    finish = next(r["t"] for r in rec if r.get("event") == "finish")
+    iv = np.asarray(tick_intervals_ms(sps, begin + 0.2, finish))
+    iv = iv[iv < 500]
+    dev = np.abs(iv - DT_S * 1e3)
+    own = np.asarray(d.counters.interval_ms)
+    return {"code": code, "outcome": d.exit_reason, "n": len(iv),
+            "iv50": np.percentile(iv, 50), "iv99": np.percentile(iv, 99),
+            "dev50": np.percentile(dev, 50), "dev99": np.percentile(dev, 99),
+            "misses": d.counters.deadline_misses,
+            "own99": np.percentile(own, 99) if len(own) else float("nan")}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--flights", type=int, default=2)
+    p.add_argument("--burners", type=int, default=2)
+    a = p.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    tmp = Path(tempfile.mkdtemp(prefix="kfrl-cpuload-"))
+    model = build_pursuit_onnx(tmp / "pursuit.onnx")
+    conditions = [("idle", 0, 0), (f"{a.burners} burners", a.burners, 0),
+                  (f"{a.burners} burners nice 10", a.burners, 10)]
+    print(f"tick 20 Hz (contract DT_S {DT_S} s); load average "
+          f"{open('/proc/loadavg').read().split()[:3]}")
+    print("| load | flight | exit | outcome | n | interval p50/p99 ms | deviation p50/p99 ms "
+          "| deadline misses | daemon interval p99 ms | verdict |")
+    print("|---|---:|---:|---|---:|---|---|---:|---:|---|")
+    ok_all = True
+    for label, n, nice in conditions:
+        procs = burn(n, nice)
+        try:
+            for k in range(a.flights):
+                r = one_flight(model, tmp / f"{label.replace(' ', '_')}_{k}", seed=10 + k)
+                if r["code"] == daemon.EXIT_OK:
+                    verdict = "pass" if r["dev99"] <= TARGET_P99_DEV_MS else "MISS target"
+                elif r["outcome"] in ("hold:deadline_misses", "watchdog"):
+                    verdict = "Hold (said why)"
+                else:
+                    verdict = "other failsafe"
+                ok_all &= verdict != "MISS target"
+                print(f"| {label} | {k} | {r['code']} | {r['outcome']} | {r['n']} | "
+                      f"{r['iv50']:.2f}/{r['iv99']:.2f} | {r['dev50']:.2f}/{r['dev99']:.2f} | "
+                      f"{r['misses']} | {r['own99']:.2f} | {verdict} |", flush=True)
+        finally:
+            for pr in procs:
+                pr.terminate()
+                pr.wait(timeout=5)
+    return 0 if ok_all else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
