@@ -103,6 +103,10 @@ class LimitsConfig:
     brake_accel_m_s2: float = 2.0  # deceleration assumed for the braking distance
     max_nonfinite_actions: int = 3  # K non-finite policy outputs in a row -> Hold
     max_deadline_misses: int = 10  # missed control deadlines in a row -> Hold
+    # F11: a tick that wakes more than late_tick_ms after its deadline is "late" (counted);
+    # max_late_ticks late ticks in a row (1 s at 20 Hz) mean the loop is starved -> Hold.
+    late_tick_ms: float = 10.0
+    max_late_ticks: int = 20
 
     def __post_init__(self) -> None:
         _num("limits.v_max_m_s", self.v_max_m_s, 0.1, 12.0)
@@ -110,6 +114,8 @@ class LimitsConfig:
         _num("limits.brake_accel_m_s2", self.brake_accel_m_s2, 0.1, 20.0)
         _num("limits.max_nonfinite_actions", self.max_nonfinite_actions, 1, 100, integer=True)
         _num("limits.max_deadline_misses", self.max_deadline_misses, 1, 1000, integer=True)
+        _num("limits.late_tick_ms", self.late_tick_ms, 0.1, 1000.0)
+        _num("limits.max_late_ticks", self.max_late_ticks, 1, 10000, integer=True)
 
 
 @dataclass(frozen=True)

@@ -105,12 +105,15 @@ class Counters:
     ticks: int = 0
     deadline_misses: int = 0
     miss_streak: int = 0
+    late_ticks: int = 0  # woke more than limits.late_tick_ms after the deadline (F11)
+    late_streak: int = 0
     coasting_ticks: int = 0
     setpoints: int = 0
     detect_us: list[float] = field(default_factory=list)
     tick_us: list[float] = field(default_factory=list)
     send_us: list[float] = field(default_factory=list)
     interval_ms: list[float] = field(default_factory=list)
+    late_ms: list[float] = field(default_factory=list)  # wake-up after the deadline
 
 
 def _bounded_append(lst: list[float], v: float, limit: int = 200_000) -> None:
@@ -712,6 +715,7 @@ class Daemon:
         last_tick_s: float | None = None
         while True:
             next_s += period
+            deadline_s = next_s  # before a skip-ahead moves next_s: lateness is against this
             delay = next_s - self.clock()
             if delay > 0.0:
                 await asyncio.sleep(delay)
@@ -724,10 +728,20 @@ class Daemon:
             if delay > 0.0:
                 self.counters.miss_streak = 0
             now = self.clock()
+            self._note_lateness(now - deadline_s)
             if last_tick_s is not None and self.phase == "fly":
                 _bounded_append(self.counters.interval_ms, (now - last_tick_s) * 1e3)
             last_tick_s = now
             self._tick(now)
+
+    def _note_lateness(self, late_s: float) -> None:
+        c = self.counters
+        _bounded_append(c.late_ms, late_s * 1e3)
+        if late_s * 1e3 > self.cfg.limits.late_tick_ms:
+            c.late_ticks += 1
+            c.late_streak += 1
+        else:
+            c.late_streak = 0
 
     def _finish_flight(self, outcome: str) -> None:
         self.commanding = False
@@ -749,6 +763,8 @@ class Daemon:
             return "heartbeat_lost"
         if self.counters.miss_streak >= self.cfg.limits.max_deadline_misses:
             return "hold:deadline_misses"
+        if self.counters.late_streak >= self.cfg.limits.max_late_ticks:
+            return "hold:late_ticks"
         if out.done:
             return "done"
         if out.hold:
@@ -819,7 +835,7 @@ class Daemon:
         c = self.counters
         tick_lat = {k: flightlog.percentiles(v) for k, v in
                     (("tick_us", c.tick_us), ("detect_us", c.detect_us), ("send_us", c.send_us),
-                     ("interval_ms", c.interval_ms))}
+                     ("interval_ms", c.interval_ms), ("late_ms", c.late_ms))}
         return {
             "exit_code": code,
             "exit_reason": self.exit_reason,
@@ -831,6 +847,7 @@ class Daemon:
             "datagrams_superseded": c.datagrams_superseded,
             "bad_by_reason": dict(c.bad_by_reason),
             "deadline_misses": c.deadline_misses, "coasting_ticks": c.coasting_ticks,
+            "late_ticks": c.late_ticks,
             "nonfinite_actions": self.pipeline.safety.nonfinite_total
             if hasattr(self, "pipeline") else 0,
             "watchdog_tripped": bool(self.watchdog and self.watchdog.tripped),

@@ -8,7 +8,10 @@ via ``os.nice`` on the burners) and flight: exit and outcome, setpoint interval 
 the period p50/p99, the daemon's deadline misses, and its own tick interval p99.
 
 Target (issue 7): p99 deviation <= 3 ms (stated for 50 Hz; applied here at 20 Hz), or the
-daemon ends the flight in Hold and says why (``hold:deadline_misses`` / ``watchdog``).
+daemon ends the flight in Hold and says why (``hold:deadline_misses``, ``hold:late_ticks``:
+``limits.max_late_ticks`` ticks in a row woke more than ``limits.late_tick_ms`` late, or
+``watchdog``). The mock's arrival stamps include the mock's own scheduling delay (it runs on
+the same loaded cores; a real PX4 does not), so the daemon's own wake-up lateness is shown too.
 
     .venv/bin/python tests/benchmarks/cpu_load_flight.py [--flights 2] [--burners 2]
 """
@@ -62,7 +65,8 @@ def one_flight(model: Path, out: Path, seed: int) -> dict:
     return {"code": code, "outcome": d.exit_reason, "n": len(iv),
             "iv50": np.percentile(iv, 50), "iv99": np.percentile(iv, 99),
             "dev50": np.percentile(dev, 50), "dev99": np.percentile(dev, 99),
-            "misses": d.counters.deadline_misses,
+            "misses": d.counters.deadline_misses, "late": d.counters.late_ticks,
+            "late99": np.percentile(d.counters.late_ms, 99) if d.counters.late_ms else float("nan"),
             "own99": np.percentile(own, 99) if len(own) else float("nan")}
 
 
@@ -80,8 +84,9 @@ def main() -> int:
     print(f"tick 20 Hz (contract DT_S {DT_S} s); load average "
           f"{open('/proc/loadavg').read().split()[:3]}")
     print("| load | flight | exit | outcome | n | interval p50/p99 ms | deviation p50/p99 ms "
-          "| deadline misses | daemon interval p99 ms | verdict |")
-    print("|---|---:|---:|---|---:|---|---|---:|---:|---|")
+          "| deadline misses | late ticks | daemon wake-up late p99 ms | daemon interval p99 ms "
+          "| verdict |")
+    print("|---|---:|---:|---|---:|---|---|---:|---:|---:|---:|---|")
     ok_all = True
     for label, n, nice in conditions:
         procs = burn(n, nice)
@@ -90,14 +95,15 @@ def main() -> int:
                 r = one_flight(model, tmp / f"{label.replace(' ', '_')}_{k}", seed=10 + k)
                 if r["code"] == daemon.EXIT_OK:
                     verdict = "pass" if r["dev99"] <= TARGET_P99_DEV_MS else "MISS target"
-                elif r["outcome"] in ("hold:deadline_misses", "watchdog"):
+                elif r["outcome"] in ("hold:deadline_misses", "hold:late_ticks", "watchdog"):
                     verdict = "Hold (said why)"
                 else:
                     verdict = "other failsafe"
                 ok_all &= verdict != "MISS target"
                 print(f"| {label} | {k} | {r['code']} | {r['outcome']} | {r['n']} | "
                       f"{r['iv50']:.2f}/{r['iv99']:.2f} | {r['dev50']:.2f}/{r['dev99']:.2f} | "
-                      f"{r['misses']} | {r['own99']:.2f} | {verdict} |", flush=True)
+                      f"{r['misses']} | {r['late']} | {r['late99']:.2f} | {r['own99']:.2f} | "
+                      f"{verdict} |", flush=True)
         finally:
             for pr in procs:
                 pr.terminate()
