@@ -1,0 +1,321 @@
+"""N independent pendulum EKFs in numpy: :class:`onboard.estimator.PendulumEKF` batched.
+
+Same model as the single filter (state [th, th_dot, w, L] per gate, known pivot, centre
+c = pivot + L (0, sin th, -cos th), exact harmonic-oscillator transition, (y, z) measurement
+linearised to first order, Joseph-form update, w and L clamped after the update) and exactly the
+interface the env core uses from :class:`onboard.estimator.BatchedTracker` (``reset``,
+``predict``, ``update`` -> ``CODE_*``, ``predict_ahead``, ``relative_prediction``,
+``initialized``, ``time_since_update_s``), so a vector env can swap one for the other.
+
+Why it is cheap. The measurement Jacobian H only has entries in columns th and L, so H P, S and
+K are a handful of elementwise products on (n, 4) slices; S is 2x2 and inverted in closed form
+(no ``np.linalg.solve`` per row). Only the predict (J P J') and the Joseph form need (n, 4, 4)
+matmuls. Every row is computed unmasked and the result selected with ``np.where`` (no fancy
+indexing on the hot path); rows that did not take a step keep their state bit for bit.
+
+It agrees with :class:`PendulumEKF` per copy to round-off (tested to 1e-9 over 1000 steps with
+dropouts, outliers and NaNs). The only differences are the order of floating-point operations.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from onboard.contract import time_to_reach_s
+from onboard.estimator import (
+    CHI2_999,
+    CODE_GATED,
+    CODE_INIT,
+    CODE_NONE,
+    CODE_NONFINITE,
+    CODE_OK,
+    CODE_REINIT,
+    PendulumEKFConfig,
+    TrackerConfig,
+)
+
+logger = logging.getLogger(__name__)
+
+_MIN_LENGTH_M = 1e-3  # as PendulumEKF: keeps th = atan2(...) and r / L^2 defined
+
+
+def _check_dt(dt_s: float) -> float:
+    dt = float(dt_s)
+    if not math.isfinite(dt) or dt < 0.0:
+        raise ValueError(f"dt_s: must be finite and >= 0, got {dt_s!r}")
+    return dt
+
+
+def _check_pivots(pivots_m: np.ndarray, n: int) -> np.ndarray:
+    piv = np.asarray(pivots_m, dtype=np.float64)
+    try:
+        piv = np.broadcast_to(piv, (n, 3))
+    except ValueError:
+        raise ValueError(f"pivots_m: expected shape ({n}, 3) or (3,), got {piv.shape}") from None
+    if not np.all(np.isfinite(piv)):
+        raise ValueError("pivots_m: must be finite")
+    return piv
+
+
+def _oscillator(
+    x: np.ndarray, dt: np.ndarray | float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact transition of th'' = -w^2 th over dt for states x (n, 4): the new (th, th_dot) and
+    the Jacobian rows d(th)/d(th, th_dot, w) and d(th_dot)/d(th, th_dot, w), each (n, 3)."""
+    th, thd, w = x[:, 0], x[:, 1], x[:, 2]
+    wdt = w * dt
+    c = np.cos(wdt)
+    s = np.sin(wdt)
+    s_w = s / w
+    th_new = th * c + thd * s_w
+    thd_new = -th * w * s + thd * c
+    j0 = np.stack([c, s_w, -th * s * dt + thd * (c * dt / w - s / (w * w))], axis=1)
+    j1 = np.stack([-w * s, c, -th * (s + w * c * dt) - thd * s * dt], axis=1)
+    return np.stack([th_new, thd_new], axis=1), j0, j1
+
+
+class BatchedPendulumEKF:
+    """``n`` independent :class:`PendulumEKF` filters (one per gate copy), pivots per row.
+
+    Treat the state arrays (``x`` (n, 4), ``P`` (n, 4, 4)) as read-only; restart filters with
+    :meth:`reset`, which can also move their pivots (the env knows the course's pivots)."""
+
+    def __init__(
+        self,
+        pivots_m: np.ndarray,
+        cfg: TrackerConfig | None = None,
+        ekf_cfg: PendulumEKFConfig | None = None,
+    ) -> None:
+        piv = np.asarray(pivots_m, dtype=np.float64)
+        if piv.ndim != 2 or piv.shape[1] != 3 or piv.shape[0] < 1:
+            raise ValueError(f"pivots_m: expected shape (n >= 1, 3), got {piv.shape}")
+        self.n = n = int(piv.shape[0])
+        self.cfg = cfg or TrackerConfig()
+        if self.cfg.dims != 3:
+            raise ValueError(f"dims: the pendulum EKF tracks 3D (y-z swing), got {self.cfg.dims}")
+        self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
+        # 2 degrees of freedom: only (y, z) is measured.
+        self.gate = CHI2_999[2] if self.cfg.gate_chi2 is None else float(self.cfg.gate_chi2)
+        self.pivot_m = _check_pivots(piv, n).copy()
+        self.x = np.zeros((n, 4))
+        self.P = np.zeros((n, 4, 4))
+        self.initialized = np.zeros(n, dtype=bool)
+        self.time_since_update_s = np.full(n, math.inf)
+        self.rejects = np.zeros(n, dtype=np.int64)
+        self.mahalanobis2 = np.full(n, math.nan)
+        self.last_accepted = np.zeros(n, dtype=bool)
+        e = self.ekf_cfg
+        self._q_diag = np.array([e.omega_noise, e.length_noise])
+        self.reset()
+
+    # -- state views ----------------------------------------------------------------------------
+    @property
+    def lost(self) -> np.ndarray:
+        return ~self.initialized | (self.time_since_update_s > self.cfg.max_coast_s)
+
+    @property
+    def coasting(self) -> np.ndarray:
+        return self.initialized & ~self.last_accepted & ~self.lost
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """Current centre estimates (n, 3); rows never initialised are NaN."""
+        pos, _ = self._centre(self.x)
+        pos[~self.initialized] = math.nan
+        return pos
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def reset(self, mask: np.ndarray | None = None, pivots_m: np.ndarray | None = None) -> None:
+        """Restart the filters in ``mask`` (None = all). ``pivots_m`` ((n, 3) or (3,)) sets
+        their pivots; rows outside the mask keep theirs."""
+        m = np.ones(self.n, dtype=bool) if mask is None else np.asarray(mask, dtype=bool)
+        if m.shape != (self.n,):
+            raise ValueError(f"mask: expected shape ({self.n},), got {m.shape}")
+        if pivots_m is not None:
+            self.pivot_m[m] = _check_pivots(pivots_m, self.n)[m]
+        self.x[m] = (0.0, 0.0, self.ekf_cfg.omega_init_rad_s, 1.0)
+        self.P[m] = np.eye(4)
+        self.initialized[m] = False
+        self.time_since_update_s[m] = math.inf
+        self.rejects[m] = 0
+        self.mahalanobis2[m] = math.nan
+        self.last_accepted[m] = False
+
+    def predict(self, dt_s: float) -> None:
+        dt = _check_dt(dt_s)
+        self.time_since_update_s += dt
+        live = self.initialized
+        if dt == 0.0 or not live.any():
+            return
+        e = self.ekf_cfg
+        new, j0, j1 = _oscillator(self.x, dt)
+        jac = np.broadcast_to(np.eye(4), (self.n, 4, 4)).copy()
+        jac[:, 0, :3] = j0
+        jac[:, 1, :3] = j1
+        p_new = jac @ self.P @ jac.transpose(0, 2, 1)
+        qa = e.angle_accel_noise
+        p_new[:, 0, 0] += qa * dt**3 / 3.0
+        p_new[:, 0, 1] += qa * dt**2 / 2.0
+        p_new[:, 1, 0] += qa * dt**2 / 2.0
+        p_new[:, 1, 1] += qa * dt
+        p_new[:, 2, 2] += e.omega_noise * dt
+        p_new[:, 3, 3] += e.length_noise * dt
+        if live.all():
+            self.x[:, :2] = new
+            self.P = p_new
+        else:
+            self.x[:, :2] = np.where(live[:, None], new, self.x[:, :2])
+            self.P = np.where(live[:, None, None], p_new, self.P)
+
+    def _start(self, rows: np.ndarray, zyz: np.ndarray, r_var: np.ndarray) -> None:
+        e = self.ekf_cfg
+        d = zyz[rows] - self.pivot_m[rows, 1:]
+        length = np.maximum(np.hypot(d[:, 0], d[:, 1]), _MIN_LENGTH_M)
+        r = r_var[rows]
+        k = int(rows.sum())
+        self.x[rows] = np.stack(
+            [np.arctan2(d[:, 0], -d[:, 1]), np.zeros(k), np.full(k, e.omega_init_rad_s), length],
+            axis=1,
+        )
+        p = np.zeros((k, 4, 4))
+        p[:, 0, 0] = r / length**2
+        p[:, 1, 1] = e.rate_std_rad_s**2
+        p[:, 2, 2] = e.omega_std_rad_s**2
+        p[:, 3, 3] = r
+        self.P[rows] = p
+        self.initialized[rows] = True
+        self.time_since_update_s[rows] = 0.0
+        self.rejects[rows] = 0
+        self.last_accepted[rows] = True
+
+    def update(self, z_m: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+        """Fuse one frame: ``z_m`` (n, 3) world frame (x is ignored: the gate swings in y-z), an
+        all-NaN row = no detection; ``range_m`` (n,). Returns the (n,) int8 ``CODE_*``."""
+        n = self.n
+        z = np.asarray(z_m, dtype=np.float64).reshape(n, 3)
+        rng = np.broadcast_to(np.asarray(range_m, dtype=np.float64), (n,))
+        none = np.isnan(z).all(axis=1)
+        finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
+        if np.any(rng[finite] < 0.0):
+            raise ValueError("range_m: must be >= 0 where a detection is given")
+        codes = np.full(n, CODE_NONFINITE, dtype=np.int8)
+        codes[none] = CODE_NONE
+        self.mahalanobis2[:] = math.nan
+        self.last_accepted[:] = False
+        cfg = self.cfg
+        r_var = np.where(finite, cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
+        zyz = np.where(finite[:, None], z[:, 1:], 0.0)
+        init = finite & ~self.initialized
+        live = finite & self.initialized
+
+        x, p = self.x, self.P
+        th, length = x[:, 0], x[:, 3]
+        sn, cs = np.sin(th), np.cos(th)
+        lc, ls = length * cs, length * sn
+        # Innovation y = z - h(x), h = pivot + L (sin th, -cos th).
+        y0 = zyz[:, 0] - (self.pivot_m[:, 1] + ls)
+        y1 = zyz[:, 1] - (self.pivot_m[:, 2] - lc)
+        # H = [[L c, 0, 0, s], [L s, 0, 0, -c]]: H P from rows th and L of P.
+        p_th, p_len = p[:, 0, :], p[:, 3, :]
+        hp0 = lc[:, None] * p_th + sn[:, None] * p_len
+        hp1 = ls[:, None] * p_th - cs[:, None] * p_len
+        s00 = hp0[:, 0] * lc + hp0[:, 3] * sn + r_var
+        s01 = hp0[:, 0] * ls - hp0[:, 3] * cs
+        s11 = hp1[:, 0] * ls - hp1[:, 3] * cs + r_var
+        inv_det = 1.0 / (s00 * s11 - s01 * s01)
+        i00, i01, i11 = s11 * inv_det, -s01 * inv_det, s00 * inv_det
+        m2 = i00 * y0 * y0 + 2.0 * i01 * y0 * y1 + i11 * y1 * y1
+        self.mahalanobis2[live] = m2[live]
+        outside = live & (m2 > self.gate)
+        reinit = outside & (self.rejects >= cfg.max_consecutive_rejects)
+        gated = outside & ~reinit
+        ok = live & ~outside
+
+        if ok.any():
+            self._kalman_step(ok, (hp0, hp1), (i00, i01, i11), (y0, y1), (sn, cs, lc, ls), r_var)
+        self.rejects[ok] = 0
+        self.time_since_update_s[ok] = 0.0
+        self.last_accepted[ok] = True
+        self.rejects[gated] += 1
+        if reinit.any():
+            logger.info("%d pendulum track(s) re-initialised after gated detections", reinit.sum())
+        restart = init | reinit
+        if restart.any():
+            self._start(restart, zyz, r_var)
+        codes[ok] = CODE_OK
+        codes[init] = CODE_INIT
+        codes[gated] = CODE_GATED
+        codes[reinit] = CODE_REINIT
+        return codes
+
+    def _kalman_step(
+        self,
+        ok: np.ndarray,
+        hp: tuple[np.ndarray, np.ndarray],
+        s_inv: tuple[np.ndarray, np.ndarray, np.ndarray],
+        y: tuple[np.ndarray, np.ndarray],
+        trig: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+        r_var: np.ndarray,
+    ) -> None:
+        """K = (H P)' S^-1, x += K y, Joseph-form P, symmetrised; w and L clamped. Only rows in
+        ``ok`` change."""
+        hp0, hp1 = hp
+        i00, i01, i11 = s_inv
+        sn, cs, lc, ls = trig
+        k0 = hp0 * i00[:, None] + hp1 * i01[:, None]  # (n, 4): K's first column
+        k1 = hp0 * i01[:, None] + hp1 * i11[:, None]
+        x_new = self.x + k0 * y[0][:, None] + k1 * y[1][:, None]
+        # I - K H: H's only non-zero columns are th (L c, L s) and L (s, -c).
+        a = np.broadcast_to(np.eye(4), (self.n, 4, 4)).copy()
+        a[:, :, 0] -= k0 * lc[:, None] + k1 * ls[:, None]
+        a[:, :, 3] -= k0 * sn[:, None] - k1 * cs[:, None]
+        kkt = k0[:, :, None] * k0[:, None, :] + k1[:, :, None] * k1[:, None, :]
+        p_new = a @ self.P @ a.transpose(0, 2, 1) + r_var[:, None, None] * kkt
+        p_new = 0.5 * (p_new + p_new.transpose(0, 2, 1))
+        e = self.ekf_cfg
+        x_new[:, 2] = np.clip(x_new[:, 2], e.omega_min_rad_s, e.omega_max_rad_s)
+        x_new[:, 3] = np.maximum(x_new[:, 3], _MIN_LENGTH_M)
+        if ok.all():
+            self.x, self.P = x_new, p_new
+        else:
+            self.x = np.where(ok[:, None], x_new, self.x)
+            self.P = np.where(ok[:, None, None], p_new, self.P)
+
+    # -- prediction -----------------------------------------------------------------------------
+    def _centre(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        th, thd, length = x[:, 0], x[:, 1], x[:, 3]
+        sn, cs = np.sin(th), np.cos(th)
+        pos = self.pivot_m.copy()
+        pos[:, 1] += length * sn
+        pos[:, 2] -= length * cs
+        vel = np.zeros((self.n, 3))
+        vel[:, 1] = length * cs * thd
+        vel[:, 2] = length * sn * thd
+        return pos, vel
+
+    def predict_ahead(self, tau_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos, vel), (n, 3) each, of the centres at t + tau (scalar or (n,)); the state is not
+        touched. A centre's x is its pivot's x. Rows never initialised are NaN."""
+        tau = np.broadcast_to(np.asarray(tau_s, dtype=np.float64), (self.n,))
+        new, _, _ = _oscillator(self.x, tau)
+        xa = self.x.copy()
+        xa[:, :2] = new
+        pos, vel = self._centre(xa)
+        pos[~self.initialized] = math.nan
+        vel[~self.initialized] = math.nan
+        return pos, vel
+
+    def relative_prediction(
+        self, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray, v_max_m_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`PendulumEKF.relative_prediction`, with
+        tau = |centre now - drone| / v_max; rows never initialised are NaN."""
+        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)
+        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(self.n, 3)
+        now, _ = self._centre(self.x)
+        tau = time_to_reach_s(np.linalg.norm(now - drone, axis=1), v_max_m_s)
+        pos, vel = self.predict_ahead(tau)
+        return pos - drone, vel - dvel
