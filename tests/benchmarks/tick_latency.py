@@ -2,13 +2,22 @@
 
 Part 1 (in process, no MAVSDK): the daemon's per-tick work on a scripted approach to the two
 gates, ticking on absolute deadlines with asyncio at 20 Hz and 50 Hz (and "hot": back to back, the
-warm-cache lower bound), idle and with the other
-core burnt by a busy-loop subprocess, on the detections path (measurement in) and the image path
-(640x480 JPEG -> decode -> ArUco + solvePnP -> camera -> NED -> pipeline). Frames are
-pre-rendered so rendering is not measured. Stages (us): ``decode``, ``detect``, ``to_world``,
-``tracker``, ``policy`` (observation + ONNX + action_to_velocity), ``safety``, and
-``det->sp`` (from the measurement entering the pipeline, or the JPEG for the image path, to the
-safe setpoint; MAVSDK's send is measured in part 2). ``late`` is the tick's wake-up lateness (ms).
+warm-cache lower bound), idle and with the other core burnt by a busy-loop subprocess, on the
+detections path (measurement in) and the image path (640x480 JPEG -> decode -> ArUco + solvePnP
+-> camera -> NED -> pipeline). Frames are pre-rendered so rendering is not measured. Stages (us):
+``decode``, ``detect``, ``to_world``, ``tracker``, ``policy`` (observation + ONNX +
+action_to_velocity), ``safety``, and ``det->sp`` (from the measurement entering the pipeline, or
+the JPEG for the image path, to the safe setpoint; MAVSDK's send is measured in part 2). ``late``
+is the tick's wake-up lateness (ms).
+
+Variants (``--variants``, see ``VARIANTS``) run interleaved in blocks within each configuration,
+so the shared machine's drift hits them alike; ``ratio`` is det->sp p50/p99 over the first
+variant's. ``numpy`` is the pipeline before the plain-float rewrite (the frozen reference in
+tests/onboard/_pipeline_reference.py) with the numpy frame helpers, as the daemon converts
+today; ``float`` the current pipeline; ``+world``/``fw`` uses ``detection.camera_to_world``;
+``+warm`` calls ``Pipeline.warm`` 1.5 ms before the deadline and spins to it; ``+cv1`` runs
+OpenCV on one thread; ``+gc`` freezes and disables the GC during the block; ``+spin`` only
+spins the last ms.
 
 Part 2 (real MAVSDK, the mock as a subprocess, detections path): one flight; at the mock, the
 arrival interval of each new setpoint value (ms) and MAVSDK's ``set_velocity_ned`` call (us).
@@ -18,6 +27,7 @@ Targets (issue 6): detections -> setpoint p50 <= 150 us, p99 <= 500 us; with 640
 p50 <= 3 ms, p99 <= 8 ms.
 
     .venv/bin/python tests/benchmarks/tick_latency.py [--seconds 6] [--no-mock]
+        [--variants numpy,float,fw+warm,fw+warm+cv1] [--loads idle,loaded]
 """
 
 from __future__ import annotations
@@ -303,7 +313,7 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--seconds", type=float, default=6.0, help="per configuration")
     p.add_argument("--no-mock", action="store_true")
-    p.add_argument("--variants", default="numpy,float,float+gc,float+warm",
+    p.add_argument("--variants", default="numpy,float,fw+warm,fw+warm+cv1",
                    help=f"comma-separated, first = the ratios' base; from {sorted(VARIANTS)}")
     p.add_argument("--loads", default="idle,loaded")
     a = p.parse_args()
