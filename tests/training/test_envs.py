@@ -269,3 +269,74 @@ def test_tracker_option_is_used_and_checked() -> None:
 
 def test_gymnasium_render_check_passes() -> None:
     gym_check_env(gym.make("kfrl/Gates3D-v0", render_mode="rgb_array").unwrapped)
+
+
+def test_tracker_kind_selects_the_pendulum_ekf_only_for_3d_swinging_gates() -> None:
+    from onboard.estimator import BatchedTracker
+    from onboard.pendulum_batched import BatchedPendulumEKF
+
+    env = GatesEnv(tracker_kind="pendulum_ekf")
+    tracker = env.core.tracker
+    assert isinstance(tracker, BatchedPendulumEKF)
+    course = env.config.course
+    np.testing.assert_array_equal(tracker.pivot_m, [gt.pivot_m for gt in course.gates])
+    assert isinstance(GatesEnv().core.tracker, BatchedTracker)  # the default stays CV
+    assert isinstance(GatesEnv(gates="static", tracker_kind="pendulum_ekf").core.tracker,
+                      BatchedTracker)
+    env_2d = GatesEnv(dims="2d", actions="continuous", tracker_kind="pendulum_ekf")
+    assert isinstance(env_2d.core.tracker, BatchedTracker)
+    with pytest.raises(ValueError, match="tracker_kind"):
+        GatesEnv(tracker_kind="particle")
+
+
+def _fly_at_truth(seed: int, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Actions and observations of the truth env flying at its own observation."""
+    env = GatesEnv(observation="truth")
+    obs, _ = env.reset(seed=seed)
+    actions, observations = [], [obs]
+    for _ in range(steps):
+        a = obs[:3].copy()
+        obs, _, term, _, _ = env.step(a)
+        actions.append(a)
+        observations.append(obs)
+        if term:
+            break
+    return actions, observations
+
+
+def test_pendulum_ekf_predicts_the_swinging_gate_better_than_cv() -> None:
+    # The same actions give the same trajectory and detections whatever the observation, so the
+    # kf observations can be compared with the truth's step by step.
+    errors: dict[str, list[float]] = {"cv": [], "pendulum_ekf": []}
+    for seed in (1, 2, 3):
+        actions, truth = _fly_at_truth(seed, 200)
+        for kind, errs in errors.items():
+            env = GatesEnv(tracker_kind=kind)
+            obs, _ = env.reset(seed=seed)
+            for k, a in enumerate(actions):
+                obs, _, _, _, _ = env.step(a)
+                if k >= 20:  # after the EKF has seen part of a swing
+                    errs.append(float(np.linalg.norm(obs[:3] - truth[k + 1][:3]) * POS_SCALE_M))
+    med_cv, med_ekf = np.median(errors["cv"]), np.median(errors["pendulum_ekf"])
+    # Measured: ~0.04 m vs ~0.28 m.
+    assert med_ekf < 0.3 * med_cv
+    assert med_ekf < 0.1
+
+
+def test_vec_env_with_the_pendulum_ekf_matches_the_single_env() -> None:
+    from training.envs import GatesVecEnv
+
+    venv = GatesVecEnv(3, tracker_kind="pendulum_ekf")
+    venv.seed(10)
+    vobs = venv.reset()
+    env = GatesEnv(tracker_kind="pendulum_ekf")
+    obs, _ = env.reset(seed=11)
+    np.testing.assert_array_equal(vobs[1], obs)
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        a = rng.uniform(-1, 1, (3, 3)).astype(np.float32)
+        vobs, _, dones, _ = venv.step(a)
+        obs, _, term, _, _ = env.step(a[1])
+        if dones[1] or term:
+            break
+        np.testing.assert_array_equal(vobs[1], obs)

@@ -46,6 +46,7 @@ from onboard.contract import (
 )
 from onboard.course import Course, load_course
 from onboard.estimator import BatchedTracker, TrackerConfig
+from onboard.pendulum_batched import BatchedPendulumEKF
 from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates, sample_starts
 
 logger = logging.getLogger(__name__)
@@ -60,6 +61,8 @@ NOISE_BLOCK_STEPS = 256
 
 OBSERVATIONS = ("kf", "truth", "raw")
 DYNAMICS = ("kinematic", "px4")
+#: ``tracker_kind`` values: the CV ``BatchedTracker`` or the pendulum ``BatchedPendulumEKF``.
+TRACKER_KINDS = ("cv", "pendulum_ekf")
 
 #: info["collision"] values by code (code 0 = no collision).
 COLLISION_NAMES = (None, "world_box", "fov", "passed_off_centre")
@@ -81,8 +84,15 @@ class EnvConfig:
     omega_rad_s: float | None = None  # fixes every gate's swing speed (sweeps)
     max_episode_steps: int = MAX_EPISODE_STEPS
     tracker: TrackerConfig | None = None  # None: CV defaults with the detection noise above
+    # "pendulum_ekf" runs the pendulum EKF (course pivots known) for 3D swinging gates; static
+    # gates and 2D worlds always use the CV tracker (see ``uses_pendulum_ekf``).
+    tracker_kind: str = "cv"
 
     def __post_init__(self) -> None:
+        if self.tracker_kind not in TRACKER_KINDS:
+            raise ValueError(
+                f"tracker_kind: must be one of {TRACKER_KINDS}, got {self.tracker_kind!r}"
+            )
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation: must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.dynamics not in DYNAMICS:
@@ -127,6 +137,7 @@ def make_config(
     omega_rad_s: float | None = None,
     max_episode_steps: int = MAX_EPISODE_STEPS,
     tracker: TrackerConfig | None = None,
+    tracker_kind: str = "cv",
 ) -> EnvConfig:
     """Resolve the env keyword options: ``actions=None`` is discrete in 2D and continuous in 3D
     (the thesis), ``course`` a path or ``None`` (bundled default), noise defaults from the course."""
@@ -148,7 +159,16 @@ def make_config(
         omega_rad_s=omega_rad_s,
         max_episode_steps=max_episode_steps,
         tracker=tracker,
+        tracker_kind=tracker_kind,
     )
+
+
+def uses_pendulum_ekf(cfg: EnvConfig) -> bool:
+    """Whether the env's "kf" observation runs the pendulum EKF: asked for, and the gates swing
+    in 3D. A static gate has no swing to identify, and a 2D world has no z to measure the swing
+    in (the EKF measures y-z), so those always use the CV tracker."""
+    sc = cfg.scenario
+    return cfg.tracker_kind == "pendulum_ekf" and sc.gates == "dynamic" and sc.dims == "3d"
 
 
 def tracker_config(cfg: EnvConfig) -> TrackerConfig:
@@ -224,7 +244,13 @@ class GatesCore:
         self._uniform = np.zeros((n, NOISE_BLOCK_STEPS, g))
         self._ptr = np.full(n, NOISE_BLOCK_STEPS, dtype=np.int64)
         self._arange = np.arange(n)
-        self.tracker = BatchedTracker(n * g, tracker_config(cfg))
+        self.tracker: BatchedTracker | BatchedPendulumEKF
+        if uses_pendulum_ekf(cfg):
+            # The pivots are the course's (sample_gates never moves them), one row per gate copy.
+            pivots = np.tile(np.array([gt.pivot_m for gt in course.gates], dtype=np.float64), (n, 1))
+            self.tracker = BatchedPendulumEKF(pivots, tracker_config(cfg))
+        else:
+            self.tracker = BatchedTracker(n * g, tracker_config(cfg))
         # "raw": the latest and the previous detection (world frame) with their times.
         self._det_last = np.full((n, g, 3), math.nan)
         self._det_prev = np.full((n, g, 3), math.nan)

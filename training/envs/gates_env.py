@@ -92,7 +92,9 @@ class GatesEnv(gym.Env):
     "raw"); ``course`` (None, a path or a ``Course``); ``dynamics`` ("px4" or "kinematic");
     ``randomise`` (per-episode vehicle randomisation); ``detection_noise_m``,
     ``detection_noise_per_m``, ``detection_dropout`` (default: the course's); ``omega_rad_s``
-    (fix the swing speed); ``tracker`` (a ``TrackerConfig``); ``render_mode``.
+    (fix the swing speed); ``tracker`` (a ``TrackerConfig``); ``tracker_kind`` ("cv", the
+    default, or "pendulum_ekf": the batched pendulum EKF with the course's pivots, used for 3D
+    dynamic gates only -- static gates and 2D always run the CV tracker); ``render_mode``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
@@ -112,6 +114,7 @@ class GatesEnv(gym.Env):
         detection_dropout: float | None = None,
         omega_rad_s: float | None = None,
         tracker: TrackerConfig | None = None,
+        tracker_kind: str = "cv",
         render_mode: str | None = None,
     ) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -130,6 +133,7 @@ class GatesEnv(gym.Env):
             detection_dropout=detection_dropout,
             omega_rad_s=omega_rad_s,
             tracker=tracker,
+            tracker_kind=tracker_kind,
         )
         self.scenario = self.config.scenario
         self.render_mode = render_mode

@@ -43,6 +43,7 @@ class GatesVecEnv(VecEnv):
         detection_dropout: float | None = None,
         omega_rad_s: float | None = None,
         tracker: TrackerConfig | None = None,
+        tracker_kind: str = "cv",
         max_episode_steps: int = MAX_EPISODE_STEPS,
     ) -> None:
         self.config = make_config(
@@ -59,6 +60,7 @@ class GatesVecEnv(VecEnv):
             detection_dropout=detection_dropout,
             omega_rad_s=omega_rad_s,
             tracker=tracker,
+            tracker_kind=tracker_kind,
             max_episode_steps=max_episode_steps,
         )
         self.scenario = self.config.scenario
