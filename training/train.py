@@ -102,6 +102,8 @@ class TrainConfig:
     """vehicle model: px4 (PX4-like velocity response) or kinematic (the thesis)"""
     randomise: bool = True
     """domain-randomise the vehicle response per episode (px4 dynamics only)"""
+    tracker_kind: str = "cv"
+    """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only)"""
     net_arch: tuple[int, ...] = ()
     """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
     hparam: tuple[str, ...] = ()
@@ -140,6 +142,8 @@ class TrainConfig:
             raise TrainError(f"observation: must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.dynamics not in DYNAMICS:
             raise TrainError(f"dynamics: must be one of {DYNAMICS}, got {self.dynamics!r}")
+        if self.tracker_kind not in ("cv", "pendulum_ekf"):
+            raise TrainError(f"tracker_kind: must be cv or pendulum_ekf, got {self.tracker_kind!r}")
         if not self.seed:
             raise TrainError("seed: give at least one seed")
         if any(n <= 0 for n in self.net_arch):
@@ -274,10 +278,13 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
     return hp
 
 
-def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool) -> dict[str, Any]:
+def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool,
+                   tracker_kind: str = "cv") -> dict[str, Any]:
     """The ``kfrl/Gates*-v0`` keyword arguments for a scenario."""
     kw: dict[str, Any] = {"gates": sc.gates, "start": sc.start, "observation": observation,
                           "dynamics": dynamics, "randomise": randomise}
+    if tracker_kind != "cv":  # the env default; left out so older run configs stay identical
+        kw["tracker_kind"] = tracker_kind
     if sc.dims == "2d":
         kw["actions"] = sc.actions
     return kw
@@ -415,7 +422,8 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "run_id": cfg.run_id_for(seed),
         "seed": seed,
         "env_id": env_id_for(sc),
-        "env_kwargs": env_kwargs_for(sc, cfg.observation, cfg.dynamics, cfg.randomise),
+        "env_kwargs": env_kwargs_for(sc, cfg.observation, cfg.dynamics, cfg.randomise,
+                                     cfg.tracker_kind),
         "observation": cfg.observation,
         "n_envs": cfg.n_envs,
         "budget": {"steps": cfg.steps, "episodes": cfg.episodes_budget(),
