@@ -86,13 +86,19 @@ def test_F20_F21_foreign_system_and_hostile_datagrams(tmp_path: Path, model_path
     sent: dict[str, int] = {}
     seen: dict[str, list] = {}
 
-    def start_foreign(mock, _ctl) -> None:
+    def start_foreign(mock, ctl) -> None:
+        # The real autopilot goes quiet first, so system 2 is all the daemon hears when it
+        # starts looking: a daemon taking the first autopilot would bind the impostor.
+        ctl.drop_all(True)
         procs.append(subprocess.Popen(
-            [sys.executable, "-c", FOREIGN, str(mock.ready["api_port"]), "40"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE))
-        time.sleep(0.5)  # system 2 is on the port before the daemon looks
+            [sys.executable, "-c", FOREIGN, str(mock.ready["api_port"]), "60"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        time.sleep(0.5)
 
     def flood(mock, ctl, marks) -> None:
+        time.sleep(2.0)  # the daemon has been hearing only system 2 for 2 s
+        marks["sysid1_back"] = ctl.status()["time_s"]
+        ctl.drop_all(False)
         wait_offboard(ctl)
         seen["ours"] = socket_addresses("self")
         seen["mock"] = socket_addresses(mock.proc.pid)
@@ -112,16 +118,19 @@ def test_F20_F21_foreign_system_and_hostile_datagrams(tmp_path: Path, model_path
 
     try:
         f = fly(tmp_path, model_paths["pursuit"], seed=7, before=start_foreign, fault=flood)
+        foreign_alive = procs[0].poll() is None
     finally:
         for p in procs:
             p.kill()
             p.wait(timeout=5)
-    assert procs[0].returncode is not None
+    assert foreign_alive  # system 2 talked on our port for the whole flight
     # F20: obeyed only sysid 1: the flight ended normally, not by the foreign "POSCTL" (a
     # takeover), its far position (a geofence breach) or its disarm command.
     assert f.code == daemon.EXIT_OK and f.daemon.exit_reason == "done"
     assert len(f.daemon.gates_passed) == 2
     assert f.daemon.vehicle is not None and f.daemon.vehicle.sysid == 1
+    connected = [r for r in f.events("progress") if r["msg"] == "connected"]
+    assert connected and connected[0]["t"] > f.marks["sysid1_back"]  # waited for sysid 1
     assert all(m["to"] != "POSCTL" for m in f.truth["mode_changes"])
     assert all(sp["sysid"] == 1 for sp in f.setpoints)
     # F20: every inet socket of the daemon (this process) and of the mock is on loopback.
