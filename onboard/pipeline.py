@@ -7,8 +7,9 @@ inputs back and must reproduce the logged setpoints bit for bit.
 
 Stages per tick:
 
-1. trackers (one CV Kalman filter per gate, ``BatchedTracker``): predict to each measurement's
-   capture time, fuse it, predict to the tick time. A measurement older than the trackers' clock
+1. trackers (one CV Kalman filter per gate, ``ScalarCVTracker``: ``BatchedTracker``'s arithmetic
+   in plain floats, bit for bit): predict to each measurement's capture time, fuse it, predict
+   to the tick time. A measurement older than the trackers' clock
    (it arrived late) is fused at the trackers' current time rather than dropped.
 2. target selection, mirroring the training envs ("target = first gate not yet reached"). Onboard
    we only know estimates, so gate k counts as reached when the *estimated* centre is within
@@ -22,6 +23,11 @@ Stages per tick:
    ``contract.action_to_velocity`` -> :class:`onboard.safety.Safety`.
 5. after the last gate, the last command is kept for ``fly_through_s`` (still through the
    safety layer), then ``done``: the switch can come up to ``reach_radius_m`` before the plane.
+
+Latency. Everything per tick is plain Python floats (numpy's ~1 us per call on 3-vectors was
+most of the tick): ~55 us hot. After 50 ms of sleep the caches are cold and the same tick costs
+2-4x that (ONNX Runtime's ``run``: 3 us hot, ~100 us cold); :meth:`Pipeline.warm`, a shadow
+tick on copied state ~1.5 ms before the deadline, brings it back (tests/benchmarks/tick_latency).
 
 Also here: :class:`PoseHistory`, the short ring of telemetry poses stamped on arrival, from which
 the daemon interpolates the vehicle pose at a camera frame's capture time.

@@ -17,7 +17,7 @@ tests/onboard/_pipeline_reference.py) with the numpy frame helpers, as the daemo
 today; ``float`` the current pipeline; ``+world``/``fw`` uses ``detection.camera_to_world``;
 ``+warm`` calls ``Pipeline.warm`` 1.5 ms before the deadline and spins to it; ``+cv1`` runs
 OpenCV on one thread; ``+gc`` freezes and disables the GC during the block; ``+spin`` only
-spins the last ms.
+spins the last ms; ``+warmsleep`` warms 2 ms ahead, then sleeps (no spin) to the deadline.
 
 Part 2 (real MAVSDK, the mock as a subprocess, detections path): one flight; at the mock, the
 arrival interval of each new setpoint value (ms) and MAVSDK's ``set_velocity_ned`` call (us).
@@ -101,6 +101,7 @@ class Variant:
     gc_off: bool = False  # gc.freeze() + gc.disable() around the block (collect after it)
     spin_ms: float = 0.0  # sleep until deadline - spin_ms, then busy-wait to the deadline
     warm: bool = False  # with spin_ms: Pipeline.warm() first, then spin
+    sleep_after_warm: bool = False  # sleep (not spin) from the warm-up to the deadline
     cv_threads: int | None = None  # cv2.setNumThreads for the block (None: OpenCV's default)
     fast_world: bool = False  # detection.camera_to_world instead of the numpy frame helpers
 
@@ -115,6 +116,9 @@ VARIANTS = {v.name: v for v in (
     Variant("fw+warm", fast_world=True, spin_ms=1.5, warm=True),
     Variant("fw+warm+cv1", fast_world=True, spin_ms=1.5, warm=True, cv_threads=1),
     Variant("fw+cv1", fast_world=True, cv_threads=1),
+    Variant("fw+warmsleep", fast_world=True, spin_ms=2.0, warm=True, sleep_after_warm=True),
+    Variant("fw+warmsleep+cv1", fast_world=True, spin_ms=2.0, warm=True, sleep_after_warm=True,
+            cv_threads=1),
     Variant("float+cv1", cv_threads=1),
 )}
 
@@ -149,6 +153,8 @@ async def _wait(deadline: float, st: _State) -> None:
     await asyncio.sleep(max(0.0, wake - time.monotonic()))
     if v.warm:
         st.pipe.warm(deadline)
+    if v.sleep_after_warm:
+        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
     while v.spin_ms and time.monotonic() < deadline:
         pass
 
