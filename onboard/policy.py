@@ -210,6 +210,41 @@ def _check_tensor(path: Path, arg: Any, kind: str, want_type: str, want_shape: t
         raise PolicyError(f"{path}: {kind} {arg.name!r} dtype: expected {want_type}, found {arg.type}")
 
 
+TRACKER_KINDS = ("cv", "pendulum_ekf")
+
+
+def _json_table(path: Path, metadata: Mapping[str, str], key: str) -> dict[str, Any]:
+    raw = metadata.get(key, "")
+    if not raw:
+        return {}
+    try:
+        table = json.loads(raw)
+    except ValueError:
+        raise PolicyError(f"{path}: metadata {key}: not valid JSON") from None
+    if not isinstance(table, dict) or not all(
+        isinstance(v, int | float | type(None)) and not isinstance(v, bool) for v in table.values()
+    ):
+        raise PolicyError(f"{path}: metadata {key}: expected a table of numbers")
+    return table
+
+
+def _check_tracker(
+    path: Path, metadata: Mapping[str, str]
+) -> tuple[str, dict[str, Any], dict[str, Any]]:
+    """The estimator the policy was trained with (kind and settings); models exported before the
+    kind was recorded were all trained on the CV tracker."""
+    kind = metadata.get("kfrl.tracker_kind", "cv")
+    if kind not in TRACKER_KINDS:
+        raise PolicyError(
+            f"{path}: tracker kind: expected one of {TRACKER_KINDS}, found {kind!r}"
+        )
+    return (
+        kind,
+        _json_table(path, metadata, "kfrl.tracker_config"),
+        _json_table(path, metadata, "kfrl.pendulum_ekf_config"),
+    )
+
+
 class OnnxPolicy:
     """An exported policy, verified and ready to run.
 
@@ -252,6 +287,9 @@ class OnnxPolicy:
         self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self.scenario = _check_contract(self.path, self.metadata, expected_scenario)
         self.discrete = self.scenario.actions == "discrete"
+        self.tracker_kind, self.tracker_settings, self.ekf_settings = _check_tracker(
+            self.path, self.metadata
+        )
         self._check_signature()
         self._bind()
         log.info("loaded policy %s (%s, sha256 %s)", self.path, self.scenario.name,

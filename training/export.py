@@ -402,15 +402,34 @@ def build_module(model: Any, cfg: ExportConfig) -> tuple[nn.Module, list[str]]:
     return module, names
 
 
-def _tracker_settings() -> str:
-    """``onboard.estimator.TrackerConfig()`` as JSON, or "" while that module does not exist."""
-    try:
-        est = importlib.import_module("onboard.estimator")
-        tc = est.TrackerConfig()
-        return json.dumps(dataclasses.asdict(tc), sort_keys=True, default=str)
-    except (ImportError, AttributeError, TypeError) as e:
-        log.warning("tracker settings not recorded: %s", e)
-        return ""
+def tracker_settings(scenario: Scenario, env_kwargs: dict[str, Any] | None) -> dict[str, str]:
+    """The tracker the run's env fed the policy with: its kind and settings as JSON. The daemon
+    builds the same tracker from these, so a policy never flies on an estimator it was not
+    trained with."""
+    from training.envs.core import make_config, tracker_config, uses_pendulum_ekf
+
+    kwargs = dict(env_kwargs or {})
+    kwargs.setdefault("dims", scenario.dims)
+    kwargs.setdefault("gates", scenario.gates)
+    kwargs.setdefault("start", scenario.start)
+    kwargs.setdefault("actions", scenario.actions)
+    known = {"dims", "gates", "start", "actions", "observation", "course", "dynamics", "randomise",
+             "detection_noise_m", "detection_noise_per_m", "detection_dropout", "omega_rad_s",
+             "tracker_kind"}
+    env_cfg = make_config(**{k: v for k, v in kwargs.items() if k in known})
+    out = {
+        "kfrl.tracker_kind": "pendulum_ekf" if uses_pendulum_ekf(env_cfg) else "cv",
+        "kfrl.tracker_config": json.dumps(
+            dataclasses.asdict(tracker_config(env_cfg)), sort_keys=True
+        ),
+    }
+    if out["kfrl.tracker_kind"] == "pendulum_ekf":
+        from onboard.estimator import PendulumEKFConfig
+
+        out["kfrl.pendulum_ekf_config"] = json.dumps(
+            dataclasses.asdict(PendulumEKFConfig()), sort_keys=True
+        )
+    return out
 
 
 def export_metadata(cfg: ExportConfig, normalized: bool) -> dict[str, str]:
@@ -422,9 +441,9 @@ def export_metadata(cfg: ExportConfig, normalized: bool) -> dict[str, str]:
         "kfrl.thesis_scenario": cfg.scenario.thesis_name,
         "kfrl.exporter_version": EXPORTER_VERSION,
         "kfrl.obs_normalization": "vecnormalize" if normalized else "none",
-        "kfrl.tracker_config": _tracker_settings(),
         "kfrl.torch_version": torch.__version__,
     })
+    meta.update(tracker_settings(cfg.scenario, cfg.env_kwargs))
     return meta
 
 

@@ -257,3 +257,20 @@ def test_garbage_manifest(tmp_path):
     _refused("expected a JSON object, found list", path)
     manifest_path_for(path).write_text("{}")
     _refused("manifest has no sha256", path)
+
+
+def test_tracker_kind_and_settings_come_from_the_metadata(tmp_path):
+    legacy = OnnxPolicy(_write(tmp_path / "a.onnx", SC_3D))
+    assert legacy.tracker_kind == "cv" and legacy.tracker_settings == {}
+    ekf = OnnxPolicy(_write(tmp_path / "b.onnx", SC_3D, meta={
+        "kfrl.tracker_kind": "pendulum_ekf",
+        "kfrl.tracker_config": '{"accel_noise_m_s2": 0.03, "gate_chi2": null}',
+        "kfrl.pendulum_ekf_config": '{"omega_init_rad_s": 0.675}',
+    }))
+    assert ekf.tracker_kind == "pendulum_ekf"
+    assert ekf.tracker_settings == {"accel_noise_m_s2": 0.03, "gate_chi2": None}
+    assert ekf.ekf_settings == {"omega_init_rad_s": 0.675}
+    bad = _write(tmp_path / "c.onnx", SC_3D, meta={"kfrl.tracker_kind": "particle"})
+    _refused("tracker kind: expected one of", bad)
+    garbage = _write(tmp_path / "d.onnx", SC_3D, meta={"kfrl.tracker_config": "{not json"})
+    _refused("kfrl.tracker_config: not valid JSON", garbage)

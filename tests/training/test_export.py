@@ -229,3 +229,21 @@ def test_checkpoint_inside_run_dir_needs_its_own_vecnormalize(tmp_path, capsys):
     obs = np.random.default_rng(1).uniform(-1, 1, (50, 5)).astype(np.float32)
     np.testing.assert_allclose(np.array([policy.act(o) for o in obs]),
                                _sb3_actions(run_dir, "ppo", obs), atol=2e-5)
+
+
+def test_tracker_kind_and_settings_follow_the_run() -> None:
+    from onboard.contract import Scenario
+    from onboard.estimator import TrackerConfig
+    from training.export import tracker_settings
+
+    sc = Scenario("3d", "dynamic", "random")
+    cv = tracker_settings(sc, None)
+    assert cv["kfrl.tracker_kind"] == "cv" and "kfrl.pendulum_ekf_config" not in cv
+    assert TrackerConfig(**json.loads(cv["kfrl.tracker_config"])).dims == 3
+    ekf = tracker_settings(sc, {"tracker_kind": "pendulum_ekf", "detection_noise_m": 0.1})
+    assert ekf["kfrl.tracker_kind"] == "pendulum_ekf"
+    assert json.loads(ekf["kfrl.tracker_config"])["meas_noise_m"] == 0.1
+    assert "omega_init_rad_s" in json.loads(ekf["kfrl.pendulum_ekf_config"])
+    # static gates have no swing to identify: the env runs CV there, and so must the daemon
+    static = tracker_settings(Scenario("3d", "static", "random"), {"tracker_kind": "pendulum_ekf"})
+    assert static["kfrl.tracker_kind"] == "cv"
