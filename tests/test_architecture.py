@@ -22,6 +22,7 @@ ALLOWED_OURS = {
         "onboard.contract",
         "onboard.course",
         "onboard.estimator",
+        "onboard.pendulum_batched",  # the estimator's batched EKF, for vector envs
         "onboard.policy",
         "sitl.world",
     ),
