@@ -2,8 +2,10 @@
 
 The daemon ticks at 1 / contract.DT_S = 20 Hz: the tick rate is part of the policy contract
 (the policy was trained at DT_S = 0.05 s), so there is no 50 Hz mode to benchmark. Per
-condition (idle, N burners at normal priority, N burners with the daemon at a higher priority
-via ``os.nice`` on the burners) and flight: exit and outcome, setpoint interval at the mock
+condition (idle; N burners at normal priority; the same with the mock's threads at nice -10,
+since it stands in for PX4 on its own MCU; N burners at nice 10, i.e. the daemon with the
+higher priority a companion computer should give it) and flight: exit and outcome, setpoint
+interval at the mock
 (first arrival of each new value, MAVSDK's own re-send filtered) p50/p99, its deviation from
 the period p50/p99, the daemon's deadline misses, and its own tick interval p99.
 
@@ -34,7 +36,7 @@ from onboard.contract import DT_S
 from onboard.demo import Mock, flight_config
 from sitl.control import MockControl
 from tests.onboard.pursuit_model import build_pursuit_onnx
-from tests.reliability._flight import tick_intervals_ms
+from tests.reliability._flight import prioritise, tick_intervals_ms
 
 TARGET_P99_DEV_MS = 3.0
 
@@ -44,10 +46,12 @@ def burn(n: int, nice: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
 
 
-def one_flight(model: Path, out: Path, seed: int) -> dict:
+def one_flight(model: Path, out: Path, seed: int, mock_prio: bool) -> dict:
     mock = Mock(out / "mock", seed=seed, camera="detections")
     try:
         ready = mock.wait_ready()
+        if mock_prio:
+            prioritise(mock.proc.pid)
         cfg = flight_config(ready["api_port"], mock.camera_port, model, out,
                             "udp-detections", after_last_gate="hold")
         code, d = daemon.run(cfg, log_dir=out / "log")
@@ -79,8 +83,10 @@ def main() -> int:
     logging.basicConfig(level=logging.ERROR)
     tmp = Path(tempfile.mkdtemp(prefix="kfrl-cpuload-"))
     model = build_pursuit_onnx(tmp / "pursuit.onnx")
-    conditions = [("idle", 0, 0), (f"{a.burners} burners", a.burners, 0),
-                  (f"{a.burners} burners nice 10", a.burners, 10)]
+    b = a.burners
+    conditions = [("idle", 0, 0, False), (f"{b} burners", b, 0, False),
+                  (f"{b} burners, mock nice -10", b, 0, True),
+                  (f"{b} burners at nice 10", b, 10, False)]
     print(f"tick 20 Hz (contract DT_S {DT_S} s); load average "
           f"{open('/proc/loadavg').read().split()[:3]}")
     print("| load | flight | exit | outcome | n | interval p50/p99 ms | deviation p50/p99 ms "
@@ -88,11 +94,12 @@ def main() -> int:
           "| verdict |")
     print("|---|---:|---:|---|---:|---|---|---:|---:|---:|---:|---|")
     ok_all = True
-    for label, n, nice in conditions:
+    for label, n, nice, mock_prio in conditions:
         procs = burn(n, nice)
         try:
             for k in range(a.flights):
-                r = one_flight(model, tmp / f"{label.replace(' ', '_')}_{k}", seed=10 + k)
+                r = one_flight(model, tmp / f"{label.replace(' ', '_')}_{k}", seed=10 + k,
+                               mock_prio=mock_prio)
                 if r["code"] == daemon.EXIT_OK:
                     verdict = "pass" if r["dev99"] <= TARGET_P99_DEV_MS else "MISS target"
                 elif r["outcome"] in ("hold:deadline_misses", "hold:late_ticks", "watchdog"):

@@ -142,3 +142,18 @@ def stop_burners(procs: list[Any]) -> None:
         p.terminate()
     for p in procs:
         p.wait(timeout=5)
+
+
+def prioritise(pid: int, nice: int = -10) -> bool:
+    """Renice every thread of ``pid`` (Linux nice is per thread). The mock stands in for PX4,
+    which runs on its own microcontroller, not on the companion computer's loaded cores: a
+    load test gives it priority so that its arrival stamps measure the daemon, not the mock's
+    own starvation. False where not permitted (not root)."""
+    import os
+
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            os.setpriority(os.PRIO_PROCESS, int(tid), nice)
+    except (PermissionError, FileNotFoundError, ProcessLookupError):
+        return False
+    return True

@@ -1,7 +1,7 @@
 """F11: CPU overload. A flight while two busy-loop processes load both cores: the setpoint
-interval at the mock stays within target (p99 deviation from the 50 ms period <= 10 ms, the
-mock's own scheduling included), or the daemon ends the flight in Hold and says why. Sustained
-deadline misses or late ticks lead to Hold."""
+interval at the mock stays within target (p99 deviation from the 50 ms period <= 10 ms; the
+mock gets priority, it stands in for PX4 on its own MCU), or the daemon ends the flight in Hold
+and says why. Sustained deadline misses or late ticks lead to Hold."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from ._flight import (
     assert_setpoints_safe,
     burners,
     fly,
+    prioritise,
     stop_burners,
     tick_intervals_ms,
     wait_offboard,
@@ -33,7 +34,8 @@ OVERLOAD_OUTCOMES = ("hold:deadline_misses", "hold:late_ticks", "watchdog")
 def test_F11_cpu_overload(tmp_path: Path, model_paths, caplog) -> None:
     procs = burners(2)
     try:
-        f = fly(tmp_path, model_paths["pursuit"], seed=3)
+        f = fly(tmp_path, model_paths["pursuit"], seed=3,
+                before=lambda mock, _ctl: prioritise(mock.proc.pid))
     finally:
         stop_burners(procs)
     begin, finish = f.events("begin_flight")[0], f.events("finish")[0]
