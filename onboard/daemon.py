@@ -40,7 +40,7 @@ import math
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +50,7 @@ from onboard import contract, flightlog, params
 from onboard.config import FlightConfig
 from onboard.course import Course, CourseError, load_course
 from onboard.detection import GateDetector, body_to_ned, camera_to_body
-from onboard.estimator import TrackerConfig
-from onboard.pipeline import Measurement, Pipeline, PoseHistory, TickOutput
+from onboard.pipeline import Measurement, Pipeline, PoseHistory, TickOutput, tracker_for_policy
 from onboard.policy import OnnxPolicy, PolicyError
 from onboard.safety import Safety, SafetyConfig
 from onboard.vehicle import HOLD, LAND, OFFBOARD, Vehicle, VehicleError
@@ -213,15 +212,13 @@ class Daemon:
             max_nonfinite=cfg.limits.max_nonfinite_actions,
             coast_s=f.coast_s, lost_zero_s=f.lost_zero_s,
         )
-        self.tracker_cfg = TrackerConfig(
-            dims=self.policy.scenario.n_dims,
-            meas_noise_m=max(self.course.detection_noise_m, 1e-3),
-            meas_noise_per_m=self.course.detection_noise_per_m,
-            max_coast_s=1e4,
-        )
+        # The estimator the policy was trained with, from the model's metadata.
+        self.tracker = tracker_for_policy(self.policy, self.policy.scenario, self.course)
+        self.tracker_cfg = self.tracker.cfg
         self.pipeline = Pipeline(self.course, self.policy.scenario, self.policy,
                                  Safety(self.safety_cfg), self.tracker_cfg, cfg.limits.v_max_m_s,
-                                 cfg.plan.stop_after_gate_s)
+                                 cfg.plan.stop_after_gate_s, tracker_kind=self.tracker.kind,
+                                 ekf_cfg=self.tracker.ekf_cfg)
         if cfg.camera.source == "udp-frames" or cfg.camera.source == "opencv":
             self.detector: GateDetector | None = GateDetector(self.course)
         else:
@@ -235,6 +232,8 @@ class Daemon:
             [g.x_m for g in self.course.gates],
             {"config": self.cfg.source, "camera_source": self.cfg.camera.source,
              "fly_through_s": self.cfg.plan.stop_after_gate_s,
+             "tracker_kind": self.tracker.kind,
+             "ekf": None if self.tracker.ekf_cfg is None else asdict(self.tracker.ekf_cfg),
              "contract": contract.metadata(self.policy.scenario)},
         )
         self.flightlog = flightlog.FlightLog(self.log_dir, header)

@@ -243,7 +243,7 @@ def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[
 
     Exactness is the point: every logged setpoint must come out bit-identical."""
     from onboard.course import load_course
-    from onboard.estimator import TrackerConfig
+    from onboard.estimator import PendulumEKFConfig, TrackerConfig
     from onboard.params import VelocityLimits
     from onboard.pipeline import Measurement, Pipeline
     from onboard.policy import OnnxPolicy
@@ -260,9 +260,12 @@ def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[
     s["limits"] = VelocityLimits(**s["limits"])
     s["world_min_m"] = tuple(s["world_min_m"])
     s["world_max_m"] = tuple(s["world_max_m"])
+    ekf = header.get("ekf")
     pipe = Pipeline(course, policy.scenario, policy, Safety(SafetyConfig(**s)),
                     TrackerConfig(**header["tracker"]), header["v_max_m_s"],
-                    header.get("fly_through_s", 0.0))
+                    header.get("fly_through_s", 0.0),
+                    tracker_kind=header.get("tracker_kind", "cv"),
+                    ekf_cfg=None if ekf is None else PendulumEKFConfig(**ekf))
     n = mismatches = 0
     first_bad: int | None = None
     for r in records:

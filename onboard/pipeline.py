@@ -48,7 +48,14 @@ import numpy as np
 from onboard import contract
 from onboard.contract import ContractError, Scenario
 from onboard.course import Course
-from onboard.estimator import CODE_NAMES, ScalarCVTracker, TrackerConfig
+from onboard.estimator import (
+    CODE_NAMES,
+    PendulumEKF,
+    PendulumEKFConfig,
+    ScalarCVTracker,
+    TrackerConfig,
+    code_of,
+)
 from onboard.safety import Safety
 
 
@@ -108,6 +115,70 @@ def _floats3(x: Any, name: str) -> list[float]:
     return [float(v) for v in a.reshape(3).tolist()]
 
 
+@dataclass(frozen=True)
+class TrackerChoice:
+    """The estimator a policy flies with: what it was trained with (the model's metadata)."""
+
+    kind: str
+    cfg: TrackerConfig
+    ekf_cfg: PendulumEKFConfig | None
+
+
+def tracker_for_policy(policy: Any, scenario: Scenario, course: Course) -> TrackerChoice:
+    """Rebuild the training env's tracker from a policy's ``tracker_kind`` /
+    ``tracker_settings`` / ``ekf_settings`` (``OnnxPolicy``); models without them get the CV
+    defaults with the course's detection noise, which is what those were trained with. The
+    safety layer, not the tracker, owns detection-age decisions, hence ``max_coast_s``."""
+    settings = dict(getattr(policy, "tracker_settings", None) or {})
+    settings.setdefault("meas_noise_m", max(course.detection_noise_m, 1e-3))
+    settings.setdefault("meas_noise_per_m", course.detection_noise_per_m)
+    settings.update(dims=scenario.n_dims, max_coast_s=1e4)
+    known = set(TrackerConfig.__dataclass_fields__)
+    cfg = TrackerConfig(**{k: v for k, v in settings.items() if k in known})
+    kind = getattr(policy, "tracker_kind", "cv") or "cv"
+    ekf = getattr(policy, "ekf_settings", None) or {}
+    ekf_known = set(PendulumEKFConfig.__dataclass_fields__)
+    ekf_cfg = (PendulumEKFConfig(**{k: v for k, v in ekf.items() if k in ekf_known})
+               if kind == "pendulum_ekf" else None)
+    return TrackerChoice(kind, cfg, ekf_cfg)
+
+
+class _EKFGate:
+    """A :class:`PendulumEKF` behind the per-gate interface the pipeline uses (plain-float
+    ``p``/``v``, int update codes, ``copy``). Its prediction to ``t + tau`` is the pendulum's, not
+    a straight line, so ``_relative`` asks it for the whole relative prediction, exactly as the
+    training env's ``BatchedPendulumEKF`` (which agrees with this filter to 1e-9)."""
+
+    def __init__(self, ekf: PendulumEKF) -> None:
+        self.ekf = ekf
+
+    @property
+    def initialized(self) -> bool:
+        return self.ekf.initialized
+
+    @property
+    def time_since_update_s(self) -> float:
+        return self.ekf.time_since_update_s
+
+    @property
+    def p(self) -> list[float]:
+        return [float(c) for c in self.ekf.position_m]
+
+    def predict(self, dt_s: float) -> None:
+        self.ekf.predict(dt_s)
+
+    def update(self, z: list[float], range_m: float) -> int:
+        return code_of(self.ekf.update(np.array(z, dtype=np.float64), range_m).reason)
+
+    def relative(self, pos: list[float], vel: list[float], v_max_m_s: float
+                 ) -> tuple[list[float], list[float]]:
+        rp, rv = self.ekf.relative_prediction(np.array(pos), np.array(vel), v_max_m_s)
+        return [float(c) for c in rp], [float(c) for c in rv]
+
+    def copy(self) -> _EKFGate:
+        return _EKFGate(copy.deepcopy(self.ekf))
+
+
 class Pipeline:
     """Per-tick work in plain Python floats (one :class:`ScalarCVTracker` per gate, the contract's
     scalar paths): with two gates and three axes numpy's per-call overhead was most of the tick.
@@ -123,7 +194,12 @@ class Pipeline:
         tracker_cfg: TrackerConfig | None = None,
         v_max_m_s: float = contract.V_MAX_M_S,
         fly_through_s: float = 0.0,
+        tracker_kind: str = "cv",
+        ekf_cfg: PendulumEKFConfig | None = None,
     ) -> None:
+        """``tracker_kind`` is the estimator the policy was trained with (``OnnxPolicy.
+        tracker_kind``): "cv", or "pendulum_ekf" (3D dynamic gates only, pivots from the
+        course), as the training env chooses."""
         self.course = course
         self.scenario = scenario
         self.policy = policy
@@ -139,7 +215,20 @@ class Pipeline:
             meas_noise_per_m=course.detection_noise_per_m,
             max_coast_s=1e4,  # the safety layer owns detection-age decisions
         )
-        self.trackers = [ScalarCVTracker(self.tracker_cfg) for _ in range(self.n_gates)]
+        if tracker_kind == "pendulum_ekf":
+            if scenario.dims != "3d" or scenario.gates != "dynamic":
+                raise ValueError(
+                    f"tracker_kind: pendulum_ekf needs a 3D dynamic-gate scenario, got {scenario.name}"
+                )
+            self.trackers: list[ScalarCVTracker | _EKFGate] = [
+                _EKFGate(PendulumEKF(np.array(g.pivot_m), self.tracker_cfg, ekf_cfg))
+                for g in course.gates
+            ]
+        elif tracker_kind == "cv":
+            self.trackers = [ScalarCVTracker(self.tracker_cfg) for _ in range(self.n_gates)]
+        else:
+            raise ValueError(f"tracker_kind: must be 'cv' or 'pendulum_ekf', got {tracker_kind!r}")
+        self.tracker_kind = tracker_kind
         self.gate_x_m = [float(g.x_m) for g in course.gates]
         self._nominal = [[float(c) for c in nominal_centre(course, k)]
                          for k in range(self.n_gates)]
@@ -228,7 +317,10 @@ class Pipeline:
         tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12."""
         k = self.target
         tr = self.trackers[k]
-        if tr.initialized:
+        if isinstance(tr, _EKFGate) and tr.initialized:
+            rel_pos, rel_vel = tr.relative(pos, vel, self.v_max_m_s)
+            return rel_pos, rel_vel, tr.time_since_update_s
+        if isinstance(tr, ScalarCVTracker) and tr.initialized:
             d = self.scenario.n_dims
             p, v = tr.p, tr.v
             dist = math.sqrt(sum((p[i] - pos[i]) ** 2 for i in range(d)))

@@ -103,6 +103,7 @@ def onnx_actor(path: Path, scenario: Scenario | None = None) -> tuple[Actor, Sce
     def act(obs: np.ndarray) -> np.ndarray:
         return np.stack([np.asarray(policy.act(o)) for o in obs])
 
+    act.tracker_kind = policy.tracker_kind  # type: ignore[attr-defined]
     return act, policy.scenario
 
 
@@ -145,8 +146,10 @@ def load_target(cfg: EvalConfig) -> Target:
         target = Target(actor, sc, env_kwargs, kind, path, src, (seed, seed + n_envs - 1))
     elif src.is_file() and src.suffix == ".onnx":
         actor, sc = onnx_actor(src)
+        # The env's tracker is the one the model says it was trained with, as onboard.
         env_kwargs = {"gates": sc.gates, "start": sc.start, "observation": "kf",
-                      "dynamics": "px4", "randomise": cfg.randomise}
+                      "dynamics": "px4", "randomise": cfg.randomise,
+                      "tracker_kind": getattr(actor, "tracker_kind", "cv")}
         if sc.dims == "2d":
             env_kwargs["actions"] = sc.actions
         target = Target(actor, sc, env_kwargs, "onnx", src, None, None)

@@ -277,3 +277,42 @@ def test_pose_history_interpolates_and_clamps() -> None:
     for t in (4.0, 5.0, 6.0):
         h.add(t, np.zeros(3), np.zeros(3), 0.0)
     assert len(h) == 4
+
+
+def test_pendulum_ekf_pipeline_observes_what_the_training_env_observes() -> None:
+    """With the policy's tracker kind "pendulum_ekf" the pipeline's observation is the one the
+    env's batched EKF gives: the pendulum's prediction at t + tau, not a straight line."""
+    from onboard.estimator import PendulumEKF, TrackerConfig
+    from onboard.pendulum_batched import BatchedPendulumEKF
+    from sitl.world import sample_gates
+
+    lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
+    cfg = TrackerConfig(meas_noise_m=0.03, meas_noise_per_m=0.01, max_coast_s=1e4)
+    pol = Pursuit()
+    p = Pipeline(COURSE, SC, pol, Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), cfg,
+                 tracker_kind="pendulum_ekf")
+    batched = BatchedPendulumEKF(np.array([COURSE.gates[0].pivot_m]), cfg)
+    gates = sample_gates(COURSE, np.random.default_rng(5), n=1, dynamic=True)
+    rng = np.random.default_rng(6)
+    drone = np.array([-1.0, 0.5, -2.5])
+    vel = np.array([1.0, 0.0, 0.0])
+    for k in range(60):
+        t = k * contract.DT_S
+        c = gates.centres_m(t)[0, 0]
+        z = c + 0.05 * rng.normal(size=3)
+        r = float(np.linalg.norm(c - drone))
+        out = p.tick(t, drone, vel, [Measurement(0, t, tuple(z), r)])
+        if k:
+            batched.predict(contract.DT_S)
+        batched.update(z.reshape(1, 3), np.array([r]))
+        rp, rv = batched.relative_prediction(drone.reshape(1, 3), vel.reshape(1, 3),
+                                             contract.V_MAX_M_S)
+        want = contract.observation(SC, rp[0], rv[0])
+        np.testing.assert_allclose(out.obs, want, atol=1e-6)
+        drone = drone + vel * contract.DT_S
+    # and it is not the CV tracker's straight-line extrapolation
+    cv = _pipeline()
+    assert cv.tracker_kind == "cv" and isinstance(p.trackers[0].ekf, PendulumEKF)
+    with pytest.raises(ValueError, match="pendulum_ekf needs a 3D dynamic-gate scenario"):
+        Pipeline(COURSE, contract.Scenario("3d", "static", "random"), Pursuit(),
+                 Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), tracker_kind="pendulum_ekf")
