@@ -31,6 +31,7 @@ P99_DEVIATION_TARGET_MS = 10.0  # at the daemon's 20 Hz tick (contract.DT_S)
 OVERLOAD_OUTCOMES = ("hold:deadline_misses", "hold:late_ticks", "watchdog")
 
 
+@pytest.mark.slow  # loads both cores for a whole flight
 def test_F11_cpu_overload(tmp_path: Path, model_paths, caplog) -> None:
     procs = burners(2)
     try:
