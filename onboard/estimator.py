@@ -873,3 +873,236 @@ def make_tracker(
 #: defaults; ``FAST_CV`` tracks fast manoeuvres but predicts worse than the raw detection there.
 SWINGING_GATE_CV = TrackerConfig(accel_noise_m_s2=0.03, init_vel_std_m_s=0.05)
 FAST_CV = TrackerConfig(accel_noise_m_s2=1.5, init_vel_std_m_s=1.5)
+
+
+class ScalarPendulumEKF:
+    """:class:`PendulumEKF` in plain Python floats, for the daemon's per-tick path: on a 4-state,
+    2-measurement filter numpy's ~1 us per call on tiny arrays (a dozen matmuls, two solves, the
+    Joseph form) costs far more than the algebra (~600 us per tick vs ~30 here).
+
+    Same maths, same order of decisions: the exact oscillator transition (the expressions of
+    ``_oscillator``), the first-order (y, z) measurement, the Joseph-form update symmetrised
+    afterwards, w and L clamped, the same gating / re-initialisation and the same ``CODE_*``
+    (``code_of(PendulumEKF.update(...).reason)``). It exploits the structure instead of dense
+    4x4 products: the transition Jacobian differs from I only in rows 0-1 (columns 0-2) and the
+    measurement Jacobian H only has columns 0 and 3, so I - K H differs from I only in columns
+    0 and 3. That reorders sums, so the results agree with ``PendulumEKF`` to round-off (tested
+    to 1e-9 over 1000 steps with dropouts, outliers and NaN/inf), not bit for bit.
+
+    State ``x`` = [th, th_dot, w, L] and ``P`` (4 lists of 4 floats, row-major).
+    """
+
+    __slots__ = ("P", "_gate", "_lmin", "_qa", "_ql", "_qw", "_s0", "_sk", "_wmax", "_wmin",
+                 "cfg", "ekf_cfg", "initialized", "last_accepted", "mahalanobis2", "pivot_m",
+                 "rejects", "time_since_update_s", "x")
+
+    def __init__(
+        self,
+        pivot_m: np.ndarray | list[float] | tuple[float, ...],
+        cfg: TrackerConfig | None = None,
+        ekf_cfg: PendulumEKFConfig | None = None,
+    ) -> None:
+        piv = [float(v) for v in np.asarray(pivot_m, dtype=np.float64).reshape(3).tolist()]
+        if not all(math.isfinite(v) for v in piv):
+            raise ValueError(f"pivot_m: must be finite, got {pivot_m!r}")
+        self.pivot_m = piv
+        self.cfg = cfg or TrackerConfig()
+        self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
+        e = self.ekf_cfg
+        self._gate = CHI2_999[2] if self.cfg.gate_chi2 is None else float(self.cfg.gate_chi2)
+        self._s0 = float(self.cfg.meas_noise_m)
+        self._sk = float(self.cfg.meas_noise_per_m)
+        self._qa = float(e.angle_accel_noise)
+        self._qw = float(e.omega_noise)
+        self._ql = float(e.length_noise)
+        self._wmin = float(e.omega_min_rad_s)
+        self._wmax = float(e.omega_max_rad_s)
+        self._lmin = 1e-3
+        self.reset()
+
+    def reset(self) -> None:
+        self.x = [0.0, 0.0, float(self.ekf_cfg.omega_init_rad_s), 1.0]
+        self.P = [[1.0 if i == j else 0.0 for j in range(4)] for i in range(4)]
+        self.initialized = False
+        self.time_since_update_s = math.inf
+        self.mahalanobis2 = math.nan
+        self.rejects = 0
+        self.last_accepted = False
+
+    def copy(self) -> ScalarPendulumEKF:
+        """An independent copy (state lists copied; configs and pivot shared, never mutated)."""
+        out = ScalarPendulumEKF.__new__(ScalarPendulumEKF)
+        for name in self.__slots__:
+            setattr(out, name, getattr(self, name))
+        out.x = list(self.x)
+        out.P = [list(row) for row in self.P]
+        return out
+
+    @property
+    def lost(self) -> bool:
+        return (not self.initialized) or self.time_since_update_s > self.cfg.max_coast_s
+
+    @property
+    def coasting(self) -> bool:
+        return self.initialized and not self.last_accepted and not self.lost
+
+    def _initialise(self, zy: float, zz: float, r_var: float) -> None:
+        e = self.ekf_cfg
+        dy = zy - self.pivot_m[1]
+        dz = zz - self.pivot_m[2]
+        length = max(math.hypot(dy, dz), self._lmin)
+        self.x = [math.atan2(dy, -dz), 0.0, float(e.omega_init_rad_s), length]
+        diag = (r_var / length**2, e.rate_std_rad_s**2, e.omega_std_rad_s**2, r_var)
+        self.P = [[diag[i] if i == j else 0.0 for j in range(4)] for i in range(4)]
+        self.initialized = True
+        self.time_since_update_s = 0.0
+        self.rejects = 0
+        self.last_accepted = True
+
+    def predict(self, dt_s: float) -> None:
+        dt = _check_dt(dt_s)
+        self.time_since_update_s += dt
+        if not self.initialized or dt == 0.0:
+            return
+        th, thd, w, length = self.x
+        c = math.cos(w * dt)
+        s = math.sin(w * dt)
+        self.x = [th * c + thd * s / w, -th * w * s + thd * c, w, length]
+        # Jacobian rows 0 and 1 (columns 0-2; column 3 is 0), as in _oscillator.
+        a0, a1, a2 = c, s / w, -th * s * dt + thd * (c * dt / w - s / w**2)
+        b0, b1, b2 = -w * s, c, -th * (s + w * c * dt) - thd * s * dt
+        p = self.P
+        # J P: rows 2 and 3 are P's.
+        r0 = [a0 * p[0][j] + a1 * p[1][j] + a2 * p[2][j] for j in range(4)]
+        r1 = [b0 * p[0][j] + b1 * p[1][j] + b2 * p[2][j] for j in range(4)]
+        jp = (r0, r1, p[2], p[3])
+        # (J P) J': columns 2 and 3 are J P's.
+        new = [[row[0] * a0 + row[1] * a1 + row[2] * a2, row[0] * b0 + row[1] * b1 + row[2] * b2,
+                row[2], row[3]] for row in jp]
+        qa = self._qa
+        new[0][0] += qa * (dt**3 / 3.0)
+        new[0][1] += qa * (dt**2 / 2.0)
+        new[1][0] += qa * (dt**2 / 2.0)
+        new[1][1] += qa * dt
+        new[2][2] += self._qw * dt
+        new[3][3] += self._ql * dt
+        self.P = new
+
+    def update(self, z_m: list[float] | tuple[float, ...] | None, range_m: float | None = None
+               ) -> int:
+        """Fuse a world-frame detection (3 values; x is ignored: the gate swings in y-z).
+        ``None`` = no detection. Returns the ``CODE_*`` of ``PendulumEKF.update``'s reason."""
+        self.last_accepted = False
+        self.mahalanobis2 = math.nan
+        if z_m is None:
+            return CODE_NONE
+        if len(z_m) != 3:
+            raise ValueError(f"z_m: expected 3 values (x, y, z), got {len(z_m)}")
+        zx, zy, zz = float(z_m[0]), float(z_m[1]), float(z_m[2])
+        if range_m is not None and not math.isfinite(float(range_m)):
+            return CODE_NONFINITE
+        sigma = self._s0 + self._sk * _check_range(range_m)
+        r_var = sigma**2
+        if not (math.isfinite(zx) and math.isfinite(zy) and math.isfinite(zz)):
+            return CODE_NONFINITE
+        if not self.initialized:
+            self._initialise(zy, zz, r_var)
+            return CODE_INIT
+        return self._fuse(zy, zz, r_var)
+
+    def _fuse(self, zy: float, zz: float, r_var: float) -> int:
+        th, _, _, length = self.x
+        sn, cs = math.sin(th), math.cos(th)
+        y0 = zy - (self.pivot_m[1] + length * sn)
+        y1 = zz - (self.pivot_m[2] + length * -cs)
+        # H = [[L c, 0, 0, s], [L s, 0, 0, -c]]: only columns 0 and 3.
+        h00, h03, h10, h13 = length * cs, sn, length * sn, -cs
+        p = self.P
+        # H P (2 x 4), then S = H P H' + R.
+        hp0 = [h00 * p[0][j] + h03 * p[3][j] for j in range(4)]
+        hp1 = [h10 * p[0][j] + h13 * p[3][j] for j in range(4)]
+        s00 = hp0[0] * h00 + hp0[3] * h03 + r_var
+        s01 = hp0[0] * h10 + hp0[3] * h13
+        s10 = hp1[0] * h00 + hp1[3] * h03
+        s11 = hp1[0] * h10 + hp1[3] * h13 + r_var
+        det = s00 * s11 - s01 * s10
+        i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+        m2 = y0 * (i00 * y0 + i01 * y1) + y1 * (i10 * y0 + i11 * y1)
+        self.mahalanobis2 = m2
+        if m2 > self._gate:
+            if self.rejects >= self.cfg.max_consecutive_rejects:
+                logger.info("pendulum track re-initialised after %d gated detections", self.rejects)
+                self._initialise(zy, zz, r_var)
+                self.mahalanobis2 = m2
+                return CODE_REINIT
+            self.rejects += 1
+            return CODE_GATED
+        # K = P H' S^-1 = (S^-1 H P)' (S symmetric): row i of K is (k0[i], k1[i]).
+        k0 = [i00 * hp0[i] + i01 * hp1[i] for i in range(4)]
+        k1 = [i10 * hp0[i] + i11 * hp1[i] for i in range(4)]
+        x = self.x
+        for i in range(4):
+            x[i] += k0[i] * y0 + k1[i] * y1
+        # Joseph form (I - K H) P (I - K H)' + K R K'. I - K H = I - c0 e0' - c3 e3' with
+        # c0 = K H[:, 0], c3 = K H[:, 3] (H has no other columns).
+        c0 = [k0[i] * h00 + k1[i] * h10 for i in range(4)]
+        c3 = [k0[i] * h03 + k1[i] * h13 for i in range(4)]
+        p0, p3 = p[0], p[3]
+        a = [[p[i][j] - c0[i] * p0[j] - c3[i] * p3[j] for j in range(4)] for i in range(4)]
+        b = [[a[i][j] - a[i][0] * c0[j] - a[i][3] * c3[j]
+              + r_var * (k0[i] * k0[j] + k1[i] * k1[j]) for j in range(4)] for i in range(4)]
+        self.P = [[0.5 * (b[i][j] + b[j][i]) for j in range(4)] for i in range(4)]
+        x[2] = min(max(x[2], self._wmin), self._wmax)
+        x[3] = max(x[3], self._lmin)
+        self.rejects = 0
+        self.time_since_update_s = 0.0
+        self.last_accepted = True
+        return CODE_OK
+
+    def update_relative(self, rel_m: list[float] | tuple[float, ...],
+                        drone_pos_m: list[float] | tuple[float, ...]) -> int:
+        """A detection as gate minus drone (world axes): z = drone + rel, range = |rel|."""
+        rx, ry, rz = (float(v) for v in rel_m)
+        rng = math.sqrt(rx * rx + ry * ry + rz * rz)
+        z = [float(drone_pos_m[0]) + rx, float(drone_pos_m[1]) + ry, float(drone_pos_m[2]) + rz]
+        return self.update(z, rng if math.isfinite(rng) else math.inf)
+
+    def _centre(self, th: float, thd: float, length: float) -> tuple[list[float], list[float]]:
+        s, c = math.sin(th), math.cos(th)
+        piv = self.pivot_m
+        pos = [piv[0] + length * 0.0, piv[1] + length * s, piv[2] + length * -c]
+        vel = [0.0, length * c * thd, length * s * thd]
+        return pos, vel
+
+    @property
+    def p(self) -> list[float]:
+        """The current centre estimate (3 floats)."""
+        x = self.x
+        return self._centre(x[0], x[1], x[3])[0]
+
+    position_m = p
+
+    def predict_ahead(self, tau_s: float) -> tuple[list[float], list[float]]:
+        """(pos, vel) of the centre at t + tau (3 floats each); the state is not touched."""
+        if not self.initialized:
+            raise TrackerError("predict_ahead: no detection yet")
+        th, thd, w, length = self.x
+        tau = float(tau_s)
+        c = math.cos(w * tau)
+        s = math.sin(w * tau)
+        return self._centre(th * c + thd * s / w, -th * w * s + thd * c, length)
+
+    def relative(self, pos: list[float], vel: list[float], v_max_m_s: float
+                 ) -> tuple[list[float], list[float]]:
+        """``PendulumEKF.relative_prediction`` on plain floats: the centre predicted at
+        t + tau minus the drone now, tau = |centre now - drone| / v_max."""
+        if not self.initialized:
+            raise TrackerError("relative_prediction: no detection yet")
+        now = self.p
+        d0, d1, d2 = now[0] - pos[0], now[1] - pos[1], now[2] - pos[2]
+        tau = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2) / v_max_m_s
+        cp, cv = self.predict_ahead(tau)
+        return ([cp[0] - pos[0], cp[1] - pos[1], cp[2] - pos[2]],
+                [cv[0] - vel[0], cv[1] - vel[1], cv[2] - vel[2]])
+
+    relative_prediction = relative

@@ -7,10 +7,12 @@ inputs back and must reproduce the logged setpoints bit for bit.
 
 Stages per tick:
 
-1. trackers (one CV Kalman filter per gate, ``ScalarCVTracker``: ``BatchedTracker``'s arithmetic
-   in plain floats, bit for bit): predict to each measurement's capture time, fuse it, predict
-   to the tick time. A measurement older than the trackers' clock
-   (it arrived late) is fused at the trackers' current time rather than dropped.
+1. trackers, one per gate, the kind the policy was trained with: a CV Kalman filter
+   (``ScalarCVTracker``: ``BatchedTracker``'s arithmetic in plain floats, bit for bit) or the
+   pendulum EKF (``ScalarPendulumEKF``: ``PendulumEKF`` in plain floats, to round-off): predict to
+   each measurement's capture time, fuse it, predict to the tick time. A measurement older
+   than the trackers' clock (it arrived late) is fused at the trackers' current time rather
+   than dropped.
 2. target selection, mirroring the training envs ("target = first gate not yet reached"). Onboard
    we only know estimates, so gate k counts as reached when the *estimated* centre is within
    ``course.reach_radius_m`` of the drone, or the drone has crossed the gate's x plane
@@ -50,11 +52,10 @@ from onboard.contract import ContractError, Scenario
 from onboard.course import Course
 from onboard.estimator import (
     CODE_NAMES,
-    PendulumEKF,
     PendulumEKFConfig,
     ScalarCVTracker,
+    ScalarPendulumEKF,
     TrackerConfig,
-    code_of,
 )
 from onboard.safety import Safety
 
@@ -143,42 +144,6 @@ def tracker_for_policy(policy: Any, scenario: Scenario, course: Course) -> Track
     return TrackerChoice(kind, cfg, ekf_cfg)
 
 
-class _EKFGate:
-    """A :class:`PendulumEKF` behind the per-gate interface the pipeline uses (plain-float
-    ``p``/``v``, int update codes, ``copy``). Its prediction to ``t + tau`` is the pendulum's, not
-    a straight line, so ``_relative`` asks it for the whole relative prediction, exactly as the
-    training env's ``BatchedPendulumEKF`` (which agrees with this filter to 1e-9)."""
-
-    def __init__(self, ekf: PendulumEKF) -> None:
-        self.ekf = ekf
-
-    @property
-    def initialized(self) -> bool:
-        return self.ekf.initialized
-
-    @property
-    def time_since_update_s(self) -> float:
-        return self.ekf.time_since_update_s
-
-    @property
-    def p(self) -> list[float]:
-        return [float(c) for c in self.ekf.position_m]
-
-    def predict(self, dt_s: float) -> None:
-        self.ekf.predict(dt_s)
-
-    def update(self, z: list[float], range_m: float) -> int:
-        return code_of(self.ekf.update(np.array(z, dtype=np.float64), range_m).reason)
-
-    def relative(self, pos: list[float], vel: list[float], v_max_m_s: float
-                 ) -> tuple[list[float], list[float]]:
-        rp, rv = self.ekf.relative_prediction(np.array(pos), np.array(vel), v_max_m_s)
-        return [float(c) for c in rp], [float(c) for c in rv]
-
-    def copy(self) -> _EKFGate:
-        return _EKFGate(copy.deepcopy(self.ekf))
-
-
 class Pipeline:
     """Per-tick work in plain Python floats (one :class:`ScalarCVTracker` per gate, the contract's
     scalar paths): with two gates and three axes numpy's per-call overhead was most of the tick.
@@ -220,9 +185,8 @@ class Pipeline:
                 raise ValueError(
                     f"tracker_kind: pendulum_ekf needs a 3D dynamic-gate scenario, got {scenario.name}"
                 )
-            self.trackers: list[ScalarCVTracker | _EKFGate] = [
-                _EKFGate(PendulumEKF(np.array(g.pivot_m), self.tracker_cfg, ekf_cfg))
-                for g in course.gates
+            self.trackers: list[ScalarCVTracker | ScalarPendulumEKF] = [
+                ScalarPendulumEKF(g.pivot_m, self.tracker_cfg, ekf_cfg) for g in course.gates
             ]
         elif tracker_kind == "cv":
             self.trackers = [ScalarCVTracker(self.tracker_cfg) for _ in range(self.n_gates)]
@@ -286,16 +250,17 @@ class Pipeline:
             return False
         d = self.scenario.n_dims
         r = self.course.reach_radius_m
+        p = tr.p  # a property on the pendulum EKF (the centre from its angle): read it once
         d2 = 0.0
         for i in range(d):
-            e = tr.p[i] - pos[i]
+            e = p[i] - pos[i]
             d2 += e * e
         r2 = r * r
         if abs(d2 - r2) > 1e-9 * max(d2, r2):
             return d2 <= r2
         # On the boundary: the previous formulation's exact rounding (a BLAS dot), so a
         # replayed flight switches target at the very same tick.
-        diff = np.array(tr.p[:d]) - np.array(pos[:d])
+        diff = np.array(p[:d]) - np.array(pos[:d])
         return float(np.linalg.norm(diff)) <= r
 
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
@@ -317,7 +282,7 @@ class Pipeline:
         tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12."""
         k = self.target
         tr = self.trackers[k]
-        if isinstance(tr, _EKFGate) and tr.initialized:
+        if isinstance(tr, ScalarPendulumEKF) and tr.initialized:
             rel_pos, rel_vel = tr.relative(pos, vel, self.v_max_m_s)
             return rel_pos, rel_vel, tr.time_since_update_s
         if isinstance(tr, ScalarCVTracker) and tr.initialized:

@@ -282,7 +282,7 @@ def test_pose_history_interpolates_and_clamps() -> None:
 def test_pendulum_ekf_pipeline_observes_what_the_training_env_observes() -> None:
     """With the policy's tracker kind "pendulum_ekf" the pipeline's observation is the one the
     env's batched EKF gives: the pendulum's prediction at t + tau, not a straight line."""
-    from onboard.estimator import PendulumEKF, TrackerConfig
+    from onboard.estimator import ScalarCVTracker, ScalarPendulumEKF, TrackerConfig
     from onboard.pendulum_batched import BatchedPendulumEKF
     from sitl.world import sample_gates
 
@@ -312,7 +312,8 @@ def test_pendulum_ekf_pipeline_observes_what_the_training_env_observes() -> None
         drone = drone + vel * contract.DT_S
     # and it is not the CV tracker's straight-line extrapolation
     cv = _pipeline()
-    assert cv.tracker_kind == "cv" and isinstance(p.trackers[0].ekf, PendulumEKF)
+    assert cv.tracker_kind == "cv" and isinstance(p.trackers[0], ScalarPendulumEKF)
+    assert isinstance(cv.trackers[0], ScalarCVTracker)
     with pytest.raises(ValueError, match="pendulum_ekf needs a 3D dynamic-gate scenario"):
         Pipeline(COURSE, contract.Scenario("3d", "static", "random"), Pursuit(),
                  Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), tracker_kind="pendulum_ekf")
