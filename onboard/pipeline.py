@@ -279,13 +279,15 @@ class Pipeline:
     def _relative(self, pos: list[float], vel: list[float]
                   ) -> tuple[list[float], list[float], float]:
         """The target's ``relative_prediction`` (see ``BatchedTracker.relative_prediction``):
-        tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12."""
+        tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12.
+        Any other tracker (``ScalarPendulumEKF``: a pendulum, not a straight line) gives its own
+        ``relative(pos, vel, v_max_m_s)``."""
         k = self.target
         tr = self.trackers[k]
-        if isinstance(tr, ScalarPendulumEKF) and tr.initialized:
+        if tr.initialized and not isinstance(tr, ScalarCVTracker):
             rel_pos, rel_vel = tr.relative(pos, vel, self.v_max_m_s)
             return rel_pos, rel_vel, tr.time_since_update_s
-        if isinstance(tr, ScalarCVTracker) and tr.initialized:
+        if tr.initialized:
             d = self.scenario.n_dims
             p, v = tr.p, tr.v
             dist = math.sqrt(sum((p[i] - pos[i]) ** 2 for i in range(d)))

@@ -18,6 +18,13 @@ today; ``float`` the current pipeline; ``+world``/``fw`` uses ``detection.camera
 ``+warm`` calls ``Pipeline.warm`` 1.5 ms before the deadline and spins to it; ``+cv1`` runs
 OpenCV on one thread; ``+gc`` freezes and disables the GC during the block; ``+spin`` only
 spins the last ms; ``+warmsleep`` warms 2 ms ahead, then sleeps (no spin) to the deadline.
+``ekf-numpy`` is the current pipeline with each ``ScalarPendulumEKF`` swapped for the numpy
+``PendulumEKF`` behind the wrapper the pipeline used before (``_NumpyEKFGate`` below); it needs
+a pendulum-EKF model (``--model bundled``).
+
+Models (``--model``): ``pursuit`` (default; a pursuit law exported to ONNX, CV tracker),
+``bundled`` (``onboard/data/policy.onnx``, the trained policy, flown with the tracker of its
+metadata: the pendulum EKF), or a path to an exported model.
 
 Part 2 (real MAVSDK, the mock as a subprocess, detections path): one flight; at the mock, the
 arrival interval of each new setpoint value (ms) and MAVSDK's ``set_velocity_ned`` call (us).
@@ -28,12 +35,17 @@ p50 <= 3 ms, p99 <= 8 ms.
 
     .venv/bin/python tests/benchmarks/tick_latency.py [--seconds 6] [--no-mock]
         [--variants numpy,float,fw+warm,fw+warm+cv1] [--loads idle,loaded]
+        [--model pursuit|bundled|PATH]
+    # the pendulum EKF before/after:
+    .venv/bin/python tests/benchmarks/tick_latency.py --model bundled --no-mock \
+        --variants ekf-numpy,float,fw+warm
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import copy
 import gc
 import math
 import subprocess
@@ -52,9 +64,9 @@ from onboard import contract
 from onboard.course import load_course
 from onboard.demo import Mock, flight_config
 from onboard.detection import GateDetector, body_to_ned, camera_to_body, camera_to_world
-from onboard.estimator import TrackerConfig
+from onboard.estimator import PendulumEKF, code_of
 from onboard.params import load_params, velocity_limits
-from onboard.pipeline import Measurement, Pipeline
+from onboard.pipeline import Measurement, Pipeline, tracker_for_policy
 from onboard.policy import OnnxPolicy
 from onboard.safety import Safety, SafetyConfig
 from onboard.wire import decode_jpeg
@@ -104,6 +116,7 @@ class Variant:
     sleep_after_warm: bool = False  # sleep (not spin) from the warm-up to the deadline
     cv_threads: int | None = None  # cv2.setNumThreads for the block (None: OpenCV's default)
     fast_world: bool = False  # detection.camera_to_world instead of the numpy frame helpers
+    numpy_ekf: bool = False  # the numpy PendulumEKF behind the old wrapper (pendulum models)
 
 
 VARIANTS = {v.name: v for v in (
@@ -120,15 +133,63 @@ VARIANTS = {v.name: v for v in (
     Variant("fw+warmsleep+cv1", fast_world=True, spin_ms=2.0, warm=True, sleep_after_warm=True,
             cv_threads=1),
     Variant("float+cv1", cv_threads=1),
+    Variant("ekf-numpy", numpy_ekf=True),  # before ScalarPendulumEKF
+    Variant("ekf-numpy+warm", numpy_ekf=True, fast_world=True, spin_ms=1.5, warm=True),
 )}
 
+BUNDLED_MODEL = Path(__file__).resolve().parents[2] / "onboard" / "data" / "policy.onnx"
 
-def _pipeline(course, model: Path, reference: bool = False):
+
+class _NumpyEKFGate:
+    """Frozen copy of the wrapper the pipeline used before ``ScalarPendulumEKF``: the numpy
+    ``PendulumEKF`` behind the pipeline's per-gate interface (the "before" of the EKF tick)."""
+
+    def __init__(self, ekf: PendulumEKF) -> None:
+        self.ekf = ekf
+
+    @property
+    def initialized(self) -> bool:
+        return self.ekf.initialized
+
+    @property
+    def time_since_update_s(self) -> float:
+        return self.ekf.time_since_update_s
+
+    @property
+    def p(self) -> list[float]:
+        return [float(c) for c in self.ekf.position_m]
+
+    def predict(self, dt_s: float) -> None:
+        self.ekf.predict(dt_s)
+
+    def update(self, z: list[float], range_m: float) -> int:
+        return code_of(self.ekf.update(np.array(z, dtype=np.float64), range_m).reason)
+
+    def relative(self, pos: list[float], vel: list[float], v_max_m_s: float
+                 ) -> tuple[list[float], list[float]]:
+        rp, rv = self.ekf.relative_prediction(np.array(pos), np.array(vel), v_max_m_s)
+        return [float(c) for c in rp], [float(c) for c in rv]
+
+    def copy(self) -> _NumpyEKFGate:
+        return _NumpyEKFGate(copy.deepcopy(self.ekf))
+
+
+def _pipeline(course, model: Path, v: Variant):
+    """The pipeline as the daemon builds it: the tracker the model was trained with."""
     policy = OnnxPolicy(model)
     scfg = SafetyConfig.from_box(course.world, velocity_limits(load_params(None)), 3.0)
-    cls = ReferencePipeline if reference else Pipeline
-    return cls(course, policy.scenario, policy, Safety(scfg),
-               TrackerConfig(dims=3, max_coast_s=1e4), 3.0, 1.0)
+    choice = tracker_for_policy(policy, policy.scenario, course)
+    if v.reference:  # the frozen numpy pipeline knows only the CV tracker
+        return ReferencePipeline(course, policy.scenario, policy, Safety(scfg), choice.cfg,
+                                 3.0, 1.0)
+    pipe = Pipeline(course, policy.scenario, policy, Safety(scfg), choice.cfg, 3.0, 1.0,
+                    tracker_kind=choice.kind, ekf_cfg=choice.ekf_cfg)
+    if v.numpy_ekf:
+        if choice.kind != "pendulum_ekf":
+            raise SystemExit(f"variant {v.name}: needs a pendulum-EKF model (--model bundled)")
+        pipe.trackers = [_NumpyEKFGate(PendulumEKF(np.array(g.pivot_m), choice.cfg,
+                                                   choice.ekf_cfg)) for g in course.gates]
+    return pipe
 
 
 STAGES = ("decode", "detect", "to_world", "tracker", "policy", "safety", "det->sp", "late")
@@ -140,7 +201,7 @@ class _State:
     def __init__(self, v: Variant, rate_hz: float, n: int, model: Path) -> None:
         self.v = v
         self.course, self.gates, self.t, self.pos = _scene(n, rate_hz)
-        self.pipe = _pipeline(self.course, model, v.reference)
+        self.pipe = _pipeline(self.course, model, v)
         self.det = GateDetector(self.course)
         self.rng = np.random.default_rng(1)
         self.k = 0
@@ -322,11 +383,17 @@ def main() -> int:
     p.add_argument("--variants", default="numpy,float,fw+warm,fw+warm+cv1",
                    help=f"comma-separated, first = the ratios' base; from {sorted(VARIANTS)}")
     p.add_argument("--loads", default="idle,loaded")
+    p.add_argument("--model", default="pursuit",
+                   help="pursuit (built here, CV), bundled (onboard/data/policy.onnx), or a path")
     a = p.parse_args()
     variants = [VARIANTS[name] for name in a.variants.split(",")]
     tmp = Path(tempfile.mkdtemp(prefix="kfrl-ticklat-"))
-    model = build_pursuit_onnx(tmp / "pursuit.onnx")
-    print(f"contract DT_S {contract.DT_S} s; model {model}; load average "
+    if a.model == "pursuit":
+        model = build_pursuit_onnx(tmp / "pursuit.onnx")
+    else:
+        model = BUNDLED_MODEL if a.model == "bundled" else Path(a.model)
+    kind = OnnxPolicy(model).tracker_kind or "cv"
+    print(f"contract DT_S {contract.DT_S} s; model {model} (tracker {kind}); load average "
           f"{open('/proc/loadavg').read().split()[:3]}")
     part1(a.seconds, model, variants, a.loads.split(","))
     if not a.no_mock:

@@ -176,12 +176,14 @@ def test_pipeline_is_bit_identical_to_the_numpy_reference(scenario: str, seed: i
     assert {"init", "ok", "gated", "nonfinite", "bad_index"} <= codes
 
 
-def test_warm_changes_nothing() -> None:
-    """A pipeline warmed before every tick gives exactly the outputs of one that is not."""
+@pytest.mark.parametrize("tracker_kind", ["cv", "pendulum_ekf"])
+def test_warm_changes_nothing(tracker_kind: str) -> None:
+    """A pipeline warmed before every tick gives exactly the outputs of one that is not (the
+    daemon warms, replay does not: replay exactness depends on this)."""
     lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
     pipes = [Pipeline(COURSE, SC, RandomPolicy(3), Safety(SafetyConfig.from_box(COURSE.world, lim,
                                                                                 3.0)), None, 3.0,
-                      0.3) for _ in range(2)]
+                      0.3, tracker_kind=tracker_kind) for _ in range(2)]
     pipes[0].warm(0.0)  # before any tick: nothing to do
     rng = np.random.default_rng(3)
     t = last_t = 10.0
@@ -197,8 +199,9 @@ def test_warm_changes_nothing() -> None:
         a, b = (p.tick(t, pos, vel, ms) for p in pipes)
         assert (a.velocity_m_s, a.hold, a.reason, a.target, a.passed, a.codes) == (
             b.velocity_m_s, b.hold, b.reason, b.target, b.passed, b.codes), k
-        assert _same(a.gate_est_m, b.gate_est_m)
+        assert _same(a.gate_est_m, b.gate_est_m) and a.obs == b.obs
     assert pipes[0].target == pipes[1].target == 2 and n_warm_done == 499
+    assert pipes[0].tracker_kind == tracker_kind
     assert pipes[0].safety.nonfinite_total == pipes[1].safety.nonfinite_total > 0
 
 
