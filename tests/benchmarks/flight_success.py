@@ -7,7 +7,7 @@ camera frames + ArUco by default). A flight passes when the mock's ground truth 
 pass through the opening of every gate; "reached" additionally needs each pass within the
 course's ``reach_radius_m`` of the true centre (the thesis' criterion).
 
-    .venv/bin/python tests/benchmarks/flight_success.py --flights 20 [--model M]
+    .venv/bin/python tests/benchmarks/flight_success.py --flights 20 [--model M | --pursuit]
 """
 
 from __future__ import annotations
@@ -67,11 +67,15 @@ def main() -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--flights", type=int, default=20)
     p.add_argument("--seed0", type=int, default=1000)
-    p.add_argument("--model", type=Path, default=None, help="default: the pursuit baseline")
+    p.add_argument("--model", type=Path, default=None,
+                   help="default: the bundled policy onboard/data/policy.onnx")
+    p.add_argument("--pursuit", action="store_true",
+                   help="fly the pursuit baseline (action = obs[0:3]) instead")
     p.add_argument("--camera", choices=("frames", "detections"), default="frames")
     a = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="kfrl-success-"))
-    model = a.model or build_pursuit_onnx(tmp / "pursuit.onnx")
+    bundled = Path(__file__).resolve().parents[2] / "onboard" / "data" / "policy.onnx"
+    model = build_pursuit_onnx(tmp / "pursuit.onnx") if a.pursuit else (a.model or bundled)
     rows = []
     print(f"model {model}, camera {a.camera}, logs in {tmp}")
     print(f"{'seed':>6} {'exit':>4} {'pass':>5} {'reach':>5} {'miss_m':>16} {'t_s':>6}  start")
