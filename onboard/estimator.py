@@ -968,25 +968,28 @@ class ScalarPendulumEKF:
         c = math.cos(w * dt)
         s = math.sin(w * dt)
         self.x = [th * c + thd * s / w, -th * w * s + thd * c, w, length]
-        # Jacobian rows 0 and 1 (columns 0-2; column 3 is 0), as in _oscillator.
+        # Jacobian rows 0 and 1 (columns 0-2; column 3 is 0; rows 2-3 are I), as in _oscillator.
         a0, a1, a2 = c, s / w, -th * s * dt + thd * (c * dt / w - s / w**2)
         b0, b1, b2 = -w * s, c, -th * (s + w * c * dt) - thd * s * dt
-        p = self.P
-        # J P: rows 2 and 3 are P's.
-        r0 = [a0 * p[0][j] + a1 * p[1][j] + a2 * p[2][j] for j in range(4)]
-        r1 = [b0 * p[0][j] + b1 * p[1][j] + b2 * p[2][j] for j in range(4)]
-        jp = (r0, r1, p[2], p[3])
-        # (J P) J': columns 2 and 3 are J P's.
-        new = [[row[0] * a0 + row[1] * a1 + row[2] * a2, row[0] * b0 + row[1] * b1 + row[2] * b2,
-                row[2], row[3]] for row in jp]
+        (p00, p01, p02, p03), (_, p11, p12, p13), (_, _, p22, p23), (_, _, _, p33) = self.P
+        # J P, rows 0 and 1 (rows 2 and 3 are P's); P is symmetric, so p10 = p01 etc.
+        r00 = a0 * p00 + a1 * p01 + a2 * p02
+        r01 = a0 * p01 + a1 * p11 + a2 * p12
+        r02 = a0 * p02 + a1 * p12 + a2 * p22
+        r03 = a0 * p03 + a1 * p13 + a2 * p23
+        r10 = b0 * p00 + b1 * p01 + b2 * p02
+        r11 = b0 * p01 + b1 * p11 + b2 * p12
+        r12 = b0 * p02 + b1 * p12 + b2 * p22
+        r13 = b0 * p03 + b1 * p13 + b2 * p23
+        # (J P) J' + Q, upper triangle (J P J' is symmetric; mirroring keeps P exactly so).
         qa = self._qa
-        new[0][0] += qa * (dt**3 / 3.0)
-        new[0][1] += qa * (dt**2 / 2.0)
-        new[1][0] += qa * (dt**2 / 2.0)
-        new[1][1] += qa * dt
-        new[2][2] += self._qw * dt
-        new[3][3] += self._ql * dt
-        self.P = new
+        n00 = r00 * a0 + r01 * a1 + r02 * a2 + qa * (dt**3 / 3.0)
+        n01 = r00 * b0 + r01 * b1 + r02 * b2 + qa * (dt**2 / 2.0)
+        n11 = r10 * b0 + r11 * b1 + r12 * b2 + qa * dt
+        n22 = p22 + self._qw * dt
+        n33 = p33 + self._ql * dt
+        self.P = [[n00, n01, r02, r03], [n01, n11, r12, r13], [r02, r12, n22, p23],
+                  [r03, r13, p23, n33]]
 
     def update(self, z_m: list[float] | tuple[float, ...] | None, range_m: float | None = None
                ) -> int:
@@ -1017,14 +1020,20 @@ class ScalarPendulumEKF:
         y1 = zz - (self.pivot_m[2] + length * -cs)
         # H = [[L c, 0, 0, s], [L s, 0, 0, -c]]: only columns 0 and 3.
         h00, h03, h10, h13 = length * cs, sn, length * sn, -cs
-        p = self.P
-        # H P (2 x 4), then S = H P H' + R.
-        hp0 = [h00 * p[0][j] + h03 * p[3][j] for j in range(4)]
-        hp1 = [h10 * p[0][j] + h13 * p[3][j] for j in range(4)]
-        s00 = hp0[0] * h00 + hp0[3] * h03 + r_var
-        s01 = hp0[0] * h10 + hp0[3] * h13
-        s10 = hp1[0] * h00 + hp1[3] * h03
-        s11 = hp1[0] * h10 + hp1[3] * h13 + r_var
+        (p00, p01, p02, p03), (_, p11, p12, p13), (_, _, p22, p23), (_, _, _, p33) = self.P
+        # H P (2 x 4; P symmetric), then S = H P H' + R.
+        g00 = h00 * p00 + h03 * p03
+        g01 = h00 * p01 + h03 * p13
+        g02 = h00 * p02 + h03 * p23
+        g03 = h00 * p03 + h03 * p33
+        g10 = h10 * p00 + h13 * p03
+        g11 = h10 * p01 + h13 * p13
+        g12 = h10 * p02 + h13 * p23
+        g13 = h10 * p03 + h13 * p33
+        s00 = g00 * h00 + g03 * h03 + r_var
+        s01 = g00 * h10 + g03 * h13
+        s10 = g10 * h00 + g13 * h03
+        s11 = g10 * h10 + g13 * h13 + r_var
         det = s00 * s11 - s01 * s10
         i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
         m2 = y0 * (i00 * y0 + i01 * y1) + y1 * (i10 * y0 + i11 * y1)
@@ -1037,23 +1046,50 @@ class ScalarPendulumEKF:
                 return CODE_REINIT
             self.rejects += 1
             return CODE_GATED
-        # K = P H' S^-1 = (S^-1 H P)' (S symmetric): row i of K is (k0[i], k1[i]).
-        k0 = [i00 * hp0[i] + i01 * hp1[i] for i in range(4)]
-        k1 = [i10 * hp0[i] + i11 * hp1[i] for i in range(4)]
-        x = self.x
-        for i in range(4):
-            x[i] += k0[i] * y0 + k1[i] * y1
-        # Joseph form (I - K H) P (I - K H)' + K R K'. I - K H = I - c0 e0' - c3 e3' with
-        # c0 = K H[:, 0], c3 = K H[:, 3] (H has no other columns).
-        c0 = [k0[i] * h00 + k1[i] * h10 for i in range(4)]
-        c3 = [k0[i] * h03 + k1[i] * h13 for i in range(4)]
-        p0, p3 = p[0], p[3]
-        a = [[p[i][j] - c0[i] * p0[j] - c3[i] * p3[j] for j in range(4)] for i in range(4)]
-        b = [[a[i][j] - a[i][0] * c0[j] - a[i][3] * c3[j]
-              + r_var * (k0[i] * k0[j] + k1[i] * k1[j]) for j in range(4)] for i in range(4)]
-        self.P = [[0.5 * (b[i][j] + b[j][i]) for j in range(4)] for i in range(4)]
-        x[2] = min(max(x[2], self._wmin), self._wmax)
-        x[3] = max(x[3], self._lmin)
+        # K = P H' S^-1 = (S^-1 H P)' (S symmetric): row i of K is (ka_i, kb_i).
+        ka0, ka1, ka2, ka3 = (i00 * g00 + i01 * g10, i00 * g01 + i01 * g11,
+                              i00 * g02 + i01 * g12, i00 * g03 + i01 * g13)
+        kb0, kb1, kb2, kb3 = (i10 * g00 + i11 * g10, i10 * g01 + i11 * g11,
+                              i10 * g02 + i11 * g12, i10 * g03 + i11 * g13)
+        th, thd, w, length = self.x
+        th += ka0 * y0 + kb0 * y1
+        thd += ka1 * y0 + kb1 * y1
+        w += ka2 * y0 + kb2 * y1
+        length += ka3 * y0 + kb3 * y1
+        # Joseph form (I - K H) P (I - K H)' + K R K'. I - K H = I - c e0' - d e3' with
+        # c = K H[:, 0], d = K H[:, 3] (H has no other columns), so A = (I - K H) P is
+        # P - c P[0, :] - d P[3, :] and A (I - K H)' is A - A[:, 0] c' - A[:, 3] d'.
+        c0, c1, c2, c3 = (ka0 * h00 + kb0 * h10, ka1 * h00 + kb1 * h10,
+                          ka2 * h00 + kb2 * h10, ka3 * h00 + kb3 * h10)
+        d0, d1, d2, d3 = (ka0 * h03 + kb0 * h13, ka1 * h03 + kb1 * h13,
+                          ka2 * h03 + kb2 * h13, ka3 * h03 + kb3 * h13)
+        a00 = p00 - c0 * p00 - d0 * p03
+        a01 = p01 - c0 * p01 - d0 * p13
+        a02 = p02 - c0 * p02 - d0 * p23
+        a03 = p03 - c0 * p03 - d0 * p33
+        a10 = p01 - c1 * p00 - d1 * p03
+        a11 = p11 - c1 * p01 - d1 * p13
+        a12 = p12 - c1 * p02 - d1 * p23
+        a13 = p13 - c1 * p03 - d1 * p33
+        a20 = p02 - c2 * p00 - d2 * p03
+        a22 = p22 - c2 * p02 - d2 * p23
+        a23 = p23 - c2 * p03 - d2 * p33
+        a30 = p03 - c3 * p00 - d3 * p03
+        a33 = p33 - c3 * p03 - d3 * p33
+        # upper triangle, mirrored: the symmetric part PendulumEKF keeps, to round-off
+        b00 = a00 - a00 * c0 - a03 * d0 + r_var * (ka0 * ka0 + kb0 * kb0)
+        b01 = a01 - a00 * c1 - a03 * d1 + r_var * (ka0 * ka1 + kb0 * kb1)
+        b02 = a02 - a00 * c2 - a03 * d2 + r_var * (ka0 * ka2 + kb0 * kb2)
+        b03 = a03 - a00 * c3 - a03 * d3 + r_var * (ka0 * ka3 + kb0 * kb3)
+        b11 = a11 - a10 * c1 - a13 * d1 + r_var * (ka1 * ka1 + kb1 * kb1)
+        b12 = a12 - a10 * c2 - a13 * d2 + r_var * (ka1 * ka2 + kb1 * kb2)
+        b13 = a13 - a10 * c3 - a13 * d3 + r_var * (ka1 * ka3 + kb1 * kb3)
+        b22 = a22 - a20 * c2 - a23 * d2 + r_var * (ka2 * ka2 + kb2 * kb2)
+        b23 = a23 - a20 * c3 - a23 * d3 + r_var * (ka2 * ka3 + kb2 * kb3)
+        b33 = a33 - a30 * c3 - a33 * d3 + r_var * (ka3 * ka3 + kb3 * kb3)
+        self.P = [[b00, b01, b02, b03], [b01, b11, b12, b13], [b02, b12, b22, b23],
+                  [b03, b13, b23, b33]]
+        self.x = [th, thd, min(max(w, self._wmin), self._wmax), max(length, self._lmin)]
         self.rejects = 0
         self.time_since_update_s = 0.0
         self.last_accepted = True
