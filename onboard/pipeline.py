@@ -27,7 +27,8 @@ Stages per tick:
    safety layer), then ``done``: the switch can come up to ``reach_radius_m`` before the plane.
 
 Latency. Everything per tick is plain Python floats (numpy's ~1 us per call on 3-vectors was
-most of the tick): ~55 us hot. After 50 ms of sleep the caches are cold and the same tick costs
+most of the tick): ~55 us hot with the CV tracker, ~66 us with the pendulum EKF (its numpy
+form alone cost ~110 us of a ~200 us tick). After 50 ms of sleep the caches are cold and the same tick costs
 2-4x that (ONNX Runtime's ``run``: 3 us hot, ~100 us cold); :meth:`Pipeline.warm`, a shadow
 tick on copied state ~1.5 ms before the deadline, brings it back (tests/benchmarks/tick_latency).
 
