@@ -29,11 +29,21 @@ def model_paths(tmp_path_factory) -> dict[str, Path]:
     return models(tmp_path_factory.mktemp("models"))
 
 
-@pytest.mark.parametrize(("camera", "source"), [("frames", "udp-frames"),
-                                                ("detections", "udp-detections")])
-def test_flight_through_two_swinging_gates(tmp_path: Path, model_paths, camera, source) -> None:
+BUNDLED = Path(__file__).resolve().parents[2] / "onboard" / "data" / "policy.onnx"
+
+
+# The bundled policy (trained on the pendulum EKF) on both camera paths, and the CV pursuit
+# baseline: each flight must replay bit for bit from its log, whatever the tracker.
+@pytest.mark.parametrize(("camera", "source", "model"), [
+    ("frames", "udp-frames", "bundled"),
+    ("detections", "udp-detections", "bundled"),
+    ("detections", "udp-detections", "pursuit"),
+])
+def test_flight_through_two_swinging_gates(tmp_path: Path, model_paths, camera, source,
+                                           model) -> None:
+    path = BUNDLED if model == "bundled" else model_paths[model]
     with running_mock(tmp_path / "mock", seed=11, camera=camera) as mock:
-        cfg = config_for(mock, model_paths["pursuit"], tmp_path, source)
+        cfg = config_for(mock, path, tmp_path, source)
         code, d = daemon.run(cfg, log_dir=tmp_path / "log")
         t = truth(mock)
         sps = setpoints(mock)
@@ -48,6 +58,7 @@ def test_flight_through_two_swinging_gates(tmp_path: Path, model_paths, camera, 
     # The log replays to the same setpoints, bit for bit.
     res = flightlog.replay(tmp_path / "log")
     assert res["ticks"] > 100 and res["mismatches"] == 0
+    assert d.pipeline.tracker_kind == ("pendulum_ekf" if model == "bundled" else "cv")
     summary = d.summary(code)
     assert summary["frames"] > 50 and summary["detections"] > 50
 
