@@ -107,6 +107,11 @@ class LimitsConfig:
     # max_late_ticks late ticks in a row (1 s at 20 Hz) mean the loop is starved -> Hold.
     late_tick_ms: float = 10.0
     max_late_ticks: int = 20
+    # A shadow tick this long before each deadline, then a spin to it (0: plain sleep): after
+    # 50 ms of sleep the tick's code and the policy's weights are out of the caches, which made
+    # detections -> setpoint ~3x slower; the spin also takes the ~1 ms timer granularity out of
+    # the setpoint interval. Costs warm_lead_ms of CPU per tick (3 % of a core at 20 Hz).
+    warm_lead_ms: float = 1.5
 
     def __post_init__(self) -> None:
         _num("limits.v_max_m_s", self.v_max_m_s, 0.1, 12.0)
@@ -116,6 +121,7 @@ class LimitsConfig:
         _num("limits.max_deadline_misses", self.max_deadline_misses, 1, 1000, integer=True)
         _num("limits.late_tick_ms", self.late_tick_ms, 0.1, 1000.0)
         _num("limits.max_late_ticks", self.max_late_ticks, 1, 10000, integer=True)
+        _num("limits.warm_lead_ms", self.warm_lead_ms, 0.0, 10.0)
 
 
 @dataclass(frozen=True)

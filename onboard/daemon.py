@@ -49,7 +49,7 @@ import numpy as np
 from onboard import contract, flightlog, params
 from onboard.config import FlightConfig
 from onboard.course import Course, CourseError, load_course
-from onboard.detection import GateDetector, body_to_ned, camera_to_body
+from onboard.detection import GateDetector, camera_to_world
 from onboard.pipeline import Measurement, Pipeline, PoseHistory, TickOutput, tracker_for_policy
 from onboard.policy import OnnxPolicy, PolicyError
 from onboard.safety import Safety, SafetyConfig
@@ -220,6 +220,11 @@ class Daemon:
                                  cfg.plan.stop_after_gate_s, tracker_kind=self.tracker.kind,
                                  ekf_cfg=self.tracker.ekf_cfg)
         if cfg.camera.source == "udp-frames" or cfg.camera.source == "opencv":
+            import cv2
+
+            # One OpenCV thread: its worker threads competed with the control loop's pre-deadline
+            # spin for the two cores (image-path p50 1.5-1.8x worse with the default two).
+            cv2.setNumThreads(1)
             self.detector: GateDetector | None = GateDetector(self.course)
         else:
             self.detector = None
@@ -671,12 +676,9 @@ class Daemon:
             roll, pitch = self.roll_rad, self.pitch_rad
         if not found:
             return
-        # One conversion for the whole frame: both helpers take (..., 3) arrays.
-        centres = np.array([c for _, c in found], dtype=np.float64).reshape(-1, 3)
-        rels = body_to_ned(camera_to_body(centres, self.course.camera), yaw, roll, pitch)
-        zs = pos + rels
-        ranges = np.linalg.norm(rels, axis=1)
-        for (gi, _), z, rng in zip(found, zs, ranges, strict=True):
+        # Plain floats: the numpy helpers cost ~100 us on a cold cache for one or two gates.
+        world = camera_to_world([c for _, c in found], self.course.camera, pos, yaw, roll, pitch)
+        for (gi, _), (z, rng) in zip(found, world, strict=True):
             if not (math.isfinite(z[0]) and math.isfinite(z[1]) and math.isfinite(z[2])):
                 self.counters.bad_datagrams += 1
                 continue
@@ -717,7 +719,7 @@ class Daemon:
             deadline_s = next_s  # before a skip-ahead moves next_s: lateness is against this
             delay = next_s - self.clock()
             if delay > 0.0:
-                await asyncio.sleep(delay)
+                await self._sleep_until(next_s, delay)
             else:
                 self.counters.deadline_misses += 1
                 self.counters.miss_streak += 1
@@ -732,6 +734,21 @@ class Daemon:
                 _bounded_append(self.counters.interval_ms, (now - last_tick_s) * 1e3)
             last_tick_s = now
             self._tick(now)
+
+    async def _sleep_until(self, deadline_s: float, delay_s: float) -> None:
+        """Sleep to ``warm_lead_ms`` before the deadline, warm the pipeline (a shadow tick on
+        copies: nothing changes), then spin to the deadline. The spin is bounded by twice the
+        lead on the monotonic clock, so a frozen injected clock cannot hang the loop."""
+        lead_s = self.cfg.limits.warm_lead_ms / 1e3
+        if lead_s <= 0.0:
+            await asyncio.sleep(delay_s)
+            return
+        if delay_s > lead_s:
+            await asyncio.sleep(delay_s - lead_s)
+        self.pipeline.warm(deadline_s)
+        give_up = time.monotonic() + 2.0 * lead_s
+        while self.clock() < deadline_s and time.monotonic() < give_up:
+            pass
 
     def _note_lateness(self, late_s: float) -> None:
         c = self.counters
