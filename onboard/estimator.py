@@ -308,7 +308,25 @@ class GateTracker:
         return rel_pos, rel_vel
 
 
-class BatchedTracker:
+class BatchedTrackStatus:
+    """Track status of N filters, shared by the batched CV tracker and the batched EKF (they
+    keep ``initialized``, ``last_accepted``, ``time_since_update_s`` and ``cfg`` alike)."""
+
+    cfg: TrackerConfig
+    initialized: np.ndarray
+    last_accepted: np.ndarray
+    time_since_update_s: np.ndarray
+
+    @property
+    def lost(self) -> np.ndarray:
+        return ~self.initialized | (self.time_since_update_s > self.cfg.max_coast_s)
+
+    @property
+    def coasting(self) -> np.ndarray:
+        return self.initialized & ~self.last_accepted & ~self.lost
+
+
+class BatchedTracker(BatchedTrackStatus):
     """N independent GateTrackers in numpy (the thesis' "SIMD" Kalman filter), for vector envs
     (N = envs x gates). Per axis only pp, pv, vv of P are stored (see the module docstring).
     Treat the state arrays as read-only; restart filters with :meth:`reset` (it keeps the
@@ -350,13 +368,6 @@ class BatchedTracker:
         out[~self.initialized] = np.eye(2 * d)
         return out
 
-    @property
-    def lost(self) -> np.ndarray:
-        return ~self.initialized | (self.time_since_update_s > self.cfg.max_coast_s)
-
-    @property
-    def coasting(self) -> np.ndarray:
-        return self.initialized & ~self.last_accepted & ~self.lost
 
     def reset(self, mask: np.ndarray | None = None) -> None:
         m = slice(None) if mask is None else np.asarray(mask, dtype=bool)

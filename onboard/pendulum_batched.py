@@ -26,6 +26,7 @@ import numpy as np
 
 from onboard.contract import time_to_reach_s
 from onboard.estimator import (
+    BatchedTrackStatus,
     CHI2_999,
     CODE_GATED,
     CODE_INIT,
@@ -77,7 +78,7 @@ def _oscillator(
     return np.stack([th_new, thd_new], axis=1), j0, j1
 
 
-class BatchedPendulumEKF:
+class BatchedPendulumEKF(BatchedTrackStatus):
     """``n`` independent :class:`PendulumEKF` filters (one per gate copy), pivots per row.
 
     Treat the state arrays (``x`` (n, 4), ``P`` (n, 4, 4)) as read-only; restart filters with
@@ -112,13 +113,6 @@ class BatchedPendulumEKF:
         self.reset()
 
     # -- state views ----------------------------------------------------------------------------
-    @property
-    def lost(self) -> np.ndarray:
-        return ~self.initialized | (self.time_since_update_s > self.cfg.max_coast_s)
-
-    @property
-    def coasting(self) -> np.ndarray:
-        return self.initialized & ~self.last_accepted & ~self.lost
 
     @property
     def position_m(self) -> np.ndarray:
