@@ -10,7 +10,6 @@ the trajectory of a ``GatesEnv`` reset with ``seed=s`` and auto-reset like ``Dum
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -18,8 +17,6 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from onboard.contract import MAX_EPISODE_STEPS
-from onboard.course import Course
-from onboard.estimator import TrackerConfig
 from training.envs.core import GatesCore, make_config
 from training.envs.gates_env import action_space, core_infos, observation_space
 
@@ -28,41 +25,13 @@ class GatesVecEnv(VecEnv):
     """``num_envs`` copies of ``GatesEnv`` (same keyword options, no rendering)."""
 
     def __init__(
-        self,
-        num_envs: int,
-        dims: str = "3d",
-        gates: str = "dynamic",
-        start: str = "random",
-        actions: str | None = None,
-        observation: str = "kf",
-        course: Course | str | Path | None = None,
-        dynamics: str = "px4",
-        randomise: bool = True,
-        detection_noise_m: float | None = None,
-        detection_noise_per_m: float | None = None,
-        detection_dropout: float | None = None,
-        omega_rad_s: float | None = None,
-        tracker: TrackerConfig | None = None,
-        tracker_kind: str = "cv",
-        max_episode_steps: int = MAX_EPISODE_STEPS,
+        self, num_envs: int, max_episode_steps: int = MAX_EPISODE_STEPS, **env_options: Any
     ) -> None:
-        self.config = make_config(
-            dims=dims,
-            gates=gates,
-            start=start,
-            actions=actions,
-            observation=observation,
-            course=course,
-            dynamics=dynamics,
-            randomise=randomise,
-            detection_noise_m=detection_noise_m,
-            detection_noise_per_m=detection_noise_per_m,
-            detection_dropout=detection_dropout,
-            omega_rad_s=omega_rad_s,
-            tracker=tracker,
-            tracker_kind=tracker_kind,
-            max_episode_steps=max_episode_steps,
-        )
+        """``env_options``: exactly ``GatesEnv``'s keyword options (``dims``, ``gates``,
+        ``start``, ``actions``, ``observation``, ``course``, ``dynamics``, ``randomise``, the
+        detection noise, ``omega_rad_s``, ``tracker``, ``tracker_kind``), resolved by the same
+        ``make_config``, so one option list serves both; an unknown option is a ``TypeError``."""
+        self.config = make_config(**env_options, max_episode_steps=max_episode_steps)
         self.scenario = self.config.scenario
         self.render_mode = None
         self.core = GatesCore(num_envs, self.config)
