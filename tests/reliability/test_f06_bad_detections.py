@@ -30,7 +30,11 @@ def test_F06_bad_detections(tmp_path: Path, model_paths) -> None:
             for k in range(60):  # ~3 s at ~20 Hz, between the mock's own 20 Hz detections
                 if ctl.status()["mode"] != "OFFBOARD":
                     break
-                if k % 10 == 5:
+                # An outlier only reaches the filter if no genuine detection of the same gate
+                # replaces it before the next tick ("latest value only"); every third datagram,
+                # with this loop's period drifting against the 20 Hz tick, sweeps the phase so
+                # some always do (one in ten sometimes lost all of them).
+                if k % 3 == 1:
                     s.send(outlier(time.monotonic(), gate=0))
                     sent["outlier"] = sent.get("outlier", 0) + 1
                 else:
