@@ -4,6 +4,10 @@ collisions and mode changes. Queryable while running, written to ``--out DIR`` a
 
 Times are host ``time.monotonic()`` seconds (the clock the daemon and the camera stamps share);
 ``t0_monotonic_s`` in the summary is the mock's start, where the gates' swing time is zero.
+A setpoint has two: ``t_s``, when the mock read and acted on it (the clock of its failsafes and
+of every other record), and ``t_kernel_s``, when it reached the mock's socket (the kernel's
+receive timestamp on the same clock; equal to ``t_s`` where the kernel gives none). Intervals
+between setpoints are the sender's on ``t_kernel_s``: ``t_s`` adds the mock's own scheduling.
 
 A gate pass is recorded when the vehicle crosses a gate's x plane (the pivot's x, in either
 direction): the crossing point is interpolated between two physics steps and compared with the
@@ -36,6 +40,7 @@ MAX_TRAJECTORY = 500_000  # ~2.8 h at 50 Hz
 SETPOINT_FIELDS = (
     "t_s", "type_mask", "frame", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s",
     "afx_m_s2", "afy_m_s2", "afz_m_s2", "yaw_rad", "yaw_rate_rad_s", "sysid", "compid",
+    "t_kernel_s",
 )
 TRAJECTORY_FIELDS = (
     "t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "yaw_rad", "mode", "armed",

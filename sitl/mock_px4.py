@@ -35,6 +35,8 @@ import logging
 import math
 import select
 import socket
+import struct
+import sys
 import threading
 import time
 from collections import deque
@@ -100,6 +102,13 @@ DEFAULT_STREAM_RATES_HZ: dict[int, float] = {
 MAX_STREAM_RATE_HZ = 200.0
 _RECV_BYTES = 2048
 _MAX_DATAGRAMS_PER_WAKE = 256
+# Kernel receive timestamps (Linux): SO_TIMESTAMPNS puts the datagram's arrival time, a
+# CLOCK_REALTIME struct timespec, into the ancillary data of recvmsg. Python's socket module
+# does not name the option; 35 is its value in asm-generic (x86, arm, riscv).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("@ll")
+_ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+_MAX_STAMP_AGE_S = 5.0  # an older (or future) kernel stamp means the wall clock stepped
 
 # The sensors PX4 reports present/enabled/healthy in SYS_STATUS (what MAVSDK's health reads).
 _SENSORS = (
@@ -233,6 +242,8 @@ class MockPX4:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind((cfg.host, cfg.bind_port))
         self._sock.setblocking(False)
+        self.kernel_rx_stamps = self._enable_kernel_stamps()
+        self._t_arrival_s = 0.0  # socket arrival of the datagram being handled (see _receive)
         self.mavlink_port: int = self._sock.getsockname()[1]
         self._dests = [(cfg.host, cfg.api_port)]
         if cfg.gcs_port is not None:
@@ -274,7 +285,7 @@ class MockPX4:
         self.drift_offset_m = np.zeros(3)
         self.counters: dict[str, int] = {
             "rx_messages": 0, "rx_bad": 0, "tx_messages": 0, "overruns": 0, "resyncs": 0,
-            "setpoints_rejected": 0, "foreign_messages": 0,
+            "setpoints_rejected": 0, "foreign_messages": 0, "rx_unstamped": 0,
         }
         self.camera_streamer: Any = None
         if cfg.camera != "off":
@@ -577,11 +588,62 @@ class MockPX4:
 
     # ---------------------------------------------------------------------------------------
     # Receiving
+    #
+    # Two stamps per datagram. ``t_rx`` is when the mock got round to reading it (user space,
+    # time.monotonic()): every behaviour (offboard-loss failsafe, stream freshness, events)
+    # runs on it, unchanged. The *arrival* stamp is when it reached the mock's socket, from
+    # the kernel (SO_TIMESTAMPNS, moved onto the monotonic clock); it is recorded with each
+    # setpoint (``t_kernel_s``) so that a setpoint-interval statistic measures the sender,
+    # not the mock's own scheduling on a loaded machine (a real PX4 runs on its own MCU).
+    # Where the kernel gives no stamp, the arrival stamp is ``t_rx``.
+
+    def _enable_kernel_stamps(self) -> bool:
+        if not sys.platform.startswith("linux") or not _ANCILLARY_BYTES:
+            return False
+        try:
+            self._sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        except OSError as e:
+            log.info("no kernel receive timestamps (%s): setpoints stamped when read", e)
+            return False
+        return True
+
+    def _recv(self, rt_minus_mono_ns: int) -> tuple[bytes, tuple[str, int], float | None]:
+        """One datagram, its sender and its kernel arrival time on the monotonic clock."""
+        if not self.kernel_rx_stamps:
+            data, addr = self._sock.recvfrom(_RECV_BYTES)
+            return data, addr, None
+        data, ancdata, _flags, addr = self._sock.recvmsg(_RECV_BYTES, _ANCILLARY_BYTES)
+        for level, ctype, cdata in ancdata:
+            if level == socket.SOL_SOCKET and ctype == _SO_TIMESTAMPNS \
+                    and len(cdata) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(cdata)
+                t_s = (sec * 1_000_000_000 + nsec - rt_minus_mono_ns) / 1e9
+                if 0.0 <= time.monotonic() - t_s <= _MAX_STAMP_AGE_S:
+                    return data, addr, t_s
+        self.counters["rx_unstamped"] += 1
+        return data, addr, None
+
+    @staticmethod
+    def _realtime_minus_monotonic_ns() -> int:
+        """CLOCK_REALTIME - CLOCK_MONOTONIC now, bracketed by two monotonic reads (the tightest
+        of three tries: a preemption between the reads would shift every stamp)."""
+        best: tuple[int, int] | None = None
+        for _ in range(3):
+            m0 = time.monotonic_ns()
+            r = time.clock_gettime_ns(time.CLOCK_REALTIME)
+            m1 = time.monotonic_ns()
+            if best is None or m1 - m0 < best[0]:
+                best = (m1 - m0, r - (m0 + m1) // 2)
+            if m1 - m0 < 20_000:
+                break
+        assert best is not None
+        return best[1]
 
     def _drain(self) -> None:
+        offset_ns = self._realtime_minus_monotonic_ns() if self.kernel_rx_stamps else 0
         for _ in range(_MAX_DATAGRAMS_PER_WAKE):
             try:
-                data, addr = self._sock.recvfrom(_RECV_BYTES)
+                data, addr, t_arrival = self._recv(offset_ns)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError as e:  # e.g. ICMP port unreachable surfaced on Linux
@@ -590,20 +652,22 @@ class MockPX4:
             if self.drop_all:
                 continue
             if self.delay_s > 0.0 or self._rx_delayed:
-                self._rx_delayed.append((time.monotonic() + self.delay_s, data, addr))
+                # The fault models link latency: it arrives ``delay_s`` after it reached us.
+                t0 = time.monotonic() if t_arrival is None else t_arrival
+                self._rx_delayed.append((t0 + self.delay_s, data, addr))
                 continue
-            self._receive(data, addr)
+            self._receive(data, addr, t_arrival)
 
     def _flush_delayed(self, now: float) -> None:
         """Fault ``delay``: release what has waited long enough, in order, both directions."""
         while self._rx_delayed and self._rx_delayed[0][0] <= now:
-            _t, data, addr = self._rx_delayed.popleft()
-            self._receive(data, addr)
+            t_due, data, addr = self._rx_delayed.popleft()
+            self._receive(data, addr, t_due)
         while self._tx_delayed and self._tx_delayed[0][0] <= now:
             _t, buf, dests = self._tx_delayed.popleft()
             self._sendto(buf, dests)
 
-    def _receive(self, data: bytes, addr: tuple[str, int]) -> None:
+    def _receive(self, data: bytes, addr: tuple[str, int], t_arrival: float | None = None) -> None:
         try:
             msgs = self._rx.parse_buffer(data) or []
         except Exception:  # a malformed datagram must never kill the autopilot
@@ -611,6 +675,7 @@ class MockPX4:
             return
         t_rx = time.monotonic()
         with self._lock:
+            self._t_arrival_s = t_rx if t_arrival is None else min(t_arrival, t_rx)
             for msg in msgs:
                 self._handle(msg, addr, t_rx)
 
@@ -676,7 +741,7 @@ class MockPX4:
         self.truth.setpoint((
             t_rx, msg.type_mask, msg.coordinate_frame, msg.x, msg.y, msg.z, msg.vx, msg.vy,
             msg.vz, msg.afx, msg.afy, msg.afz, msg.yaw, msg.yaw_rate, msg.get_srcSystem(),
-            msg.get_srcComponent(),
+            msg.get_srcComponent(), self._t_arrival_s,
         ))
         sp = self._parse_setpoint(msg, t_rx)
         if sp is None:
@@ -1102,6 +1167,7 @@ class MockPX4:
                            "nack": sorted(self.nacked), "ignore": sorted(self.ignored),
                            "drift_m_s": self.drift_m_s.tolist()},
                 "counters": dict(self.counters), "mavlink_port": self.mavlink_port,
+                "kernel_rx_stamps": self.kernel_rx_stamps,
             }
 
     def control(self, cmd: str, args: dict[str, Any]) -> Any:

@@ -114,9 +114,13 @@ def is_zero(sp: dict[str, Any]) -> bool:
     return sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0
 
 
-def tick_intervals_ms(sps: list[dict[str, Any]], t0_s: float, t1_s: float) -> list[float]:
+def tick_intervals_ms(sps: list[dict[str, Any]], t0_s: float, t1_s: float,
+                      stamp: str = "t_kernel_s") -> list[float]:
     """Arrival intervals of each *new* setpoint value at the mock between t0 and t1 (MAVSDK's
-    own 20 Hz re-send repeats the last value and is filtered out by taking first arrivals)."""
+    own 20 Hz re-send repeats the last value and is filtered out by taking first arrivals).
+    ``stamp``: ``t_kernel_s`` = when each reached the mock's socket (the kernel's receive
+    timestamp: the sender's timing), ``t_s`` = when the mock read it (adds the mock's own
+    scheduling delay, large when it shares loaded cores)."""
     firsts: list[float] = []
     last = None
     for sp in sps:
@@ -124,7 +128,7 @@ def tick_intervals_ms(sps: list[dict[str, Any]], t0_s: float, t1_s: float) -> li
             continue
         v = (sp["vx_m_s"], sp["vy_m_s"], sp["vz_m_s"])
         if v != last:
-            firsts.append(sp["t_s"])
+            firsts.append(sp[stamp])
             last = v
     return [(b - a) * 1e3 for a, b in itertools.pairwise(firsts)]
 

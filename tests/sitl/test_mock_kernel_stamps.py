@@ -1,0 +1,92 @@
+"""The mock stamps each setpoint twice: when it read it (``t_s``, what its failsafes use) and
+when it reached its socket (``t_kernel_s``, the kernel's receive timestamp). A setpoint-interval
+statistic must measure the sender, not a mock that was busy while the datagram sat queued."""
+
+from __future__ import annotations
+
+import itertools
+import socket
+import sys
+import time
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl.mock_px4 import MockConfig, MockPX4
+
+M = mavlink
+VELOCITY_MASK = 0b0000_1001_1100_0111  # 2503: velocity + yaw, what MAVSDK sends
+
+
+def _setpoint(tx: mavlink.MAVLink, vx: float) -> bytes:
+    msg = tx.set_position_target_local_ned_encode(0, 1, 1, M.MAV_FRAME_LOCAL_NED, VELOCITY_MASK,
+                                                  0, 0, 0, vx, 0, 0, 0, 0, 0, 0, 0)
+    buf = msg.pack(tx)
+    tx.seq = (tx.seq + 1) % 256
+    return buf
+
+
+@pytest.fixture
+def mock():
+    m = MockPX4(MockConfig(api_port=9, camera="off"))  # never started: we drain by hand
+    yield m
+    m._sock.close()
+
+
+def test_kernel_stamps_measure_the_sender_not_the_busy_reader(mock: MockPX4) -> None:
+    """Three setpoints 50 ms apart, all read at once 50 ms after the last (the mock 'busy')."""
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        sent = []
+        for k in range(3):
+            sent.append(time.monotonic())
+            s.sendto(_setpoint(tx, 0.1 * (k + 1)), ("127.0.0.1", mock.mavlink_port))
+            time.sleep(0.05)
+        mock._drain()
+    rows = mock.truth.setpoint_dicts()
+    assert [r["vx_m_s"] for r in rows] == pytest.approx([0.1, 0.2, 0.3])
+    read = [r["t_s"] for r in rows]
+    kernel = [r["t_kernel_s"] for r in rows]
+    assert all(k <= u for k, u in zip(kernel, read, strict=True))
+    assert max(read) - min(read) < 0.01  # user-space stamps: all "arrived" together
+    if sys.platform.startswith("linux"):
+        assert mock.kernel_rx_stamps and mock.counters["rx_unstamped"] == 0
+        for k, t_send in zip(kernel, sent, strict=True):
+            assert t_send - 0.002 <= k <= t_send + 0.02  # the kernel stamp is the send time
+        for (a, b), (sa, sb) in zip(itertools.pairwise(kernel), itertools.pairwise(sent),
+                                    strict=True):
+            assert (b - a) == pytest.approx(sb - sa, abs=0.01)  # ~50 ms, not ~0
+        assert read[0] - kernel[0] >= 0.14  # it sat 150 ms in the socket buffer
+    else:  # no kernel stamps: the arrival stamp falls back to the read time
+        assert kernel == read
+
+
+def test_failsafe_clock_stays_the_read_time(mock: MockPX4) -> None:
+    """COM_OF_LOSS_T and stream freshness judge the setpoint by when the mock acted on it."""
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(_setpoint(tx, 0.5), ("127.0.0.1", mock.mavlink_port))
+        time.sleep(0.05)
+        t_before = time.monotonic()
+        mock._drain()
+    assert mock._setpoint_times[-1] >= t_before
+    assert mock._setpoint is not None and mock._setpoint.t_s >= t_before
+    assert mock.truth.setpoint_dicts()[-1]["t_kernel_s"] < t_before
+
+
+def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
+    """With the ``delay`` fault the arrival is the kernel stamp plus the delay (the link's
+    latency), so a delayed stream's intervals are still the sender's."""
+    mock.delay_s = 0.1
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        t_send = time.monotonic()
+        s.sendto(_setpoint(tx, 0.5), ("127.0.0.1", mock.mavlink_port))
+        time.sleep(0.02)
+        mock._drain()
+        assert not mock.truth.setpoint_dicts()
+        time.sleep(0.12)
+        mock._flush_delayed(time.monotonic())
+    (row,) = mock.truth.setpoint_dicts()
+    assert row["t_kernel_s"] == pytest.approx(t_send + 0.1, abs=0.01)
+    assert row["t_s"] >= row["t_kernel_s"]
