@@ -112,6 +112,12 @@ class LimitsConfig:
     # detections -> setpoint ~3x slower; the spin also takes the ~1 ms timer granularity out of
     # the setpoint interval. Costs warm_lead_ms of CPU per tick (3 % of a core at 20 Hz).
     warm_lead_ms: float = 1.5
+    # 1-99: run the control loop's thread (the event loop: tick, telemetry, camera receiver)
+    # under SCHED_FIFO at this priority, so busy processes at normal priority cannot delay a
+    # tick; 0 = off. Needs root or CAP_SYS_NICE (an rtprio limit); refused -> a warning and
+    # normal priority. Threads started after it (MAVSDK's, the watchdog) inherit it; the
+    # detection worker does not.
+    realtime_priority: int = 0
 
     def __post_init__(self) -> None:
         _num("limits.v_max_m_s", self.v_max_m_s, 0.1, 12.0)
@@ -122,6 +128,7 @@ class LimitsConfig:
         _num("limits.late_tick_ms", self.late_tick_ms, 0.1, 1000.0)
         _num("limits.max_late_ticks", self.max_late_ticks, 1, 10000, integer=True)
         _num("limits.warm_lead_ms", self.warm_lead_ms, 0.0, 10.0)
+        _num("limits.realtime_priority", self.realtime_priority, 0, 99, integer=True)
 
 
 @dataclass(frozen=True)

@@ -11,8 +11,9 @@ Tasks (one ``asyncio.TaskGroup``): the plan, one per telemetry stream (position/
 flight mode, armed, home), the camera receiver + detector, and the control tick at 1/DT_S Hz on
 absolute deadlines. The control tick runs from the start (so trackers lock before arming and the
 log replays from the first detection) but sends setpoints only during the ``fly`` phase. The
-watchdog (``onboard.watchdog``) runs in its own thread. Whatever happens, the ``finally`` leaves
-the vehicle in Hold (or Land on a signal if configured) and closes the log.
+watchdog (``onboard.watchdog``) runs in its own thread. With ``limits.realtime_priority`` the
+event loop's thread runs under SCHED_FIFO for the run (restored after). Whatever happens, the
+``finally`` leaves the vehicle in Hold (or Land on a signal if configured) and closes the log.
 
 Exit codes (``kfrl-onboard``):
 
@@ -37,6 +38,7 @@ import concurrent.futures
 import contextlib
 import logging
 import math
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -179,7 +181,12 @@ class Daemon:
         self._flight_done: asyncio.Future[str] | None = None
         self._plan_task: asyncio.Task[int] | None = None
         self._streams: list[asyncio.Task[Any]] = []
-        self._executor = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="kfrl-detect")
+        self.realtime_priority = 0  # the SCHED_FIFO priority applied (0: normal scheduling)
+        self._sched_before: tuple[int, Any] | None = None
+        # The detection worker stays at normal priority even when the loop is real-time: a
+        # flood of frames must not take a core away from everything else.
+        self._executor = concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix="kfrl-detect", initializer=self._normal_priority)
         self.vehicle: Vehicle | None = None
         self.flightlog: flightlog.FlightLog | None = None
         self.watchdog: Watchdog | None = None
@@ -265,6 +272,7 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, self._on_signal, sig.name)
         code = EXIT_INTERNAL
+        self._enter_realtime()
         try:
             async with asyncio.TaskGroup() as tg:
                 self._tg = tg
@@ -285,7 +293,57 @@ class Daemon:
             self._executor.shutdown(wait=False, cancel_futures=True)
             assert self.flightlog is not None
             self.flightlog.close(self.summary(code))
+            self._leave_realtime()
         return code
+
+    # ---------------------------------------------------------------------------------------
+    # real-time priority (limits.realtime_priority)
+    def _enter_realtime(self) -> None:
+        """SCHED_FIFO for the calling thread (the event loop's: tick, telemetry, camera).
+        Refused (no root, no CAP_SYS_NICE, not Linux) -> one warning, normal priority: the
+        flight is no less safe for it, its ticks are only easier to delay (F11's late-tick
+        Hold still applies). The loop never spins unbounded: ``_sleep_until`` spins at most
+        2 x ``warm_lead_ms`` per tick, the rest of each period it sleeps."""
+        prio = self.cfg.limits.realtime_priority
+        if prio == 0:
+            return
+        why = ""
+        if not hasattr(os, "sched_setscheduler"):
+            why = "this platform has no sched_setscheduler"
+        else:
+            try:
+                before = (os.sched_getscheduler(0), os.sched_getparam(0))
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            except OSError as e:  # PermissionError (EPERM) without the privilege
+                why = f"{e.strerror or e} (needs root, CAP_SYS_NICE or an rtprio limit)"
+            else:
+                self._sched_before = before
+                self.realtime_priority = prio
+                log.info("control loop thread at SCHED_FIFO priority %d", prio)
+        if why:
+            log.warning("limits.realtime_priority = %d not applied: %s; the control loop runs "
+                        "at normal priority", prio, why)
+        if self.flightlog is not None:
+            self.flightlog.event(self.clock(), "realtime", requested=prio,
+                                 applied=self.realtime_priority, reason=why)
+
+    def _leave_realtime(self) -> None:
+        """Back to the scheduling the thread had (``daemon.run`` may be called in-process)."""
+        if self._sched_before is None:
+            return
+        policy, param = self._sched_before
+        self._sched_before = None
+        try:
+            os.sched_setscheduler(0, policy, param)
+        except OSError as e:
+            log.warning("could not restore the thread's scheduling policy: %s", e)
+
+    def _normal_priority(self) -> None:
+        """Executor-thread initializer: leave the real-time class the loop thread passed on."""
+        if self._sched_before is None:
+            return
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
     def _on_signal(self, name: str) -> None:
         log.warning("%s received", name)
@@ -864,6 +922,7 @@ class Daemon:
             "bad_by_reason": dict(c.bad_by_reason),
             "deadline_misses": c.deadline_misses, "coasting_ticks": c.coasting_ticks,
             "late_ticks": c.late_ticks,
+            "realtime_priority": self.realtime_priority,
             "nonfinite_actions": self.pipeline.safety.nonfinite_total
             if hasattr(self, "pipeline") else 0,
             "watchdog_tripped": bool(self.watchdog and self.watchdog.tripped),

@@ -1,0 +1,113 @@
+"""``limits.realtime_priority``: the control loop's thread under SCHED_FIFO for the run, or a
+warning and normal priority where that is not permitted; never a crash."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from onboard import daemon
+from onboard.config import ConfigError, FlightConfig, LimitsConfig, load_config
+
+linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="needs Linux")
+
+
+@pytest.mark.parametrize("value", ["100", "-1", "1.5", "true", "'high'"])
+def test_invalid_priority_is_a_config_error_naming_the_field(tmp_path: Path, value: str) -> None:
+    p = tmp_path / "flight.toml"
+    p.write_text(f"[limits]\nrealtime_priority = {value}\n")
+    with pytest.raises(ConfigError, match=r"limits\.realtime_priority"):
+        load_config(p)
+
+
+def test_default_is_off() -> None:
+    assert load_config(None).limits.realtime_priority == 0 == LimitsConfig().realtime_priority
+
+
+_CHILD = textwrap.dedent("""
+    import asyncio, json, os, socket, sys, threading
+    from pathlib import Path
+    from onboard import daemon
+    from onboard.config import CameraConfig, FlightConfig, LimitsConfig, LinkConfig, TimeoutsConfig
+
+    def free_port():
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            return s.getsockname()[1]
+
+    prio = int(sys.argv[1])
+    cfg = FlightConfig(link=LinkConfig(url=f"udpin://127.0.0.1:{free_port()}"),
+                       camera=CameraConfig(source="udp-detections", port=free_port()),
+                       limits=LimitsConfig(realtime_priority=prio),
+                       timeouts=TimeoutsConfig(connect_s=0.5), log_dir=Path(sys.argv[2]))
+    seen = {}
+    real_connect = daemon.Daemon.connect
+
+    async def connect(self):  # runs on the loop thread, inside run()
+        seen["loop"] = [os.sched_getscheduler(0), os.sched_getparam(0).sched_priority]
+        box = []
+        t = threading.Thread(target=lambda: box.append(os.sched_getscheduler(0)))
+        t.start(); t.join()
+        seen["new_thread"] = box[0]
+        seen["detect_worker"] = await asyncio.get_running_loop().run_in_executor(
+            self._executor, os.sched_getscheduler, 0)
+        await real_connect(self)
+
+    daemon.Daemon.connect = connect
+    code, d = daemon.run(cfg)
+    seen.update(code=code, applied=d.realtime_priority, after=os.sched_getscheduler(0),
+                summary=d.summary(code)["realtime_priority"])
+    print(json.dumps(seen))
+""")
+
+
+@linux_only
+@pytest.mark.integration
+def test_priority_is_applied_for_the_run_and_restored(tmp_path: Path) -> None:
+    """A short-lived daemon process (no autopilot: it gives up after connect_s = 0.5 s)."""
+    r = subprocess.run([sys.executable, "-c", _CHILD, "20", str(tmp_path)], capture_output=True,
+                       text=True, timeout=60, cwd=Path(__file__).resolve().parents[2])
+    assert r.returncode == 0, r.stderr
+    seen = json.loads(r.stdout.strip().splitlines()[-1])
+    assert seen["code"] == daemon.EXIT_CONNECT
+    if seen["applied"] == 0:  # not permitted here (not root, no CAP_SYS_NICE)
+        assert "limits.realtime_priority = 20 not applied" in r.stderr
+        assert seen["loop"][0] == os.SCHED_OTHER
+        return
+    assert seen["loop"] == [os.SCHED_FIFO, 20] and seen["applied"] == seen["summary"] == 20
+    assert seen["new_thread"] == os.SCHED_FIFO  # MAVSDK's threads, the watchdog: inherited
+    assert seen["detect_worker"] == os.SCHED_OTHER  # a frame flood cannot take a core
+    assert seen["after"] == os.SCHED_OTHER  # daemon.run may be called in-process
+
+
+@linux_only
+def test_not_permitted_warns_and_continues(monkeypatch, caplog) -> None:
+    def refuse(*_a: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    d = daemon.Daemon(FlightConfig(limits=LimitsConfig(realtime_priority=10)))
+    with caplog.at_level(logging.WARNING):
+        d._enter_realtime()
+        d._leave_realtime()
+    assert d.realtime_priority == 0
+    assert "limits.realtime_priority = 10 not applied: Operation not permitted" in caplog.text
+    assert "normal priority" in caplog.text
+
+
+def test_off_touches_nothing(monkeypatch) -> None:
+    def boom(*_a: object) -> None:
+        raise AssertionError("sched_setscheduler called with realtime_priority = 0")
+
+    monkeypatch.setattr(os, "sched_setscheduler", boom, raising=False)
+    d = daemon.Daemon(FlightConfig())
+    d._enter_realtime()
+    d._leave_realtime()
+    assert d.realtime_priority == 0
