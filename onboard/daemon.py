@@ -151,8 +151,17 @@ class Daemon:
         log_dir: Path | None = None,
         faults: Faults | None = None,
         progress: Callable[[str], None] | None = None,
+        control_period_s: float | None = None,
     ) -> None:
+        """``control_period_s``: a benchmark hook (no config field, no CLI option) to tick at
+        another period than the contract's ``DT_S``, e.g. 0.02 s for the 50 Hz load benchmark.
+        Only meaningful for a policy whose action does not depend on the period (the pursuit
+        test policy: fly at the predicted gate); a trained policy flies at the ``dt_s`` it was
+        trained at, which its contract pins to ``DT_S``. The watchdog limit follows the period."""
         self.cfg = cfg
+        if control_period_s is not None and not 0.005 <= control_period_s <= 1.0:
+            raise ValueError(f"control_period_s: must be in [0.005, 1.0], got {control_period_s}")
+        self.period_s = contract.DT_S if control_period_s is None else float(control_period_s)
         self.force = force
         self.clock = clock
         self.faults = faults or Faults()
@@ -525,7 +534,7 @@ class Daemon:
         self.flightlog.event(self.clock(), "begin_flight")
         self._flight_done = asyncio.get_running_loop().create_future()
         self.flight_t0_s = self.clock()
-        limit_s = self.cfg.failsafe.watchdog_periods * contract.DT_S
+        limit_s = self.cfg.failsafe.watchdog_periods * self.period_s
         self.watchdog = Watchdog(limit_s, self.vehicle.emergency_zero_and_hold, self.clock).start()
         self.watchdog.arm()
         self.phase = "fly"
@@ -769,7 +778,7 @@ class Daemon:
     # ---------------------------------------------------------------------------------------
     # control loop
     async def _control_loop(self) -> None:
-        period = contract.DT_S
+        period = self.period_s
         next_s = self.clock()
         last_tick_s: float | None = None
         while True:
