@@ -41,6 +41,9 @@ class DaggerConfig:
     learning_rate: float = 1e-3
     beta0: float = 1.0  # oracle share in round 0, decaying linearly to 0 in the last round
     seed: int = 0
+    # SAC only: the actor's log-std head is set to this constant after imitation (an untrained
+    # head gives std ~1 before tanh: the first RL episodes would fly noise, not the imitation).
+    sac_log_std: float = -2.0
 
     def __post_init__(self) -> None:
         if self.steps < self.rounds * self.n_envs:
@@ -76,8 +79,9 @@ def _actor_parts(model: Any) -> tuple[list[nn.Parameter], Any]:
 
 
 def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
-                    cfg: DaggerConfig) -> dict[str, Any]:
-    """Imitate the oracle in place on ``model``'s actor; returns per-round oracle-agreement."""
+                    cfg: DaggerConfig) -> tuple[dict[str, Any], tuple[np.ndarray, np.ndarray]]:
+    """Imitate the oracle in place on ``model``'s actor. Returns (per-round loss and rollout
+    success, JSON-safe; the aggregated data set (observations, oracle actions))."""
     from training.envs import GatesVecEnv
     from training.envs.oracle import oracle_actions
 
@@ -119,9 +123,55 @@ def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
                  r, beta, loss, successes / max(episodes, 1), episodes)
         successes = episodes = 0
     venv.close()
+    actor = getattr(model.policy, "actor", None)
+    if actor is not None and isinstance(getattr(actor, "log_std", None), nn.Linear):
+        with torch.no_grad():
+            actor.log_std.weight.zero_()
+            actor.log_std.bias.fill_(cfg.sac_log_std)
     if hasattr(model.policy, "actor_target"):
         model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
-    return {"rounds": history, "samples": int(sum(len(x) for x in xs))}
+    data = (np.concatenate(xs), np.concatenate(ys))
+    return {"rounds": history, "samples": len(data[0])}, data
+
+
+def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight: float,
+                     hold_until_steps: int, batch_size: int = 256, seed: int = 0) -> None:
+    """Fine-tuning a warm-started off-policy actor (SAC, TD3, DDPG) without losing it.
+
+    Measured without this: SAC after DAgger flew 99 % of its first 125 training episodes, then
+    0 % within 25 more once its actor followed the gradient of a critic that had only seen the
+    imitated policy's own actions (the offline-to-online collapse). Two remedies, both applied
+    at the actor optimizer's ``step`` (SB3 has no hook for either; its ``train()`` resets the
+    learning rate every call, so a schedule cannot do it):
+
+    * until ``model.num_timesteps`` reaches ``hold_until_steps`` the actor does not move while
+      the critic learns the warm-started policy's values;
+    * after that every actor step also descends ``bc_weight`` x the mean squared error between
+      the actor's deterministic action and the oracle's on a batch of the DAgger data set
+      (behaviour-cloning regularisation, as in TD3+BC, Fujimoto & Gu 2021, and DDPG from
+      demonstrations, Nair et al. 2018): RL may improve on the oracle but not wander off it.
+    """
+    if bc_weight < 0.0 or hold_until_steps < 0:
+        raise ValueError(f"bc_weight/hold_until_steps: must be >= 0, got {bc_weight}/"
+                         f"{hold_until_steps}")
+    _params, forward = _actor_parts(model)
+    optimizer = model.actor.optimizer
+    step = optimizer.step
+    x = torch.as_tensor(data[0], dtype=torch.float32)
+    y = torch.as_tensor(data[1], dtype=torch.float32)
+    gen = torch.Generator().manual_seed(seed)
+
+    def regularised_step(*args: Any, **kwargs: Any) -> Any:
+        if model.num_timesteps < hold_until_steps:
+            return None
+        if bc_weight > 0.0 and len(x):
+            idx = torch.randint(len(x), (batch_size,), generator=gen)
+            bc = bc_weight * nn.functional.mse_loss(forward(x[idx]), y[idx])
+            bc.backward()  # adds to the RL gradient SB3 just computed
+            model.logger.record("train/bc_loss", float(bc.detach()))
+        return step(*args, **kwargs)
+
+    optimizer.step = regularised_step
 
 
 def _fit(forward: Any, params: list[nn.Parameter], opt: torch.optim.Optimizer, x: np.ndarray,

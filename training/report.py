@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import math
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,6 +121,29 @@ def run_metrics(ep: dict[str, np.ndarray], first: int) -> dict[str, float]:
     }
 
 
+#: Per-run columns beside the thesis': held-out success (``kfrl-eval``'s RUN_DIR/eval.json),
+#: the warm start's and the RL phase's wall time (config.json "result", written by kfrl-train).
+EXTRAS = ("heldout_success", "heldout_episodes", "warm_start_s", "rl_wall_s")
+
+
+def run_extras(run: Run) -> dict[str, float]:
+    """A run's held-out success (nan without eval.json) and wall times (nan if unfinished)."""
+    result = run.config.get("result", {})
+    out = {"heldout_success": math.nan, "heldout_episodes": math.nan,
+           "warm_start_s": float(result.get("dagger_wall_time_s", math.nan)),
+           "rl_wall_s": float(result.get("wall_time_s", math.nan))}
+    p = run.path / "eval.json"
+    if p.is_file():
+        try:
+            metrics = json.loads(p.read_text()).get("metrics")
+            if metrics is not None:  # an omega-sweep-only result has none
+                out["heldout_success"] = float(metrics["success_rate"])
+                out["heldout_episodes"] = float(metrics["episodes"])
+        except (AttributeError, KeyError, TypeError, ValueError) as e:
+            raise ReportError(f"{p}: not a kfrl-eval result ({e})") from e
+    return out
+
+
 def table_rows(runs: list[Run], first: int) -> list[dict[str, Any]]:
     groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
     for r in runs:
@@ -136,6 +160,11 @@ def table_rows(runs: list[Run], first: int) -> list[dict[str, Any]]:
             vals = np.array([p[m] for p in per_seed])
             row[m] = float(np.mean(vals))
             row[f"{m}_std"] = float(np.std(vals)) if len(vals) > 1 else 0.0
+        extras = [run_extras(m) for m in members]
+        for m in EXTRAS:
+            vals = np.array([e[m] for e in extras], dtype=np.float64)
+            row[m] = float(np.mean(vals)) if np.all(np.isfinite(vals)) else float("nan")
+            row[f"{m}_std"] = float(np.std(vals)) if len(vals) > 1 and np.isfinite(row[m]) else 0.0
         th = thesis_row(sc.thesis_name, algo) if sc.dims == "3d" else None
         for m in ("total_episodes", "goal_reached", "avg_elapsed", "avg_reward_per_step",
                   "success_rate", "success_x_avg_reward"):
@@ -161,9 +190,10 @@ def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
             continue
         out += [f"### Table {table}: {title}, first {first} training episodes", "",
                 "| run | scenario | seeds | episodes | goal reached | avg elapsed (s) | "
-                "avg reward/step | success | success x reward | thesis: goal | thesis: elapsed |"
+                "avg reward/step | success | success x reward | held-out success (episodes) | "
+                "warm start s | RL wall s | thesis: goal | thesis: elapsed |"
                 " thesis: reward/step | thesis: success | thesis: success x reward |",
-                "|" + "---|" * 14]
+                "|" + "---|" * 17]
         for r in sel:
             out.append("| " + " | ".join([
                 r["run"], r["scenario"], str(r["seeds"]),
@@ -173,6 +203,10 @@ def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
                 _fmt(r["avg_reward_per_step"], r["avg_reward_per_step_std"]),
                 _fmt(r["success_rate"], r["success_rate_std"]),
                 _fmt(r["success_x_avg_reward"], r["success_x_avg_reward_std"]),
+                _fmt(r["heldout_success"], r["heldout_success_std"])
+                + (f" ({r['heldout_episodes']:g})" if np.isfinite(r["heldout_episodes"]) else ""),
+                _fmt(r["warm_start_s"], r["warm_start_s_std"], 0),
+                _fmt(r["rl_wall_s"], r["rl_wall_s_std"], 0),
                 _fmt(r["thesis_goal_reached"]), _fmt(r["thesis_avg_elapsed"]),
                 _fmt(r["thesis_avg_reward_per_step"]), _fmt(r["thesis_success_rate"]),
                 _fmt(r["thesis_success_x_avg_reward"]),

@@ -21,6 +21,7 @@ import csv
 import importlib
 import json
 import logging
+import math
 import platform
 import time
 from collections.abc import Sequence
@@ -126,6 +127,13 @@ class TrainConfig:
     (training/pretrain.py; 0: none)"""
     dagger_rounds: int = 20
     """DAgger rounds (the oracle's share decays from 1 to 0 over them)"""
+    actor_warmup_steps: int = 0
+    """SAC/TD3/DDPG after a DAgger warm start: keep the actor fixed for this many environment
+    steps while the critic learns the warm-started policy's values (an untrained critic would
+    otherwise steer the imitated actor away from the oracle)"""
+    bc_weight: float = 0.0
+    """SAC/TD3/DDPG after a DAgger warm start: weight of a behaviour-cloning term (MSE to the
+    oracle's actions on the DAgger data) added to every actor update (0: none)"""
     torch_threads: int = 1
     """torch intra-op threads (1 was measured fastest on these 2-core machines)"""
     verbose: int = 0
@@ -153,6 +161,7 @@ class TrainConfig:
         if self.dagger_steps < 0 or not 1 <= self.dagger_rounds <= 1000:
             raise TrainError(f"dagger_steps/dagger_rounds: must be >= 0 / in [1, 1000], got "
                              f"{self.dagger_steps}/{self.dagger_rounds}")
+        self._check_fine_tuning()
         if not 1 <= self.torch_threads <= 64:
             raise TrainError(f"torch_threads: must be in [1, 64], got {self.torch_threads}")
         parse_overrides(self.hparam)
@@ -161,6 +170,17 @@ class TrainConfig:
             raise TrainError(f"algo: {self.algo} needs continuous actions, scenario is {sc.name}")
         if self.algo in DISCRETE_ALGOS and sc.actions != "discrete":
             raise TrainError(f"algo: {self.algo} needs discrete actions (2D), scenario is {sc.name}")
+
+    def _check_fine_tuning(self) -> None:
+        if self.actor_warmup_steps < 0:
+            raise TrainError(f"actor_warmup_steps: must be >= 0, got {self.actor_warmup_steps}")
+        if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0.0):
+            raise TrainError(f"bc_weight: must be a finite number >= 0, got {self.bc_weight}")
+        if (self.actor_warmup_steps or self.bc_weight) and (
+                self.algo not in CONTINUOUS_ALGOS or not self.dagger_steps):
+            raise TrainError("actor_warmup_steps/bc_weight: only for "
+                             f"{', '.join(CONTINUOUS_ALGOS)} with --dagger-steps, got algo "
+                             f"{self.algo!r}, dagger_steps {self.dagger_steps}")
 
     def resolved_scenario(self) -> Scenario:
         try:
@@ -467,10 +487,15 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
         from training.pretrain import DaggerConfig, dagger_pretrain
 
         t_dagger = time.perf_counter()
-        conf["dagger"] = dagger_pretrain(model, sc, conf["env_kwargs"], DaggerConfig(
+        conf["dagger"], dagger_data = dagger_pretrain(model, sc, conf["env_kwargs"], DaggerConfig(
             steps=cfg.dagger_steps, rounds=cfg.dagger_rounds, seed=seed))
         conf["dagger"]["wall_time_s"] = round(time.perf_counter() - t_dagger, 3)
         model.save(run_dir / "model_dagger.zip")
+        if cfg.actor_warmup_steps or cfg.bc_weight:
+            from training.pretrain import regularise_actor
+
+            regularise_actor(model, dagger_data, cfg.bc_weight, cfg.actor_warmup_steps,
+                             seed=seed)
     episodes = EpisodeLogger(run_dir / "episodes.csv", seed,
                              max_episodes=0 if cfg.steps else cfg.episodes_budget())
     callbacks: list[Any] = [episodes, *extra_callbacks]

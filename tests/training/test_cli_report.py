@@ -70,6 +70,32 @@ def test_seeds_are_averaged_with_their_spread(tmp_path):
     assert a.exists() and b.exists() and c.exists()
 
 
+def test_held_out_success_and_wall_times_sit_beside_the_training_columns(tmp_path):
+    from training.report import find_runs, tables_markdown
+
+    for name, success, wall in (("a", 1.0, 100.0), ("b", 0.98, 120.0)):
+        d = fake_run(tmp_path, name, "3d-RSP_DG-continuous", "sac", [1, 1], [10] * 2, [5.0] * 2)
+        conf = json.loads((d / "config.json").read_text())
+        conf["result"] = {"wall_time_s": wall, "dagger_wall_time_s": 40.0}
+        (d / "config.json").write_text(json.dumps(conf))
+        (d / "eval.json").write_text(json.dumps({"metrics": {"success_rate": success,
+                                                             "episodes": 1000}}))
+    fake_run(tmp_path, "c", "3d-RSP_DG-continuous", "ppo", [1], [10], [5.0])  # never evaluated
+    rows = {r["run"]: r for r in table_rows(find_runs((str(tmp_path),)), first=1000)}
+    sac, ppo = rows["RSP_DG_SAC"], rows["RSP_DG_PPO"]
+    assert sac["heldout_success"] == pytest.approx(0.99)
+    assert sac["heldout_success_std"] == pytest.approx(0.01)
+    assert sac["heldout_episodes"] == 1000
+    assert sac["rl_wall_s"] == pytest.approx(110.0) and sac["warm_start_s"] == pytest.approx(40.0)
+    assert np.isnan(ppo["heldout_success"]) and np.isnan(ppo["rl_wall_s"])
+    md = tables_markdown(list(rows.values()), 1000)
+    assert "0.990 ± 0.010 (1000)" in md and "held-out success" in md
+    bad = tmp_path / "a" / "eval.json"
+    bad.write_text(json.dumps({"metrics": {"episodes": 1000}}))
+    with pytest.raises(ReportError, match="not a kfrl-eval result"):
+        table_rows(find_runs((str(tmp_path),)), first=1000)
+
+
 def test_moving_average_is_a_trailing_mean():
     x = np.array([1.0, 0.0, 1.0, 1.0])
     np.testing.assert_allclose(moving_average(x, 2), [1.0, 0.5, 0.5, 1.0])
