@@ -60,6 +60,9 @@ class SweepConfig:
     """run on Ray: 'auto' or HOST:PORT of a running cluster (empty: local processes)"""
     train_args: str = ""
     """extra kfrl-train arguments for every job as one string, e.g. --train-args='--net-arch 64 64'"""
+    eval_episodes: int = 0
+    """after training, evaluate each run on this many held-out episodes with kfrl-eval
+    (RUN_DIR/eval.json, what kfrl-report's held-out column reads; 0: no evaluation)"""
 
     def __post_init__(self) -> None:
         bad = [a for a in self.algos if a not in ALGOS]
@@ -78,6 +81,8 @@ class SweepConfig:
             shlex.split(self.train_args)
         except ValueError as e:
             raise SweepError(f"train_args: {e}") from None
+        if not 0 <= self.eval_episodes <= 1_000_000:
+            raise SweepError(f"eval_episodes: must be in [0, 1000000], got {self.eval_episodes}")
         if self.steps < 0 or self.episodes < 0 or (self.steps == 0 and self.episodes == 0):
             raise SweepError(f"steps/episodes: give a positive budget, got {self.steps}/{self.episodes}")
 
@@ -87,6 +92,7 @@ class Job:
     run_id: str
     run_dir: Path
     argv: tuple[str, ...]  # kfrl-train arguments
+    eval_argv: tuple[str, ...] = ()  # kfrl-eval arguments (empty: no evaluation)
 
 
 def compatible(algo: str, sc: Scenario) -> bool:
@@ -112,25 +118,37 @@ def plan(cfg: SweepConfig) -> tuple[list[Job], list[str]]:
                         "--steps", str(cfg.steps), "--episodes", str(cfg.episodes),
                         "--n-envs", str(cfg.n_envs), "--observation", cfg.observation,
                         "--out", cfg.out, "--no-progress-bar", *shlex.split(cfg.train_args))
-                jobs.append(Job(run_id, Path(cfg.out) / run_id, argv))
+                run_dir = Path(cfg.out) / run_id
+                eval_argv = ((str(run_dir), "--episodes", str(cfg.eval_episodes))
+                             if cfg.eval_episodes else ())
+                jobs.append(Job(run_id, run_dir, argv, eval_argv))
     return jobs, incompatible
 
 
-def run_job(argv: tuple[str, ...], run_dir: str) -> tuple[str, int, float]:
-    """One training process; returns (run_dir, exit code, wall seconds). Also the Ray task body."""
+def run_job(argv: tuple[str, ...], run_dir: str,
+            eval_argv: tuple[str, ...] = ()) -> tuple[str, int, float]:
+    """One training process, then (if ``eval_argv``) one kfrl-eval process; returns (run_dir,
+    exit code of the first that failed or 0, wall seconds). A finished run (``done``) is not
+    trained again, and one with an ``eval.json`` is not evaluated again. Also the Ray task body."""
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    with (d / "train.log").open("w") as logf:
-        rc = subprocess.call([sys.executable, "-m", "training.cli", "train", *argv],
-                             stdout=logf, stderr=subprocess.STDOUT)
+    rc = 0
+    if not is_done(d):
+        with (d / "train.log").open("w") as logf:
+            rc = subprocess.call([sys.executable, "-m", "training.cli", "train", *argv],
+                                 stdout=logf, stderr=subprocess.STDOUT)
+    if rc == 0 and eval_argv and not (d / "eval.json").is_file():
+        with (d / "eval.log").open("w") as logf:
+            rc = subprocess.call([sys.executable, "-m", "training.cli", "eval", *eval_argv],
+                                 stdout=logf, stderr=subprocess.STDOUT)
     return run_dir, rc, time.perf_counter() - t0
 
 
 def _run_local(jobs: list[Job], workers: int) -> list[tuple[str, int, float]]:
     # Threads only wait on child processes: the work (and torch) lives in the children.
     with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(lambda j: run_job(j.argv, str(j.run_dir)), jobs))
+        return list(pool.map(lambda j: run_job(j.argv, str(j.run_dir), j.eval_argv), jobs))
 
 
 def _run_ray(jobs: list[Job], address: str) -> list[tuple[str, int, float]]:
@@ -141,20 +159,24 @@ def _run_ray(jobs: list[Job], address: str) -> list[tuple[str, int, float]]:
                          "pip install -e '.[ray]', or run without --ray-address") from None
     ray.init(address=address, ignore_reinit_error=True, log_to_driver=False)
     remote = ray.remote(num_cpus=1)(run_job)
-    return list(ray.get([remote.remote(j.argv, str(j.run_dir)) for j in jobs]))
+    return list(ray.get([remote.remote(j.argv, str(j.run_dir), j.eval_argv) for j in jobs]))
 
 
 def run_sweep(cfg: SweepConfig) -> dict[str, Any]:
     jobs, incompatible = plan(cfg)
-    todo = [j for j in jobs if not is_done(j.run_dir)]
-    skipped = [j.run_id for j in jobs if is_done(j.run_dir)]
+    def finished(j: Job) -> bool:
+        return is_done(j.run_dir) and (not j.eval_argv or (j.run_dir / "eval.json").is_file())
+
+    todo = [j for j in jobs if not finished(j)]
+    skipped = [j.run_id for j in jobs if finished(j)]
     log.info("sweep: %d jobs, %d already done, %d to run on %s", len(jobs), len(skipped),
              len(todo), f"ray {cfg.ray_address}" if cfg.ray_address else f"{cfg.workers} workers")
     results = _run_ray(todo, cfg.ray_address) if cfg.ray_address else _run_local(todo, cfg.workers)
     failed = [Path(d).name for d, rc, _ in results if rc != 0 or not is_done(Path(d))]
     for d, rc, _ in results:
         if rc != 0:
-            log.error("job %s failed (exit %d): see %s", Path(d).name, rc, Path(d) / "train.log")
+            log.error("job %s failed (exit %d): see %s and eval.log there", Path(d).name, rc,
+                      Path(d) / "train.log")
     return {
         "jobs": len(jobs),
         "ran": [Path(d).name for d, rc, _ in results if rc == 0],

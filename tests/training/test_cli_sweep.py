@@ -32,6 +32,7 @@ def test_plan_is_the_cross_product_minus_impossible_pairs(tmp_path):
 @pytest.mark.parametrize(("kwargs", "field"), [
     ({"algos": ("bogus",)}, "algos"), ({"scenarios": ("nope",)}, "scenarios"),
     ({"workers": 0}, "workers"), ({"seeds": ()}, "seeds"), ({"steps": 0, "episodes": 0}, "steps"),
+    ({"eval_episodes": -1}, "eval_episodes"),
 ])
 def test_bad_sweep_config_names_the_field(kwargs, field):
     with pytest.raises(SweepError, match=field):
@@ -49,6 +50,21 @@ def test_local_sweep_runs_in_parallel_and_resumes(tmp_path):
         assert json.loads((d / "config.json").read_text())["run_id"] == run_id
     second = run_sweep(cfg)
     assert second["ran"] == [] and sorted(second["skipped_done"]) == sorted(first["ran"])
+
+
+@pytest.mark.integration
+def test_sweep_evaluates_each_run_and_resumes_an_unevaluated_one(tmp_path):
+    cfg = tiny_cfg(tmp_path, scenarios=("3d-RSP_SG-continuous",), eval_episodes=3)
+    (run_id,) = run_sweep(cfg)["ran"]
+    d = tmp_path / run_id
+    metrics = json.loads((d / "eval.json").read_text())["metrics"]
+    assert metrics["episodes"] == 3 and 0.0 <= metrics["success_rate"] <= 1.0
+    trained_at = (d / "model.zip").stat().st_mtime_ns
+    (d / "eval.json").unlink()  # interrupted after training, before the evaluation
+    again = run_sweep(cfg)
+    assert again["ran"] == [run_id] and (d / "eval.json").is_file()
+    assert (d / "model.zip").stat().st_mtime_ns == trained_at  # not trained again
+    assert run_sweep(cfg)["skipped_done"] == [run_id]
 
 
 @pytest.mark.integration
