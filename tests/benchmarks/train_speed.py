@@ -6,8 +6,10 @@ Each algorithm trains with one torch thread; every ``--eval-every`` environment 
 deterministic policy flies ``--eval-episodes`` held-out episodes (seeds 10**6 + k, disjoint from
 training) and training stops once the success rate reaches ``--target``. Printed beside the
 thesis' per-episode elapsed times for RSP_DG (Table 5.2), with our own mean wall time per
-training episode. ``--dagger-steps`` gives the warm start from the scripted oracle
-(training/pretrain.py) before RL; its time is included in the wall time.
+training episode. Each algorithm trains with its recipe (``ALGO_ARGS``), which starts with a
+DAgger warm start from the scripted oracle (training/pretrain.py); the warm start's time is
+included in the wall time, and the held-out evaluation runs once before the first RL step too.
+``--dagger-steps 0`` times the same algorithms from scratch.
 """
 
 from __future__ import annotations
@@ -27,15 +29,19 @@ from training.train import TrainConfig, train_one
 
 SCENARIO = "3d-RSP_DG-continuous"
 
-#: The settings each algorithm is timed with (small networks, 16 vectorised copies).
+#: The settings each algorithm is timed with: the recipes of scripts/results_tables.sh (small
+#: networks, pendulum-EKF observation, DAgger warm start; SAC holds its actor for 10k steps and
+#: keeps a behaviour-cloning term, training/pretrain.py says why).
 ALGO_ARGS: dict[str, dict[str, Any]] = {
-    "ppo": {"n_envs": 16, "net_arch": (64, 64), "hparam": (
+    "ppo": {"n_envs": 16, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf",
+            "dagger_steps": 300_000, "hparam": (
         "n_steps=256", "batch_size=1024", "n_epochs=10", "learning_rate=1e-4", "clip_range=0.1",
         "gae_lambda=0.95", "ent_coef=0.0", "target_kl=0.02", "clip_range_vf=null",
         'policy_kwargs={"log_std_init": -1.5}')},
-    "sac": {"n_envs": 8, "net_arch": (64, 64), "hparam": (
-        "learning_rate=1e-3", "buffer_size=300000", "batch_size=256", "tau=0.005",
-        "gradient_steps=2", "learning_starts=2000")},
+    "sac": {"n_envs": 8, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf",
+            "dagger_steps": 300_000, "actor_warmup_steps": 10_000, "bc_weight": 100.0, "hparam": (
+        "learning_rate=3e-4", "buffer_size=300000", "batch_size=256", "gradient_steps=2",
+        "learning_starts=0", "ent_coef=0.0005")},
 }
 
 
@@ -90,20 +96,31 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=250_000)
     p.add_argument("--eval-episodes", type=int, default=200)
     p.add_argument("--target", type=float, default=0.95)
-    p.add_argument("--dagger-steps", type=int, default=0)
+    p.add_argument("--dagger-steps", type=int, default=None,
+                   help="warm start steps (default: the recipe's 300000; 0: from scratch, which "
+                        "also drops the SAC fine-tuning options that need a warm start)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
 
     rows = []
+    warm_steps: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as out:
         for algo in args.algos:
             print(f"{algo}:", flush=True)
+            recipe = dict(ALGO_ARGS[algo])
+            if args.dagger_steps is not None:
+                recipe["dagger_steps"] = args.dagger_steps
+            if not recipe["dagger_steps"]:
+                recipe.pop("actor_warmup_steps", None)
+                recipe.pop("bc_weight", None)
+            warm_steps[algo] = recipe["dagger_steps"]
             cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
-                              progress_bar=False, tensorboard=False, seed=(args.seed,),
-                              dagger_steps=args.dagger_steps, **ALGO_ARGS[algo])
+                              progress_bar=False, tensorboard=False, seed=(args.seed,), **recipe)
             t0 = time.perf_counter()
+            # Evaluated with the tracker the policy is trained on.
             env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
-                          "dynamics": "px4", "randomise": True}
+                          "dynamics": "px4", "randomise": True,
+                          "tracker_kind": recipe["tracker_kind"]}
             cb = StopAtSuccess(args.eval_every, args.eval_episodes, args.target, env_kwargs, t0)
             res = train_one(cfg, args.seed, extra_callbacks=[cb])
             ep = read_episodes(res.run_dir / "episodes.csv")
@@ -117,7 +134,7 @@ def main() -> None:
           "best held-out | our s / training episode | thesis avg elapsed / episode |")
     print("|---|---|---|---|---|---|---|")
     for algo, reached, steps, wall, best, per_ep, th in rows:
-        warm = f"DAgger {args.dagger_steps}" if args.dagger_steps else "none"
+        warm = f"DAgger {warm_steps[algo]} steps" if warm_steps[algo] else "none"
         got = (f"{reached[0]} | {reached[1]:.1f}" if reached
                else f"not reached in {steps} | ({wall:.1f} s run)")
         print(f"| {algo} | {warm} | {got} | {best:.3f} | {per_ep:.3f} | "
