@@ -40,6 +40,13 @@ class DaggerConfig:
     batch_size: int = 512
     learning_rate: float = 1e-3
     beta0: float = 1.0  # oracle share in round 0, decaying linearly to 0 in the last round
+    # DART (Laskey et al. 2017): the executed action gets this much Gaussian noise (continuous;
+    # discrete: this probability of a random move) while the label stays the oracle's, so the
+    # data set covers the states a noisy learner drifts into. Without it the fixed-start static
+    # gate scenario's straight-line demonstrations taught no correction: the DAgger policy flew
+    # 1.000 deterministically but 0.47 with PPO's exploration noise (std 0.22); with it, PPO
+    # flew 300 of its first 300 training episodes there.
+    action_noise: float = 0.2
     seed: int = 0
     # SAC only: the actor's log-std head is set to this constant after imitation (an untrained
     # head gives std ~1 before tanh: the first RL episodes would fly noise, not the imitation).
@@ -53,6 +60,8 @@ class DaggerConfig:
             raise ValueError(f"rounds: must be in [1, 1000], got {self.rounds}")
         if not 0.0 <= self.beta0 <= 1.0:
             raise ValueError(f"beta0: must be in [0, 1], got {self.beta0}")
+        if not 0.0 <= self.action_noise <= 1.0:
+            raise ValueError(f"action_noise: must be in [0, 1], got {self.action_noise}")
 
 
 def _actor_parts(model: Any) -> tuple[list[nn.Parameter], Any]:
@@ -108,8 +117,11 @@ def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
             use_teacher = rng.random(cfg.n_envs) < beta
             if discrete:
                 act = np.where(use_teacher, teacher, student)
+                explore = rng.random(cfg.n_envs) < cfg.action_noise
+                act = np.where(explore, rng.integers(0, out.shape[1], cfg.n_envs), act)
             else:
                 act = np.where(use_teacher[:, None], teacher, student)
+                act = np.clip(act + rng.normal(0.0, cfg.action_noise, act.shape), -1.0, 1.0)
             xs.append(obs.copy())
             ys.append(np.asarray(teacher))
             obs, _rew, dones, infos = venv.step(act)
@@ -131,7 +143,7 @@ def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
     if hasattr(model.policy, "actor_target"):
         model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
     data = (np.concatenate(xs), np.concatenate(ys))
-    return {"rounds": history, "samples": len(data[0])}, data
+    return {"rounds": history, "samples": len(data[0]), "action_noise": cfg.action_noise}, data
 
 
 def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight: float,
