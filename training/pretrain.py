@@ -11,7 +11,8 @@ share ``beta`` decays to 0), labels every visited state with the oracle's action
 the actor's deterministic action onto the aggregated labels. RL then fine-tunes the result.
 
 Works for PPO (Gaussian mean), SAC (tanh-squashed mean) and TD3/DDPG (deterministic actor) on
-continuous scenarios, and for discrete PPO through a cross-entropy on the oracle's move.
+continuous scenarios, for discrete PPO through a cross-entropy on the oracle's move, and for the
+Q-networks (DQN, D3QN, PER) through DQfD's large-margin loss (Q-values are not logits).
 """
 
 from __future__ import annotations
@@ -76,6 +77,8 @@ def _actor_parts(model: Any) -> tuple[list[nn.Parameter], Any]:
         params = [*policy.pi_features_extractor.parameters(),
                   *policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters()]
         return list(dict.fromkeys(params)), forward
+    if hasattr(model, "q_net"):  # DQN, D3QN, PER: the Q-values, trained with a margin loss
+        return list(model.q_net.parameters()), model.q_net
     actor = policy.actor
     if hasattr(actor, "action_dist"):  # SAC: mean through tanh
 
@@ -128,7 +131,8 @@ def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
             for i in np.flatnonzero(dones):
                 episodes += 1
                 successes += bool(infos[i].get("success", False))
-        loss = _fit(forward, params, opt, np.concatenate(xs), np.concatenate(ys), cfg, rng, discrete)
+        loss = _fit(forward, params, opt, np.concatenate(xs), np.concatenate(ys), cfg, rng, discrete,
+                    q_values=hasattr(model, "q_net"))
         history.append({"round": r, "beta": round(beta, 3), "loss": loss,
                         "rollout_success": successes / max(episodes, 1)})
         log.info("dagger round %d: beta %.2f, loss %.4g, rollout success %.3f (%d episodes)",
@@ -140,6 +144,8 @@ def dagger_pretrain(model: Any, scenario: Scenario, env_kwargs: dict[str, Any],
         with torch.no_grad():
             actor.log_std.weight.zero_()
             actor.log_std.bias.fill_(cfg.sac_log_std)
+    if hasattr(model, "q_net_target"):
+        model.q_net_target.load_state_dict(model.q_net.state_dict())
     if hasattr(model.policy, "actor_target"):
         model.policy.actor_target.load_state_dict(model.policy.actor.state_dict())
     data = (np.concatenate(xs), np.concatenate(ys))
@@ -187,7 +193,8 @@ def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight:
 
 
 def _fit(forward: Any, params: list[nn.Parameter], opt: torch.optim.Optimizer, x: np.ndarray,
-         y: np.ndarray, cfg: DaggerConfig, rng: np.random.Generator, discrete: bool) -> float:
+         y: np.ndarray, cfg: DaggerConfig, rng: np.random.Generator, discrete: bool,
+         q_values: bool = False) -> float:
     xt = torch.as_tensor(x, dtype=torch.float32)
     yt = torch.as_tensor(y, dtype=torch.int64 if discrete else torch.float32)
     n = len(xt)
@@ -198,7 +205,9 @@ def _fit(forward: Any, params: list[nn.Parameter], opt: torch.optim.Optimizer, x
         for start in range(0, n, cfg.batch_size):
             idx = perm[start:start + cfg.batch_size]
             pred = forward(xt[idx])
-            if discrete:
+            if q_values:  # Q-values are not logits: make the oracle's move the greedy one
+                loss = _margin_loss(pred, yt[idx])
+            elif discrete:
                 loss = nn.functional.cross_entropy(pred, yt[idx])
             else:
                 loss = nn.functional.mse_loss(pred, yt[idx])
@@ -208,3 +217,44 @@ def _fit(forward: Any, params: list[nn.Parameter], opt: torch.optim.Optimizer, x
             total += float(loss.detach()) * len(idx)
         last = total / n
     return last
+
+
+# --------------------------------------------------------------------------- Q-networks
+
+
+#: DQfD's large margin l(a_E, a) for a != a_E (Hester et al. 2018).
+MARGIN_M = 0.8
+
+
+def _margin_loss(q: torch.Tensor, labels: torch.Tensor, margin_m: float = MARGIN_M) -> torch.Tensor:
+    """DQfD's J_E: max_a [Q(s, a) + m (a != a_E)] - Q(s, a_E), batch mean."""
+    margins = torch.full_like(q, margin_m)
+    margins.scatter_(1, labels[:, None], 0.0)
+    q_expert = q.gather(1, labels[:, None]).squeeze(1)
+    return ((q + margins).max(dim=1).values - q_expert).mean()
+
+
+def regularise_q(model: Any, data: tuple[np.ndarray, np.ndarray], margin_weight: float,
+                 margin_m: float = MARGIN_M, batch_size: int = 256, seed: int = 0) -> None:
+    """Keep the large-margin loss on the DAgger data in every RL update of ``model``'s
+    Q-network (added to SB3's TD gradient at the optimizer's ``step``, like
+    ``regularise_actor``), so that TD learning refines the values without unlearning which move
+    the oracle makes (DQfD keeps its margin loss on the demonstrations the same way)."""
+    if not margin_weight >= 0.0:
+        raise ValueError(f"margin_weight: must be >= 0, got {margin_weight}")
+    if margin_weight == 0.0:
+        return
+    optimizer = model.policy.optimizer
+    step = optimizer.step
+    obs = torch.as_tensor(data[0], dtype=torch.float32)
+    labels = torch.as_tensor(data[1], dtype=torch.int64)
+    gen = torch.Generator().manual_seed(seed)
+
+    def regularised_step(*args: Any, **kwargs: Any) -> Any:
+        idx = torch.randint(len(obs), (batch_size,), generator=gen)
+        loss = margin_weight * _margin_loss(model.q_net(obs[idx]), labels[idx], margin_m)
+        loss.backward()
+        model.logger.record("train/margin_loss", float(loss.detach()))
+        return step(*args, **kwargs)
+
+    optimizer.step = regularised_step

@@ -134,6 +134,9 @@ class TrainConfig:
     bc_weight: float = 0.0
     """SAC/TD3/DDPG after a DAgger warm start: weight of a behaviour-cloning term (MSE to the
     oracle's actions on the DAgger data) added to every actor update (0: none)"""
+    margin_weight: float = 1.0
+    """DQN/D3QN/PER after a DAgger warm start: weight of the large-margin loss on the DAgger data
+    kept in every RL update (0: warm start only)"""
     torch_threads: int = 1
     """torch intra-op threads (1 was measured fastest on these 2-core machines)"""
     verbose: int = 0
@@ -181,6 +184,10 @@ class TrainConfig:
             raise TrainError("actor_warmup_steps/bc_weight: only for "
                              f"{', '.join(CONTINUOUS_ALGOS)} with --dagger-steps, got algo "
                              f"{self.algo!r}, dagger_steps {self.dagger_steps}")
+
+        if not (math.isfinite(self.margin_weight) and self.margin_weight >= 0.0):
+            raise TrainError(f"margin_weight: must be a finite number >= 0, got "
+                             f"{self.margin_weight}")
 
     def resolved_scenario(self) -> Scenario:
         try:
@@ -491,7 +498,11 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
             steps=cfg.dagger_steps, rounds=cfg.dagger_rounds, seed=seed))
         conf["dagger"]["wall_time_s"] = round(time.perf_counter() - t_dagger, 3)
         model.save(run_dir / "model_dagger.zip")
-        if cfg.actor_warmup_steps or cfg.bc_weight:
+        if cfg.algo in DISCRETE_ALGOS:
+            from training.pretrain import regularise_q
+
+            regularise_q(model, dagger_data, cfg.margin_weight, seed=seed)
+        elif cfg.actor_warmup_steps or cfg.bc_weight:
             from training.pretrain import regularise_actor
 
             regularise_actor(model, dagger_data, cfg.bc_weight, cfg.actor_warmup_steps,

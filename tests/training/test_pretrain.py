@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from training.pretrain import _actor_parts, regularise_actor
-from training.train import TrainConfig, TrainError, algo_class, make_vec_env
+from training.train import TrainConfig, TrainError, algo_class, make_vec_env, train_one
 from onboard.contract import Scenario
 
 
@@ -64,3 +64,31 @@ def test_fine_tuning_options_need_a_warm_start_and_an_off_policy_actor():
         TrainConfig(algo="sac", dagger_steps=1000, bc_weight=float("nan"))
     with pytest.raises(ValueError, match="bc_weight"):
         regularise_actor(_sac(), (np.zeros((1, 5)), np.zeros((1, 3))), -1.0, 0)
+
+
+def test_margin_loss_matches_hand_computed_values():
+    from training.pretrain import _margin_loss
+
+    q = torch.tensor([[1.0, 2.0, 0.5, 0.0], [3.0, 1.0, 2.9, 0.0]])
+    labels = torch.tensor([1, 0])
+    # row 0: max(1.8, 2.0, 1.3, 0.8) - 2.0 = 0; row 1: max(3.0, 1.8, 3.7, 0.8) - 3.0 = 0.7
+    assert float(_margin_loss(q, labels, 0.8)) == pytest.approx(0.35)
+
+
+def test_dagger_on_a_q_network_makes_the_oracle_move_greedy(tmp_path):
+    """D3QN warm start: the margin loss (not a cross-entropy on Q-values) on DAgger data."""
+    cfg = TrainConfig(algo="d3qn", scenario="2d-RSP_SG-discrete", steps=64, n_envs=2,
+                      dynamics="kinematic", out=str(tmp_path), net_arch=(32, 32),
+                      progress_bar=False, tensorboard=False, dagger_steps=8_192, dagger_rounds=4,
+                      hparam=("learning_starts=0", "batch_size=32"))
+    res = train_one(cfg, seed=0)
+    rounds = res.config["dagger"]["rounds"]
+    assert rounds[-1]["loss"] < 0.5 * rounds[0]["loss"]
+    model = algo_class("d3qn").load(str(res.run_dir / "model_dagger.zip"), device="cpu")
+    for p, pt in zip(model.q_net.parameters(), model.q_net_target.parameters(), strict=True):
+        assert torch.equal(p, pt)  # the target network starts from the warm start
+
+
+def test_margin_weight_must_be_a_number():
+    with pytest.raises(TrainError, match="margin_weight"):
+        TrainConfig(algo="per", scenario="2d-RSP_DG-discrete", margin_weight=-1.0)
