@@ -9,7 +9,8 @@
 #   3D SAC / DDPG / PPO and 2D PPO: DAgger warm start from the scripted oracle (300k env steps),
 #     64x64 networks, pendulum-EKF observation where the gates swing in 3D; SAC and DDPG then
 #     hold the actor for 10k steps while the critic learns and keep a behaviour-cloning term.
-#   2D D3QN and PER: from scratch (no warm start for Q-networks here), 64x64.
+#   2D D3QN and PER: DAgger warm start through DQfD's large-margin loss (kept during RL), 64x64,
+#     2 % exploration. 2D uses the constant-velocity KF (no z to identify a swing in).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 WHAT=${1:-all}
@@ -20,13 +21,14 @@ BIN=${BIN:-.venv/bin}
 EPISODES=1000
 HELD_OUT=1000
 
-WARM="--net-arch 64 64 --dagger-steps 300000 --tracker-kind pendulum_ekf --no-tensorboard"
+WARM2D="--net-arch 64 64 --dagger-steps 300000 --no-tensorboard"
+WARM="$WARM2D --tracker-kind pendulum_ekf"
 OFF_POLICY="--actor-warmup-steps 10000 --bc-weight 100 --hparam learning_rate=3e-4 learning_starts=0
   gradient_steps=2 batch_size=256 buffer_size=300000"
 PPO_HP="--hparam n_steps=256 batch_size=1024 n_epochs=10 learning_rate=1e-4 clip_range=0.1
   gae_lambda=0.95 ent_coef=0.0 target_kl=0.02 clip_range_vf=null 'policy_kwargs={\"log_std_init\":-1.5}'"
-DQN_HP="--net-arch 64 64 --no-tensorboard --hparam batch_size=64 learning_starts=1000
-  exploration_fraction=0.1"
+DQN_HP="--hparam batch_size=64 learning_starts=0 exploration_initial_eps=0.02
+  exploration_final_eps=0.02"
 S3D="3d-FSP_SG-continuous 3d-FSP_DG-continuous 3d-RSP_SG-continuous 3d-RSP_DG-continuous"
 S2D="2d-FSP_SG-discrete 2d-FSP_DG-discrete 2d-RSP_SG-discrete 2d-RSP_DG-discrete"
 
@@ -41,8 +43,8 @@ if [[ $WHAT == 3d || $WHAT == all ]]; then
   sweep ddpg "$S3D" 8 "$WARM $OFF_POLICY"
 fi
 if [[ $WHAT == 2d || $WHAT == all ]]; then
-  sweep ppo "$S2D" 16 "$WARM $PPO_HP"
-  sweep d3qn "$S2D" 4 "$DQN_HP"
-  sweep per "$S2D" 4 "$DQN_HP"
+  sweep ppo "$S2D" 16 "$WARM2D $PPO_HP"
+  sweep d3qn "$S2D" 4 "$WARM2D $DQN_HP"
+  sweep per "$S2D" 4 "$WARM2D $DQN_HP"
 fi
 "$BIN/kfrl-report" "$OUT" --out "$OUT/report"
