@@ -33,7 +33,7 @@ pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::Resou
 P99_DEVIATION_TARGET_MS = 10.0  # normal priority, the daemon's 20 Hz tick (contract.DT_S)
 REALTIME_P99_DEVIATION_TARGET_MS = 3.0  # issue 7, with limits.realtime_priority
 REALTIME_PRIORITY = 20
-TICK_P99_REALTIME_MS = 1.5  # measured 0.2-0.5 ms under SCHED_FIFO, 2.2-5.3 ms without
+TICK_P99_REALTIME_MS = 1.5  # measured 0.2-1.0 ms under SCHED_FIFO, 2.2-6.7 ms without
 OVERLOAD_OUTCOMES = ("hold:deadline_misses", "hold:late_ticks", "watchdog")
 
 
@@ -76,12 +76,12 @@ def test_F11_cpu_overload(tmp_path: Path, model_paths, caplog) -> None:
 def test_F11_cpu_overload_realtime(tmp_path: Path, model_paths, caplog, rate_hz: int) -> None:
     """The daemon's loop thread under SCHED_FIFO: the issue's 3 ms bar, or Hold and why.
 
-    A second flight is allowed when the first misses the bar: on this shared VM an isolated
-    5-8 ms delay of one setpoint outside the tick happened in about 1 flight in 8 even under
-    SCHED_FIFO, and one such event is enough to put the p99 of a 150-interval flight (20 Hz,
-    7 s) over 3 ms. At normal priority 7 of 8 flights missed (3.1-8.2 ms) because ticks were
-    preempted half-way: the tick duration p99 (wake-up to setpoint queued) was 2.2-5.3 ms there
-    against 0.2-0.5 ms under SCHED_FIFO, so it is checked too."""
+    A second flight is allowed when the first misses the bar: on this shared VM isolated
+    delays of single setpoints by 5-12 ms, outside the tick, hit about 1 flight in 8 even
+    under SCHED_FIFO, and one such event is enough to put the p99 of a 150-interval flight
+    (20 Hz, 7 s) over 3 ms. At normal priority 7 of 8 flights missed (3.1-8.2 ms) because ticks were
+    preempted half-way: the tick duration p99 (wake-up to setpoint queued) was 2.2-6.7 ms there
+    against 0.2-1.0 ms under SCHED_FIFO, so it is checked too."""
     period_s = 1.0 / rate_hz
     for attempt in range(2):
         f, iv, dev_p99 = _loaded_flight(tmp_path / f"flight{attempt}", model_paths["pursuit"],
