@@ -173,19 +173,22 @@ def table_rows(runs: list[Run], first: int) -> list[dict[str, Any]]:
     return rows
 
 
-def _fmt(v: Any, std: float = 0.0, digits: int = 3) -> str:
+def _fmt(v: Any, std: float = 0.0, digits: int = 3, fixed: bool = False) -> str:
+    """Counts print as integers when they are whole; ``fixed`` (rates) always with ``digits``."""
     if v is None:
         return "-"
     if isinstance(v, float) and not np.isfinite(v):
         return "nan"
-    s = f"{v:.{digits}f}" if isinstance(v, float) and not float(v).is_integer() else f"{v:g}"
+    whole = isinstance(v, float) and float(v).is_integer() and not fixed
+    s = f"{v:g}" if whole or not isinstance(v, float) else f"{v:.{digits}f}"
     return f"{s} ± {std:.{digits}f}" if std else s
 
 
 def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
     out = []
     for table, title in (("5.1", "fixed starting point (FSP)"), ("5.2", "random starting point (RSP)")):
-        sel = [r for r in rows if r["table"] == table]
+        sel = sorted((r for r in rows if r["table"] == table),
+                     key=lambda r: (not r["scenario"].startswith("3d"), r["scenario"], r["algo"]))
         if not sel:
             continue
         out += [f"### Table {table}: {title}, first {first} training episodes", "",
@@ -199,17 +202,18 @@ def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
                 r["run"], r["scenario"], str(r["seeds"]),
                 _fmt(r["total_episodes"], r["total_episodes_std"], 1),
                 _fmt(r["goal_reached"], r["goal_reached_std"], 1),
-                _fmt(r["avg_elapsed_s"], r["avg_elapsed_s_std"]),
-                _fmt(r["avg_reward_per_step"], r["avg_reward_per_step_std"]),
-                _fmt(r["success_rate"], r["success_rate_std"]),
-                _fmt(r["success_x_avg_reward"], r["success_x_avg_reward_std"]),
-                _fmt(r["heldout_success"], r["heldout_success_std"])
+                _fmt(r["avg_elapsed_s"], r["avg_elapsed_s_std"], fixed=True),
+                _fmt(r["avg_reward_per_step"], r["avg_reward_per_step_std"], fixed=True),
+                _fmt(r["success_rate"], r["success_rate_std"], fixed=True),
+                _fmt(r["success_x_avg_reward"], r["success_x_avg_reward_std"], fixed=True),
+                _fmt(r["heldout_success"], r["heldout_success_std"], fixed=True)
                 + (f" ({r['heldout_episodes']:g})" if np.isfinite(r["heldout_episodes"]) else ""),
                 _fmt(r["warm_start_s"], r["warm_start_s_std"], 0),
                 _fmt(r["rl_wall_s"], r["rl_wall_s_std"], 0),
-                _fmt(r["thesis_goal_reached"]), _fmt(r["thesis_avg_elapsed"]),
-                _fmt(r["thesis_avg_reward_per_step"]), _fmt(r["thesis_success_rate"]),
-                _fmt(r["thesis_success_x_avg_reward"]),
+                _fmt(r["thesis_goal_reached"]), _fmt(r["thesis_avg_elapsed"], fixed=True),
+                _fmt(r["thesis_avg_reward_per_step"], fixed=True),
+                _fmt(r["thesis_success_rate"], fixed=True),
+                _fmt(r["thesis_success_x_avg_reward"], fixed=True),
             ]) + " |")
         out.append("")
     return "\n".join(out)
