@@ -8,7 +8,8 @@
 # finished and evaluated runs are skipped (kfrl-sweep). The recipes (docs/training.md says why):
 #   3D SAC / DDPG / PPO and 2D PPO: DAgger warm start from the scripted oracle (300k env steps),
 #     64x64 networks, pendulum-EKF observation where the gates swing in 3D; SAC and DDPG then
-#     hold the actor for 10k steps while the critic learns and keep a behaviour-cloning term.
+#     hold the actor for 10k steps while the critic learns and keep a behaviour-cloning term
+#     (weight 300 for SAC, 100 for DDPG).
 #   2D D3QN and PER: DAgger warm start through DQfD's large-margin loss (kept during RL), 64x64,
 #     2 % exploration. 2D uses the constant-velocity KF (no z to identify a swing in).
 set -euo pipefail
@@ -23,7 +24,7 @@ HELD_OUT=1000
 
 WARM2D="--net-arch 64 64 --dagger-steps 300000 --no-tensorboard"
 WARM="$WARM2D --tracker-kind pendulum_ekf"
-OFF_POLICY="--actor-warmup-steps 10000 --bc-weight 100 --hparam learning_rate=3e-4 learning_starts=0
+OFF_POLICY="--actor-warmup-steps 10000 --hparam learning_rate=3e-4 learning_starts=0
   gradient_steps=2 batch_size=256 buffer_size=300000"
 PPO_HP="--hparam n_steps=256 batch_size=1024 n_epochs=10 learning_rate=1e-4 clip_range=0.1
   gae_lambda=0.95 ent_coef=0.0 target_kl=0.02 clip_range_vf=null 'policy_kwargs={\"log_std_init\":-1.5}'"
@@ -39,8 +40,8 @@ sweep() {  # algo scenarios n_envs train-args
 
 if [[ $WHAT == 3d || $WHAT == all ]]; then
   sweep ppo "$S3D" 16 "$WARM $PPO_HP"
-  sweep sac "$S3D" 8 "$WARM $OFF_POLICY ent_coef=0.0005"
-  sweep ddpg "$S3D" 8 "$WARM $OFF_POLICY"
+  sweep sac "$S3D" 8 "$WARM --bc-weight 300 $OFF_POLICY ent_coef=0.0005"
+  sweep ddpg "$S3D" 8 "$WARM --bc-weight 100 $OFF_POLICY"
 fi
 if [[ $WHAT == 2d || $WHAT == all ]]; then
   sweep ppo "$S2D" 16 "$WARM2D $PPO_HP"
