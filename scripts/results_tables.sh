@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The README's results tables (Tables 5.1/5.2 for every scenario): train, evaluate, report.
 #
-#   scripts/results_tables.sh [3d|2d|all]      (env: OUT=runs/results SEEDS="0" WORKERS=1)
+#   scripts/results_tables.sh [3d|2d|all]      (env: OUT=runs/results SEEDS="0" WORKERS=1,
+#                                               S3D / S2D: the scenarios, default all four)
 #
 # Every run: 1000 training episodes (the thesis' budget), then 1000 held-out episodes
 # (seeds 1,000,000+, kfrl-eval, deterministic policy), one torch thread per run. Resumable:
@@ -30,8 +31,8 @@ PPO_HP="--hparam n_steps=256 batch_size=1024 n_epochs=10 learning_rate=1e-4 clip
   gae_lambda=0.95 ent_coef=0.0 target_kl=0.02 clip_range_vf=null 'policy_kwargs={\"log_std_init\":-1.5}'"
 DQN_HP="--hparam batch_size=64 learning_starts=0 exploration_initial_eps=0.02
   exploration_final_eps=0.02"
-S3D="3d-FSP_SG-continuous 3d-FSP_DG-continuous 3d-RSP_SG-continuous 3d-RSP_DG-continuous"
-S2D="2d-FSP_SG-discrete 2d-FSP_DG-discrete 2d-RSP_SG-discrete 2d-RSP_DG-discrete"
+S3D=${S3D:-"3d-FSP_SG-continuous 3d-FSP_DG-continuous 3d-RSP_SG-continuous 3d-RSP_DG-continuous"}
+S2D=${S2D:-"2d-FSP_SG-discrete 2d-FSP_DG-discrete 2d-RSP_SG-discrete 2d-RSP_DG-discrete"}
 
 sweep() {  # algo scenarios n_envs train-args
   "$BIN/kfrl-sweep" --algos "$1" --scenarios $2 --seeds $SEEDS --episodes $EPISODES \
