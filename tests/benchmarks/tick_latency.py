@@ -359,18 +359,24 @@ def part2(model: Path, out: Path) -> None:
             if burner is not None:
                 burner.terminate()
                 burner.wait(timeout=5)
-        firsts = []
+        # Arrival of each new value: as the mock read it (t_s) and as it reached the mock's
+        # socket (t_kernel_s, the kernel's stamp: without the mock's own scheduling delay).
+        firsts, firsts_kernel = [], []
         last = None
         for sp in sps:
             v = (sp["vx_m_s"], sp["vy_m_s"], sp["vz_m_s"])
             if v != last:
                 firsts.append(sp["t_s"])
+                firsts_kernel.append(sp.get("t_kernel_s", sp["t_s"]))
                 last = v
         iv = np.diff(firsts) * 1e3
-        iv = iv[iv < 500]  # the gaps before offboard and after the flight are not ticks
+        keep = iv < 500  # the gaps before offboard and after the flight are not ticks
+        iv, ivk = iv[keep], (np.diff(firsts_kernel) * 1e3)[keep]
         c = d.counters
         print(f"  {load:>6}: exit {code}, setpoint interval ms p50/p99/max "
               f"{np.percentile(iv, 50):.2f}/{np.percentile(iv, 99):.2f}/{iv.max():.2f} "
+              f"(kernel stamps {np.percentile(ivk, 50):.2f}/{np.percentile(ivk, 99):.2f}/"
+              f"{ivk.max():.2f}) "
               f"(n={len(iv)}), set_velocity_ned us p50/p99 {_pct(c.send_us)}, whole tick us "
               f"{_pct(c.tick_us)}, deadline misses {c.deadline_misses}", flush=True)
 
