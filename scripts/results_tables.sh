@@ -10,7 +10,7 @@
 #   3D SAC / DDPG / PPO and 2D PPO: DAgger warm start from the scripted oracle (300k env steps),
 #     64x64 networks, pendulum-EKF observation where the gates swing in 3D; SAC and DDPG then
 #     hold the actor for 10k steps while the critic learns and keep a behaviour-cloning term
-#     (weight 300 for SAC, 100 for DDPG).
+#     (weight 1000 for SAC, 100 for DDPG).
 #   2D D3QN and PER: DAgger warm start through DQfD's large-margin loss (kept during RL), 64x64,
 #     2 % exploration. 2D uses the constant-velocity KF (no z to identify a swing in).
 set -euo pipefail
@@ -41,7 +41,7 @@ sweep() {  # algo scenarios n_envs train-args
 
 if [[ $WHAT == 3d || $WHAT == all ]]; then
   sweep ppo "$S3D" 16 "$WARM $PPO_HP"
-  sweep sac "$S3D" 8 "$WARM --bc-weight 300 $OFF_POLICY ent_coef=0.0005"
+  sweep sac "$S3D" 8 "$WARM --bc-weight 1000 $OFF_POLICY ent_coef=0.0005"
   sweep ddpg "$S3D" 8 "$WARM --bc-weight 100 $OFF_POLICY"
 fi
 if [[ $WHAT == 2d || $WHAT == all ]]; then
