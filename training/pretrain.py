@@ -157,7 +157,7 @@ def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight:
     """Fine-tuning a warm-started off-policy actor (SAC, TD3, DDPG) without losing it.
 
     Measured without this: SAC after DAgger flew 99 % of its first 125 training episodes, then
-    0 % within 25 more once its actor followed the gradient of a critic that had only seen the
+    0 % within 50 more once its actor followed the gradient of a critic that had only seen the
     imitated policy's own actions (the offline-to-online collapse). Two remedies, both applied
     at the actor optimizer's ``step`` (SB3 has no hook for either; its ``train()`` resets the
     learning rate every call, so a schedule cannot do it):
@@ -173,20 +173,37 @@ def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight:
         raise ValueError(f"bc_weight/hold_until_steps: must be >= 0, got {bc_weight}/"
                          f"{hold_until_steps}")
     _params, forward = _actor_parts(model)
-    optimizer = model.actor.optimizer
-    step = optimizer.step
     x = torch.as_tensor(data[0], dtype=torch.float32)
     y = torch.as_tensor(data[1], dtype=torch.float32)
+    batch = _batches(len(x), batch_size, seed)
+
+    def bc_loss() -> torch.Tensor:
+        idx = batch()
+        return bc_weight * nn.functional.mse_loss(forward(x[idx]), y[idx])
+
+    _regularise_step(model, model.actor.optimizer, bc_loss if bc_weight > 0.0 and len(x) else None,
+                     "train/bc_loss", hold_until_steps)
+
+
+def _batches(n: int, batch_size: int, seed: int) -> Any:
+    """A function drawing ``batch_size`` random indices below ``n`` (its own generator)."""
     gen = torch.Generator().manual_seed(seed)
+    return lambda: torch.randint(n, (batch_size,), generator=gen)
+
+
+def _regularise_step(model: Any, optimizer: torch.optim.Optimizer, extra_loss: Any,
+                     log_key: str, hold_until_steps: int = 0) -> None:
+    """Wrap ``optimizer.step``: skipped while ``model.num_timesteps < hold_until_steps``;
+    otherwise ``extra_loss()``'s gradient is added to the one SB3 just computed, then the step."""
+    step = optimizer.step
 
     def regularised_step(*args: Any, **kwargs: Any) -> Any:
         if model.num_timesteps < hold_until_steps:
             return None
-        if bc_weight > 0.0 and len(x):
-            idx = torch.randint(len(x), (batch_size,), generator=gen)
-            bc = bc_weight * nn.functional.mse_loss(forward(x[idx]), y[idx])
-            bc.backward()  # adds to the RL gradient SB3 just computed
-            model.logger.record("train/bc_loss", float(bc.detach()))
+        if extra_loss is not None:
+            loss = extra_loss()
+            loss.backward()
+            model.logger.record(log_key, float(loss.detach()))
         return step(*args, **kwargs)
 
     optimizer.step = regularised_step
@@ -244,17 +261,12 @@ def regularise_q(model: Any, data: tuple[np.ndarray, np.ndarray], margin_weight:
         raise ValueError(f"margin_weight: must be >= 0, got {margin_weight}")
     if margin_weight == 0.0:
         return
-    optimizer = model.policy.optimizer
-    step = optimizer.step
     obs = torch.as_tensor(data[0], dtype=torch.float32)
     labels = torch.as_tensor(data[1], dtype=torch.int64)
-    gen = torch.Generator().manual_seed(seed)
+    batch = _batches(len(obs), batch_size, seed)
 
-    def regularised_step(*args: Any, **kwargs: Any) -> Any:
-        idx = torch.randint(len(obs), (batch_size,), generator=gen)
-        loss = margin_weight * _margin_loss(model.q_net(obs[idx]), labels[idx], margin_m)
-        loss.backward()
-        model.logger.record("train/margin_loss", float(loss.detach()))
-        return step(*args, **kwargs)
+    def margin_loss() -> torch.Tensor:
+        idx = batch()
+        return margin_weight * _margin_loss(model.q_net(obs[idx]), labels[idx], margin_m)
 
-    optimizer.step = regularised_step
+    _regularise_step(model, model.policy.optimizer, margin_loss, "train/margin_loss")

@@ -184,7 +184,6 @@ class TrainConfig:
             raise TrainError("actor_warmup_steps/bc_weight: only for "
                              f"{', '.join(CONTINUOUS_ALGOS)} with --dagger-steps, got algo "
                              f"{self.algo!r}, dagger_steps {self.dagger_steps}")
-
         if not (math.isfinite(self.margin_weight) and self.margin_weight >= 0.0):
             raise TrainError(f"margin_weight: must be a finite number >= 0, got "
                              f"{self.margin_weight}")
