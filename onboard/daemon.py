@@ -12,8 +12,10 @@ flight mode, armed, home), the camera receiver + detector, and the control tick 
 absolute deadlines. The control tick runs from the start (so trackers lock before arming and the
 log replays from the first detection) but sends setpoints only during the ``fly`` phase. The
 watchdog (``onboard.watchdog``) runs in its own thread. With ``limits.realtime_priority`` the
-event loop's thread runs under SCHED_FIFO for the run (restored after). Whatever happens, the
-``finally`` leaves the vehicle in Hold (or Land on a signal if configured) and closes the log.
+event loop's thread runs under SCHED_FIFO for the run (restored after). Before offboard one full
+garbage collection runs and the heap is frozen, so none falls due mid-flight (``onboard.gcpause``).
+Whatever happens, the ``finally`` leaves the vehicle in Hold (or Land on a signal if configured)
+and closes the log.
 
 Exit codes (``kfrl-onboard``):
 
@@ -51,6 +53,7 @@ import numpy as np
 from onboard import contract, flightlog, params
 from onboard.config import FlightConfig
 from onboard.course import Course, CourseError, load_course
+from onboard.gcpause import FlightGc
 from onboard.detection import GateDetector, camera_to_world
 from onboard.pipeline import Measurement, Pipeline, PoseHistory, TickOutput, tracker_for_policy
 from onboard.policy import OnnxPolicy, PolicyError
@@ -199,6 +202,7 @@ class Daemon:
         self.vehicle: Vehicle | None = None
         self.flightlog: flightlog.FlightLog | None = None
         self.watchdog: Watchdog | None = None
+        self.gc = FlightGc()
 
     # ---------------------------------------------------------------------------------------
     # set-up that needs no vehicle (also what --check validates)
@@ -300,6 +304,7 @@ class Daemon:
             if self.vehicle is not None:
                 self.vehicle.close()
             self._executor.shutdown(wait=False, cancel_futures=True)
+            self.gc.end()
             assert self.flightlog is not None
             self.flightlog.close(self.summary(code))
             self._leave_realtime()
@@ -513,6 +518,9 @@ class Daemon:
     async def start_offboard(self) -> None:
         assert self.vehicle is not None
         t = self.cfg.timeouts
+        # No full collection mid-flight (onboard.gcpause): the vehicle hovers under PX4's own
+        # control here, so this is the moment the one collection may take its time.
+        self.gc.begin()
         last: Exception | None = None
         for attempt in range(1, self.cfg.plan.offboard_retries + 1):
             try:
@@ -935,6 +943,7 @@ class Daemon:
             "nonfinite_actions": self.pipeline.safety.nonfinite_total
             if hasattr(self, "pipeline") else 0,
             "watchdog_tripped": bool(self.watchdog and self.watchdog.tripped),
+            "gc": self.gc.summary(),
             "latency": tick_lat,
             "log_failed": bool(self.flightlog and self.flightlog.failed),
         }

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 from dataclasses import replace
 from pathlib import Path
 
@@ -101,3 +102,45 @@ def test_no_gate_in_view_never_arms(tmp_path: Path, model_paths) -> None:
     assert code == daemon.EXIT_NO_TRACK
     assert t["setpoints_received"] == 0
     assert all(m["to"] != "TAKEOFF" for m in t["mode_changes"])
+
+
+def test_a_full_collection_due_in_the_host_process_runs_before_offboard(tmp_path: Path,
+                                                                         model_paths) -> None:
+    """The CI failure this guards against: inside the test suite a full collection, due after
+    the earlier tests, fell mid-flight, stalled the loop for 136 ms and tripped the watchdog.
+    Here the host makes one due while the vehicle climbs (4 M containers that survived the
+    young generations), then allocates right after offboard, which is what sets a due full
+    collection off. The daemon must have run it before offboard, never in flight."""
+    ballast: list[list[int]] = []
+    thresholds = gc.get_threshold()
+
+    def progress(msg: str) -> None:
+        if msg.startswith("at take-off altitude"):
+            gc.disable()
+            ballast.extend([i] for i in range(4_000_000))
+            gc.collect(1)  # into the oldest generation, counted as pending: a full pass is due
+            gc.enable()
+        elif msg == "offboard":
+            gc.set_threshold(100, 2, 2)
+            ballast.extend([i] for i in range(2_000))  # young collections, then the due one
+
+    try:
+        with running_mock(tmp_path / "mock", seed=11, camera="detections") as mock:
+            cfg = config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections")
+            code, d = daemon.run(cfg, log_dir=tmp_path / "log", progress=progress)
+            sps = setpoints(mock)
+    finally:
+        gc.set_threshold(*thresholds)
+    assert len(ballast) == 4_002_000
+    assert code == daemon.EXIT_OK, d.exit_reason
+    assert [k for k, _ in d.gates_passed] == [0, 1]
+    assert velocity_setpoints_finite(sps)
+    g = d.summary(code)["gc"]
+    assert g["frozen_objects"] >= 4_000_000  # the host's heap was frozen for the flight...
+    assert gc.get_freeze_count() == 0  # ...and handed back after it
+    assert g["collections_in_flight"][0] > 0  # the allocations did set collections off
+    # The premise: a full pass over this heap is longer than the watchdog limit, so had it run
+    # in flight the watchdog would have tripped (it did, with FlightGc.begin emptied).
+    limit_ms = cfg.failsafe.watchdog_periods * d.period_s * 1e3
+    assert g["collect_before_offboard_ms"] > limit_ms
+    assert g["max_pause_in_flight_ms"] < limit_ms
