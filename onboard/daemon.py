@@ -21,7 +21,8 @@ Exit codes (``kfrl-onboard``):
 
     0  flight completed, or stopped by SIGINT/SIGTERM (vehicle in Hold/Land)
     1  internal error (vehicle left in Hold)
-    2  configuration, course, parameter file or model refused (F8, F9)
+    2  configuration, course, parameter file or model refused (F8, F9, or a non-finite action on
+       the model's load-time self-test: F10)
     3  no autopilot with the configured system id on the link
     4  vehicle not ready (no position / home) in time
     5  vehicle parameters differ from firmware_params (F12); --force overrides

@@ -9,7 +9,9 @@ keys of :func:`onboard.contract.metadata`. A sidecar ``<file>.manifest.json`` re
 sha256 and size; a model without it is refused unless the caller says ``allow_no_manifest=True``.
 
 The file is read once, hashed, and the session built from those same bytes, so the model that is
-checked is the model that runs (no window between hash and load).
+checked is the model that runs (no window between hash and load). Loading ends with a
+self-test: the model runs on every point of {-1, 0, 1}^obs_dim and is refused if any action (or
+Q-value) is non-finite, or a move index is out of range.
 
 Performance: a one-observation MLP costs ~1 µs of arithmetic; everything else is per-call
 overhead. ``act`` copies the observation into a preallocated buffer bound through IO binding, and
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -292,6 +295,7 @@ class OnnxPolicy:
         )
         self._check_signature()
         self._bind()
+        self._self_test()
         log.info("loaded policy %s (%s, sha256 %s)", self.path, self.scenario.name,
                  self.sha256[:12])
 
@@ -350,8 +354,34 @@ class OnnxPolicy:
         self._obs_row = self._obs[0]
         # A 0-d index of a (1,) array would be a copy, not a view: keep the array for discrete.
         self._action_row = self._action if self.discrete else self._action[0]
-        # One warm-up run: the first call allocates ORT's arena, never do that in flight.
-        self._run()
+
+    def _self_test(self) -> None:
+        """Run the model on every point of {-1, 0, 1}^obs_dim, the centre, edges and corners of
+        the contract's observation box (243 runs for obs_dim 5, a few ms). A non-finite action
+        or Q-value, or a move index out of range, anywhere refuses the model at load: ``--check``
+        finds it on the ground instead of the safety layer in the air (F10 stays the backstop
+        for inputs in between). The runs double as the warm-up: the first call allocates ORT's
+        arena, which must never happen in flight."""
+        sc = self.scenario
+        grid = itertools.product((-1.0, 0.0, 1.0), repeat=sc.obs_dim)
+        for point in grid:
+            self._obs_row[:] = point
+            self._run()
+            bad = ""
+            if self.discrete:
+                move = int(self._action_row[0])
+                if not 0 <= move < sc.act_dim:
+                    bad = f"move index {move} (expected 0..{sc.act_dim - 1})"
+            elif not np.all(np.isfinite(self._action_row)):
+                bad = f"non-finite action {self._action_row.tolist()}"
+            if not bad and Q_VALUES_NAME in self.output_names and not np.all(
+                    np.isfinite(self.q_values)):
+                bad = f"non-finite Q-values {self.q_values[0].tolist()}"
+            if bad:
+                raise PolicyError(f"{self.path}: self-test: {bad} for observation "
+                                  f"{list(point)} (the model is run on {{-1, 0, 1}}^"
+                                  f"{sc.obs_dim} at load)")
+        self._obs_row[:] = 0.0
 
     def act(self, obs: np.ndarray) -> np.ndarray | int:
         """One contract observation (obs_dim,) -> continuous: a float32 (act_dim,) array (a fresh

@@ -25,7 +25,8 @@ FAST_TIMEOUTS = TimeoutsConfig(connect_s=10.0, ready_s=10.0, params_s=10.0, trac
 def models(directory: Path) -> dict[str, Path]:
     return {
         "pursuit": build_pursuit_onnx(directory / "pursuit.onnx"),
-        "nan": build_pursuit_onnx(directory / "nan.onnx", nan=True),
+        "nan": build_pursuit_onnx(directory / "nan.onnx", nan="band"),
+        "nan_always": build_pursuit_onnx(directory / "nan_always.onnx", nan="always"),
     }
 
 

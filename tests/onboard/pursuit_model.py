@@ -12,10 +12,18 @@ from onboard import contract
 from onboard.policy import write_manifest
 
 
+# The band of obs[0] (gate x minus drone x, / POS_SCALE_M) where ``nan="band"`` outputs NaN:
+# 2-5 m before a gate, reached only in flight (the default course's gate 1 is 8 m from the start),
+# and away from every point of OnnxPolicy's load-time self-test ({-1, 0, 1}^obs_dim).
+NAN_BAND_OBS0 = (0.10, 0.25)
+
+
 def build_pursuit_onnx(
-    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: bool = False
+    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: bool | str = False
 ) -> Path:
-    """A policy whose action is obs[0:n]; ``nan=True`` makes every output NaN (for tests)."""
+    """A policy whose action is obs[0:n]. For tests: ``nan=True`` (or ``"always"``) makes every
+    output NaN, which OnnxPolicy's self-test refuses at load; ``nan="band"`` outputs NaN only
+    while obs[0] is inside ``NAN_BAND_OBS0``, which passes the self-test and fails in flight."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -31,12 +39,29 @@ def build_pursuit_onnx(
         helper.make_node("Slice", ["obs", "starts", "ends", "axes"],
                          ["sliced" if nan else "action"]),
     ]
-    if nan:
+    if nan not in (False, True, "always", "band"):
+        raise ValueError(f"nan: expected False, True, 'always' or 'band', got {nan!r}")
+
+    def const(name: str, value: float) -> onnx.NodeProto:
+        return helper.make_node("Constant", [], [name], value=helper.make_tensor(
+            name, TensorProto.FLOAT, [1], [value]))
+
+    if nan in (True, "always"):
+        nodes += [const("nanv", float("nan")), helper.make_node("Add", ["sliced", "nanv"],
+                                                                ["action"])]
+    elif nan == "band":
+        lo, hi = NAN_BAND_OBS0
         nodes += [
-            helper.make_node("Constant", [], ["nanv"], value=helper.make_tensor(
-                "n", TensorProto.FLOAT, [1], [float("nan")])),
-            helper.make_node("Add", ["sliced", "nanv"], ["action"]),
+            const("lo", lo), const("hi", hi), const("nanv", float("nan")), const("zero", 0.0),
+            helper.make_node("Slice", ["obs", "starts", "one", "axes"], ["obs0"]),
+            helper.make_node("Greater", ["obs0", "lo"], ["above"]),
+            helper.make_node("Less", ["obs0", "hi"], ["below"]),
+            helper.make_node("And", ["above", "below"], ["inside"]),
+            helper.make_node("Where", ["inside", "nanv", "zero"], ["poison"]),
+            helper.make_node("Add", ["sliced", "poison"], ["action"]),
         ]
+        nodes.insert(0, helper.make_node("Constant", [], ["one"], value=helper.make_tensor(
+            "o", TensorProto.INT64, [1], [1])))
     graph = helper.make_graph(
         nodes, "pursuit",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, sc.obs_dim])],
@@ -50,5 +75,7 @@ def build_pursuit_onnx(
     onnx.checker.check_model(model)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(model.SerializeToString())
-    write_manifest(path, meta, {"kind": "pursuit-nan" if nan else "pursuit"})
+    kind = {False: "pursuit", True: "pursuit-nan", "always": "pursuit-nan",
+            "band": "pursuit-nan-band"}[nan]
+    write_manifest(path, meta, {"kind": kind})
     return path

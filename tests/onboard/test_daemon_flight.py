@@ -73,9 +73,20 @@ def test_nan_policy_never_reaches_the_vehicle(tmp_path: Path, model_paths) -> No
     assert code == daemon.EXIT_FAILSAFE
     assert d.exit_reason == "hold:policy_nonfinite"
     assert velocity_setpoints_finite(sps)
-    assert all(sp["vx_m_s"] == sp["vy_m_s"] == sp["vz_m_s"] == 0.0 for sp in sps)
+    assert any(sp["vx_m_s"] > 0.0 for sp in sps)  # it flew towards gate 1 first
+    assert sps[-1]["vx_m_s"] == sps[-1]["vy_m_s"] == sps[-1]["vz_m_s"] == 0.0
     assert d.pipeline.safety.nonfinite_total >= cfg.limits.max_nonfinite_actions
     assert t["mode_changes"][-1]["to"] == "HOLD"
+
+
+def test_nan_everywhere_policy_never_arms(tmp_path: Path, model_paths) -> None:
+    with running_mock(tmp_path / "mock", seed=2, camera="detections") as mock:
+        cfg = config_for(mock, model_paths["nan_always"], tmp_path, "udp-detections")
+        code, d = daemon.run(cfg, log_dir=tmp_path / "log")
+        t = truth(mock)
+    assert code == daemon.EXIT_CONFIG and "self-test" in d.exit_reason
+    assert not any(e["kind"] == "armed" for e in t["events"])
+    assert t["setpoints_received"] == 0
 
 
 def test_parameter_mismatch_refuses_to_arm(tmp_path: Path, model_paths) -> None:

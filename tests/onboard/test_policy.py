@@ -274,3 +274,41 @@ def test_tracker_kind_and_settings_come_from_the_metadata(tmp_path):
     _refused("tracker kind: expected one of", bad)
     garbage = _write(tmp_path / "d.onnx", SC_3D, meta={"kfrl.tracker_config": "{not json"})
     _refused("kfrl.tracker_config: not valid JSON", garbage)
+
+
+def test_self_test_refuses_a_model_nan_on_one_face_of_the_box(tmp_path):
+    """action = tanh(obs W + b) + 0 * log(obs[0] + 1): finite inside the box, NaN where
+    obs[0] = -1 (0 * -inf). The self-test's grid reaches that face; random inputs would not."""
+    obs = helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, 5])
+    consts = [helper.make_node("Constant", [], [k], value=helper.make_tensor(
+        k, TensorProto.INT64, [1], [v])) for k, v in (("s", 0), ("e", 1), ("a", 1))]
+    consts += [helper.make_node("Constant", [], [k], value=helper.make_tensor(
+        k, TensorProto.FLOAT, [1], [v])) for k, v in (("one", 1.0), ("zero", 0.0))]
+    nodes = [
+        *consts,
+        helper.make_node("MatMul", ["obs", "W"], ["h"]),
+        helper.make_node("Add", ["h", "B"], ["z"]),
+        helper.make_node("Tanh", ["z"], ["t"]),
+        helper.make_node("Slice", ["obs", "s", "e", "a"], ["o0"]),
+        helper.make_node("Add", ["o0", "one"], ["o1"]),
+        helper.make_node("Log", ["o1"], ["lg"]),
+        helper.make_node("Mul", ["lg", "zero"], ["poison"]),
+        helper.make_node("Add", ["t", "poison"], ["action"]),
+    ]
+    graph = helper.make_graph(
+        nodes, "edge_nan", [obs],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, 3])],
+        initializer=[numpy_helper.from_array(W_3D, "W"), numpy_helper.from_array(B_3D, "B")])
+    path = _save(graph, tmp_path / "edge.onnx")
+    msg = _refused("self-test: non-finite action", path)
+    assert "for observation [-1.0, -1.0, -1.0, -1.0, -1.0]" in msg and str(path) in msg
+
+
+def test_self_test_refuses_a_move_index_out_of_range(tmp_path):
+    obs = helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, 2])
+    nodes = [helper.make_node("Constant", [], ["action"], value=helper.make_tensor(
+        "m", TensorProto.INT64, [1], [4]))]  # four moves: 0..3
+    graph = helper.make_graph(nodes, "bad_move", [obs],
+                              [helper.make_tensor_value_info("action", TensorProto.INT64, [1])])
+    path = _save(graph, tmp_path / "move.onnx", SC_2D)
+    _refused(r"self-test: move index 4 \(expected 0\.\.3\)", path)

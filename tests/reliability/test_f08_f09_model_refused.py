@@ -111,3 +111,16 @@ def test_F09_model_wrong_signature(tmp_path: Path) -> None:
     d = daemon.Daemon(replace(load_config(None), model_path=ok))
     d.load()
     assert json.loads(manifest_path_for(ok).read_text())["sha256"] == d.policy.sha256
+
+
+def test_F10_model_that_outputs_nan_everywhere_is_refused_at_load(tmp_path: Path,
+                                                                 model_paths) -> None:
+    """A policy with non-finite actions on the load-time self-test never flies: refused like a
+    damaged file (exit 2, before any link), so ``--check`` finds it on the ground."""
+    bad = model_paths["nan_always"]
+    code, reason, d = _refused(bad)
+    assert code == daemon.EXIT_CONFIG
+    assert str(bad) in reason and "self-test: non-finite action" in reason, reason
+    assert d.vehicle is None
+    cfg = replace(load_config(None), model_path=bad)
+    assert daemon.check(cfg)[0] == daemon.EXIT_CONFIG
