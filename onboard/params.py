@@ -19,6 +19,8 @@ from pathlib import Path
 
 PARAM_TYPE_INT32 = 6
 PARAM_TYPE_REAL32 = 9
+INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
+REAL32_MAX = 3.4028234663852886e38  # the largest finite float32
 MAX_PARAMS_FILE_BYTES = 256 * 1024
 MAX_PARAM_NAME_CHARS = 16
 # float32 has a 24-bit mantissa: 2**-23 ~ 1.2e-7 relative; allow a little more.
@@ -77,7 +79,11 @@ def parse_params(text: str, source: str = "<memory>") -> dict[str, ExpectedParam
             value: float | int = int(value_s) if ptype == PARAM_TYPE_INT32 else float(value_s)
         except ValueError:
             value = math.nan
-        if not math.isfinite(value):
+        # The vehicle stores INT32 / float32: a value outside their range is not a value it can
+        # hold, so comparing against it would report a difference that no setting could fix.
+        if not math.isfinite(value) or (
+                ptype == PARAM_TYPE_INT32 and not INT32_MIN <= value <= INT32_MAX) or (
+                ptype == PARAM_TYPE_REAL32 and abs(value) > REAL32_MAX):
             raise ParamsError(f"{where}: {name}: value {value_s!r} does not fit type {ptype}")
         if name in out:
             raise ParamsError(f"{where}: {name}: listed twice")

@@ -64,6 +64,10 @@ def test_int_param_reported_as_float_is_a_difference() -> None:
         ("1 1 A 1\n", "5 columns"),
         ("1 1 A 1.5 6\n", "does not fit"),
         ("1 1 A nan 9\n", "does not fit"),
+        ("1 1 A 2147483648 6\n", "does not fit"),  # INT32_MAX + 1
+        ("1 1 A -2147483649 6\n", "does not fit"),
+        ("1 1 A 1e39 9\n", "does not fit"),  # beyond float32
+        ("1 1 A -3.5e38 9\n", "does not fit"),
         ("1 1 A 1 4\n", "type 4"),
         ("1 1 A 1 6\n1 1 A 2 6\n", "twice"),
         ("1 1 AVERYLONGPARAMNAME 1 6\n", "16 characters"),
@@ -73,3 +77,9 @@ def test_bad_lines_are_refused_naming_the_line(text: str, needle: str) -> None:
     with pytest.raises(ParamsError, match=needle) as e:
         parse_params(text, "f.params")
     assert "f.params:" in str(e.value)
+
+
+def test_the_type_limits_themselves_are_accepted() -> None:
+    p = parse_params("1 1 A 2147483647 6\n1 1 B -2147483648 6\n1 1 C 3.4028234e38 9\n")
+    assert p["A"].value == 2**31 - 1 and p["B"].value == -(2**31)
+    assert p["C"].value == pytest.approx(3.4028234e38)
