@@ -801,6 +801,11 @@ class Daemon:
                 self.counters.miss_streak += 1
                 if -delay > period:
                     next_s = self.clock()  # skip the missed ticks instead of bursting them
+                elif last_tick_s is not None and self.clock() - last_tick_s < 0.5 * period:
+                    # The previous tick ran late, moments ago (a stall before it): ticking
+                    # again now would send two setpoints in a burst. This deadline is missed;
+                    # wait for the next one on the grid.
+                    continue
                 await asyncio.sleep(0)
             if delay > 0.0:
                 self.counters.miss_streak = 0
@@ -947,6 +952,8 @@ class Daemon:
             "gc": self.gc.summary(),
             "latency": tick_lat,
             "log_failed": bool(self.flightlog and self.flightlog.failed),
+            "log_flushes": self.flightlog.flushes if self.flightlog else 0,
+            "log_flush_max_ms": round(self.flightlog.flush_max_ms, 3) if self.flightlog else 0.0,
         }
 
 

@@ -142,3 +142,38 @@ def test_F11_sustained_misses_hold(tmp_path: Path, model_paths, monkeypatch, cap
     assert f.final_mode == "HOLD" and not f.offboard_requests_after(f.marks["offboard"])
     assert_setpoints_safe(f.setpoints)
     assert f"flight ended by failsafe: {outcome}" in caplog.text
+
+
+def test_F11_a_stall_before_a_tick_does_not_cause_a_burst(tmp_path: Path, model_paths,
+                                                          monkeypatch) -> None:
+    """Seen in a full test run: the loop stalled 65 ms on its way to a deadline, ticked late,
+    then ticked again 0.7 ms later for the next deadline, already past: two setpoints in a
+    burst. (The watchdog, 2 periods from the last tick, was stalled too and did not trip; a
+    stall that long otherwise trips it.) Here the watchdog is given 4 periods and the
+    pre-deadline wait stalls once for 1.3 periods: the next deadline is missed and counted, and
+    skipped rather than run at once."""
+    original = daemon.Daemon._sleep_until
+    stalled: list[float] = []
+
+    async def stall_once(self, deadline_s: float, delay_s: float) -> None:
+        await original(self, deadline_s, delay_s)
+        if (self.phase == "fly" and not stalled and self.flight_t0_s is not None
+                and self.clock() - self.flight_t0_s > 1.0):
+            stalled.append(self.clock())
+            time.sleep(1.3 * self.period_s)  # blocks the loop, as the stall did
+
+    def tweak(c):
+        return replace(c, failsafe=replace(c.failsafe, watchdog_periods=4.0))
+
+    monkeypatch.setattr(daemon.Daemon, "_sleep_until", stall_once)
+    f = fly(tmp_path, model_paths["pursuit"], seed=5, tweak=tweak)
+    assert stalled, "the stall was never injected"
+    assert f.code == daemon.EXIT_OK and not f.daemon.watchdog.tripped
+    ticks = np.asarray([r["t"] for r in f.records()
+                        if r.get("kind") == "tick" and r["phase"] == "fly"])
+    iv = np.diff(ticks)
+    k = int(np.argmax(ticks > stalled[0]))  # the late tick
+    assert iv[k - 1] > 1.2 * DT_S  # it did come late
+    assert iv.min() > 0.5 * DT_S, f"burst: {iv.min() * 1e3:.1f} ms between two ticks"
+    assert f.daemon.counters.deadline_misses >= 1  # the skipped deadline is counted
+    assert_setpoints_safe(f.setpoints)
