@@ -26,6 +26,7 @@ import itertools
 import json
 import logging
 import math
+import time
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -61,6 +62,8 @@ class FlightLog:
         self._f: TextIO | None = None
         self.failed = False
         self.records = 0
+        self.flushes = 0
+        self.flush_max_ms = 0.0  # the longest flush: the one write syscall on the loop thread
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
             self._f = (self.dir / LOG_NAME).open("w", encoding="utf-8", buffering=64 * 1024)
@@ -87,10 +90,19 @@ class FlightLog:
             self.records += 1
             self._pending += 1
             if self._pending >= self.flush_every:
-                self._f.flush()
-                self._pending = 0
+                self._timed_flush()
         except OSError as e:
             self._fail(e)
+
+    def _timed_flush(self) -> None:
+        assert self._f is not None
+        t0 = time.perf_counter_ns()
+        self._f.flush()
+        ms = (time.perf_counter_ns() - t0) / 1e6
+        self.flushes += 1
+        if ms > self.flush_max_ms:
+            self.flush_max_ms = ms
+        self._pending = 0
 
     def event(self, t_s: float, name: str, **detail: Any) -> None:
         self.write({"kind": "event", "t": t_s, "event": name, **detail})
@@ -99,8 +111,7 @@ class FlightLog:
         if self._f is None:
             return
         try:
-            self._f.flush()
-            self._pending = 0
+            self._timed_flush()
         except OSError as e:
             self._fail(e)
 
