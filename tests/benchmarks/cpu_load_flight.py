@@ -27,8 +27,9 @@ the mock's threads at nice -10); ``daemon-rt`` (the same, the daemon with
 ``limits.realtime_priority``: its loop thread under SCHED_FIFO); ``burners-nice`` (the burners
 at nice 10). The daemon's own deadline misses, late ticks (wake-up more than
 ``limits.late_tick_ms`` after the deadline), wake-up lateness p99, tick duration p99 (wake-up to
-setpoint queued: a tick preempted half-way shows here) and own tick interval p99 are shown
-too. Other processes on the machine are extra load: the load average is printed.
+setpoint queued: a tick preempted half-way shows here), own tick interval p99, and the garbage
+collections that ran in flight (count and longest pause: ``onboard.gcpause`` keeps full ones out)
+are shown too. Other processes on the machine are extra load: the load average is printed.
 
     .venv/bin/python tests/benchmarks/cpu_load_flight.py [--flights 2] [--burners 2]
         [--rates 20 50] [--conditions idle burners mock-nice daemon-rt] [--realtime-priority 20]
@@ -103,7 +104,8 @@ def one_flight(model: Path, out: Path, seed: int, rate_hz: float, mock_prio: boo
     r.update(misses=d.counters.deadline_misses, late=d.counters.late_ticks,
              tick99=np.percentile(d.counters.tick_us, 99) / 1e3,
              late99=np.percentile(d.counters.late_ms, 99) if d.counters.late_ms else float("nan"),
-             own99=np.percentile(own, 99) if len(own) else float("nan"))
+             own99=np.percentile(own, 99) if len(own) else float("nan"),
+             gc_n=sum(d.gc.collections), gc_max=d.gc.max_pause_ms)
     return r
 
 
@@ -142,9 +144,9 @@ def main() -> int:
           f"{TARGET_P99_DEV_MS} ms on the kernel stamps; intervals/deviations in ms")
     print("| rate | load | flight | exit | outcome | n | kernel interval p50/p99 | kernel "
           "deviation p50/p99 | user interval p50/p99 | user deviation p50/p99 | deadline misses "
-          "| late ticks | daemon wake-up late p99 | daemon tick p99 | daemon interval p99 | load avg "
-          "| verdict |")
-    print("|---:|---|---:|---:|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---:|---|")
+          "| late ticks | daemon wake-up late p99 | daemon tick p99 | daemon interval p99 "
+          "| GC in flight n/max | load avg | verdict |")
+    print("|---:|---|---:|---:|---|---:|---|---|---|---|---:|---:|---:|---:|---:|---|---:|---|")
     ok_all = True
     for rate in a.rates:
         for cond in a.conditions:
@@ -166,7 +168,7 @@ def main() -> int:
                           f"{r['n_k']} | {kk[0]:.2f}/{kk[1]:.2f} | {kk[2]:.2f}/{kk[3]:.2f} | "
                           f"{uu[0]:.2f}/{uu[1]:.2f} | {uu[2]:.2f}/{uu[3]:.2f} | {r['misses']} | "
                           f"{r['late']} | {r['late99']:.2f} | {r['tick99']:.2f} | {r['own99']:.2f} | "
-                          f"{load} | {v} |",
+                          f"{r['gc_n']}/{r['gc_max']:.2f} | {load} | {v} |",
                           flush=True)
             finally:
                 for pr in procs:
