@@ -10,7 +10,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from onboard.config import FlightConfig, TimeoutsConfig
+from onboard.config import FailsafeConfig, FlightConfig, TimeoutsConfig
 from onboard.demo import Mock, flight_config
 from sitl.control import MockControl
 
@@ -41,11 +41,28 @@ def running_mock(out: Path, seed: int = 0, camera: str = "frames",
         m.stop()
 
 
+# The watchdog limit of the test flights that are not about the watchdog. The product's is 2
+# periods (F3: zero velocity within two control periods), and the tests that check it, F3 in
+# process and through the CLI and the GC test, set it back (``DEFAULT_WATCHDOG_PERIODS``).
+# Everywhere else 5 periods: on this shared VM the daemon's process (the watchdog thread with
+# it) was seen paused 107-175 ms a few times per full run, with no collection, no flush and
+# no slow asyncio callback in it; at 2 periods such a pause ends a test flight in a (correct)
+# watchdog Hold that has nothing to do with what the test checks.
+TEST_WATCHDOG_PERIODS = 5.0
+DEFAULT_WATCHDOG_PERIODS = FailsafeConfig().watchdog_periods
+
+
 def config_for(mock: Mock, model: Path, out: Path, source: str = "udp-frames",
                **plan: Any) -> FlightConfig:
     plan.setdefault("after_last_gate", "hold")
     cfg = flight_config(mock.ready["api_port"], mock.camera_port, model, out, source, **plan)
-    return replace(cfg, timeouts=FAST_TIMEOUTS)
+    return replace(cfg, timeouts=FAST_TIMEOUTS,
+                   failsafe=replace(cfg.failsafe, watchdog_periods=TEST_WATCHDOG_PERIODS))
+
+
+def with_product_watchdog(cfg: FlightConfig) -> FlightConfig:
+    """For the tests of the watchdog itself: the limit the product flies with."""
+    return replace(cfg, failsafe=replace(cfg.failsafe, watchdog_periods=DEFAULT_WATCHDOG_PERIODS))
 
 
 def write_toml(cfg: FlightConfig, path: Path) -> Path:
@@ -69,6 +86,8 @@ takeoff_s = {t.takeoff_s}
 offboard_s = {t.offboard_s}
 mode_s = {t.mode_s}
 flight_s = {t.flight_s}
+[failsafe]
+watchdog_periods = {cfg.failsafe.watchdog_periods}
 [plan]
 after_last_gate = "{cfg.plan.after_last_gate}"
 on_signal = "{cfg.plan.on_signal}"

@@ -19,6 +19,7 @@ from ._daemon_support import (
     setpoints,
     truth,
     velocity_setpoints_finite,
+    with_product_watchdog,
 )
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
@@ -137,7 +138,8 @@ def test_a_full_collection_due_in_the_host_process_runs_before_offboard(tmp_path
 
     try:
         with running_mock(tmp_path / "mock", seed=11, camera="detections") as mock:
-            cfg = config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections")
+            cfg = with_product_watchdog(
+                config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections"))
             code, d = daemon.run(cfg, log_dir=tmp_path / "log", progress=progress)
             sps = setpoints(mock)
     finally:

@@ -26,6 +26,7 @@ from ._daemon_support import (
     truth,
     velocity_setpoints_finite,
     wait_for,
+    with_product_watchdog,
     write_toml,
 )
 
@@ -120,7 +121,8 @@ def test_sigterm_mid_flight_holds_flushes_and_exits_zero(tmp_path: Path, model_p
 def test_watchdog_zeroes_a_stalled_loop_then_holds(tmp_path: Path, model_paths) -> None:
     stall_s = 1.0
     with running_mock(tmp_path / "mock", seed=6, camera="detections") as mock:
-        cfg = config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections")
+        cfg = with_product_watchdog(
+            config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections"))
         toml = write_toml(cfg, tmp_path / "flight.toml")
         log_dir = tmp_path / "log"
         proc = _daemon(["--config", str(toml), "--log-dir", str(log_dir),

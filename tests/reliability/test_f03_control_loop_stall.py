@@ -14,6 +14,8 @@ from onboard import daemon
 from onboard.contract import DT_S
 from onboard.daemon import Faults
 
+from tests.onboard._daemon_support import with_product_watchdog
+
 from ._flight import assert_setpoints_safe, fly, is_zero
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
@@ -23,7 +25,7 @@ POLL_AND_DELIVERY_S = 0.01 + 0.02  # watchdog poll + loopback delivery and the m
 
 
 def test_F03_control_loop_stall(tmp_path: Path, model_paths, caplog) -> None:
-    f = fly(tmp_path, model_paths["pursuit"], seed=6,
+    f = fly(tmp_path, model_paths["pursuit"], seed=6, tweak=with_product_watchdog,
             faults=Faults(stall_at_s=1.5, stall_for_s=STALL_S))
     assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "watchdog"
     stall = f.events("fault_stall")[0]

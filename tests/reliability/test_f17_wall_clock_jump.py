@@ -42,10 +42,13 @@ def test_F17_wall_clock_jump(tmp_path: Path, model_paths, monkeypatch) -> None:
     assert f.daemon.counters.deadline_misses <= 3
     ticks = [r["t"] for r in f.records() if r.get("kind") == "tick" and r["phase"] == "fly"]
     iv = np.diff(ticks)
-    # No long sleep, and no burst. Deadlines stay on the monotonic grid, so a tick that a
-    # scheduling stall made late is followed by a short interval to the next deadline (seen:
-    # 88 + 12 ms on an otherwise idle machine); a burst would put two short intervals in a row.
-    assert iv.max() < 2.0 * DT_S
+    # No long sleep, and no burst. A sleep computed on the wall clock would last the jump
+    # (3600 s) or the rest of the flight; the bound is far below that and above the host pauses
+    # this VM shows (107-175 ms, see TEST_WATCHDOG_PERIODS). Deadlines stay on the monotonic
+    # grid, so a tick that a stall made late is followed by a short interval to the next
+    # deadline (seen: 88 + 12 ms on an otherwise idle machine); a burst would put two short
+    # intervals in a row, which the loop never does (test_f11's burst test).
+    assert iv.max() < 0.5
     assert (iv[:-1] + iv[1:]).min() > 1.5 * DT_S
     assert len(iv) <= round((ticks[-1] - ticks[0]) / DT_S) + 1
     assert ticks[0] < f.marks["fwd"] and ticks[-1] > f.marks["back"]
