@@ -381,7 +381,6 @@ class OnnxPolicy:
                 raise PolicyError(f"{self.path}: self-test: {bad} for observation "
                                   f"{list(point)} (the model is run on {{-1, 0, 1}}^"
                                   f"{sc.obs_dim} at load)")
-        self._obs_row[:] = 0.0
 
     def act(self, obs: np.ndarray) -> np.ndarray | int:
         """One contract observation (obs_dim,) -> continuous: a float32 (act_dim,) array (a fresh

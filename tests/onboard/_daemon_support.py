@@ -45,9 +45,9 @@ def running_mock(out: Path, seed: int = 0, camera: str = "frames",
 # periods (F3: zero velocity within two control periods), and the tests that check it, F3 in
 # process and through the CLI and the GC test, set it back (``DEFAULT_WATCHDOG_PERIODS``).
 # Everywhere else 5 periods: on this shared VM the daemon's process (the watchdog thread with
-# it) was seen paused 107-175 ms a few times per full run, with no collection, no flush and
-# no slow asyncio callback in it; at 2 periods such a pause ends a test flight in a (correct)
-# watchdog Hold that has nothing to do with what the test checks.
+# it) was seen paused 107-175 ms in two of four full runs, with no collection and no slow log
+# flush in those flights (docs/safety.md, Known gaps); at 2 periods such a pause ends a test
+# flight in a (correct) watchdog Hold that has nothing to do with what the test checks.
 TEST_WATCHDOG_PERIODS = 5.0
 DEFAULT_WATCHDOG_PERIODS = FailsafeConfig().watchdog_periods
 

@@ -19,11 +19,11 @@ NAN_BAND_OBS0 = (0.10, 0.25)
 
 
 def build_pursuit_onnx(
-    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: bool | str = False
+    path: Path, scenario: str = "3d-RSP_DG-continuous", nan: str | None = None
 ) -> Path:
-    """A policy whose action is obs[0:n]. For tests: ``nan=True`` (or ``"always"``) makes every
-    output NaN, which OnnxPolicy's self-test refuses at load; ``nan="band"`` outputs NaN only
-    while obs[0] is inside ``NAN_BAND_OBS0``, which passes the self-test and fails in flight."""
+    """A policy whose action is obs[0:n]. For tests: ``nan="always"`` makes every output NaN,
+    which OnnxPolicy's self-test refuses at load; ``nan="band"`` outputs NaN only while obs[0]
+    is inside ``NAN_BAND_OBS0``, which passes the self-test and fails in flight."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -39,20 +39,22 @@ def build_pursuit_onnx(
         helper.make_node("Slice", ["obs", "starts", "ends", "axes"],
                          ["sliced" if nan else "action"]),
     ]
-    if nan not in (False, True, "always", "band"):
-        raise ValueError(f"nan: expected False, True, 'always' or 'band', got {nan!r}")
+    if nan not in (None, "always", "band"):
+        raise ValueError(f"nan: expected None, 'always' or 'band', got {nan!r}")
 
     def const(name: str, value: float) -> onnx.NodeProto:
         return helper.make_node("Constant", [], [name], value=helper.make_tensor(
             name, TensorProto.FLOAT, [1], [value]))
 
-    if nan in (True, "always"):
+    if nan == "always":
         nodes += [const("nanv", float("nan")), helper.make_node("Add", ["sliced", "nanv"],
                                                                 ["action"])]
     elif nan == "band":
         lo, hi = NAN_BAND_OBS0
         nodes += [
             const("lo", lo), const("hi", hi), const("nanv", float("nan")), const("zero", 0.0),
+            helper.make_node("Constant", [], ["one"], value=helper.make_tensor(
+                "o", TensorProto.INT64, [1], [1])),
             helper.make_node("Slice", ["obs", "starts", "one", "axes"], ["obs0"]),
             helper.make_node("Greater", ["obs0", "lo"], ["above"]),
             helper.make_node("Less", ["obs0", "hi"], ["below"]),
@@ -60,8 +62,6 @@ def build_pursuit_onnx(
             helper.make_node("Where", ["inside", "nanv", "zero"], ["poison"]),
             helper.make_node("Add", ["sliced", "poison"], ["action"]),
         ]
-        nodes.insert(0, helper.make_node("Constant", [], ["one"], value=helper.make_tensor(
-            "o", TensorProto.INT64, [1], [1])))
     graph = helper.make_graph(
         nodes, "pursuit",
         [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, sc.obs_dim])],
@@ -75,7 +75,5 @@ def build_pursuit_onnx(
     onnx.checker.check_model(model)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_bytes(model.SerializeToString())
-    kind = {False: "pursuit", True: "pursuit-nan", "always": "pursuit-nan",
-            "band": "pursuit-nan-band"}[nan]
-    write_manifest(path, meta, {"kind": kind})
+    write_manifest(path, meta, {"kind": "pursuit" if nan is None else f"pursuit-nan-{nan}"})
     return path
