@@ -43,7 +43,8 @@ def running_mock(out: Path, seed: int = 0, camera: str = "frames",
 
 # The watchdog limit of the test flights that are not about the watchdog. The product's is 2
 # periods (F3: zero velocity within two control periods), and the tests that check it, F3 in
-# process and through the CLI and the GC test, set it back (``DEFAULT_WATCHDOG_PERIODS``).
+# process and through the CLI, set it back (``DEFAULT_WATCHDOG_PERIODS``); the GC test times
+# the collections itself against that limit.
 # Everywhere else 5 periods: on this shared VM the daemon's process (the watchdog thread with
 # it) was seen paused 107-175 ms in two of four full runs, with no collection and no slow log
 # flush in those flights (docs/safety.md, Known gaps); at 2 periods such a pause ends a test

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,6 +13,7 @@ from onboard import daemon, flightlog
 from sitl.control import MockControl
 
 from ._daemon_support import (
+    DEFAULT_WATCHDOG_PERIODS,
     config_for,
     forward_passes,
     models,
@@ -19,7 +21,6 @@ from ._daemon_support import (
     setpoints,
     truth,
     velocity_setpoints_finite,
-    with_product_watchdog,
 )
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
@@ -122,27 +123,46 @@ def test_a_full_collection_due_in_the_host_process_runs_before_offboard(tmp_path
     the earlier tests, fell mid-flight, stalled the loop for 136 ms and tripped the watchdog.
     Here the host makes one due while the vehicle climbs (4 M containers that survived the
     young generations), then allocates right after offboard, which is what sets a due full
-    collection off. The daemon must have run it before offboard, never in flight."""
+    collection off. The daemon must have run it before offboard, never in flight.
+
+    The host times every collection itself (its own ``gc.callbacks``), so the test does not
+    rest on the daemon's account of its collections, nor on the watchdog staying quiet for a
+    whole flight: this machine has paused for up to 175 ms for reasons of its own."""
     ballast: list[list[int]] = []
     thresholds = gc.get_threshold()
+    in_flight = False
+    started_s: dict[str, float] = {}
+    in_flight_collections: list[tuple[int, float]] = []  # (generation, duration in ms)
+
+    def timing(phase: str, info: dict) -> None:
+        if phase == "start":
+            started_s["t"] = time.perf_counter()
+        elif in_flight and "t" in started_s:
+            in_flight_collections.append(
+                (info["generation"], (time.perf_counter() - started_s["t"]) * 1e3))
 
     def progress(msg: str) -> None:
+        nonlocal in_flight
         if msg.startswith("at take-off altitude"):
             gc.disable()
             ballast.extend([i] for i in range(4_000_000))
             gc.collect(1)  # into the oldest generation, counted as pending: a full pass is due
             gc.enable()
         elif msg == "offboard":
+            in_flight = True
             gc.set_threshold(100, 2, 2)
             ballast.extend([i] for i in range(2_000))  # young collections, then the due one
+        elif in_flight and not msg.startswith("gate "):
+            in_flight = False  # the first word after the gates ends the flight
 
+    gc.callbacks.append(timing)
     try:
         with running_mock(tmp_path / "mock", seed=11, camera="detections") as mock:
-            cfg = with_product_watchdog(
-                config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections"))
+            cfg = config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections")
             code, d = daemon.run(cfg, log_dir=tmp_path / "log", progress=progress)
             sps = setpoints(mock)
     finally:
+        gc.callbacks.remove(timing)
         gc.set_threshold(*thresholds)
     assert len(ballast) == 4_002_000
     assert code == daemon.EXIT_OK, d.exit_reason
@@ -151,9 +171,10 @@ def test_a_full_collection_due_in_the_host_process_runs_before_offboard(tmp_path
     g = d.summary(code)["gc"]
     assert g["frozen_objects"] >= 4_000_000  # the host's heap was frozen for the flight...
     assert gc.get_freeze_count() == 0  # ...and handed back after it
-    assert g["collections_in_flight"][0] > 0  # the allocations did set collections off
-    # The premise: a full pass over this heap is longer than the watchdog limit, so had it run
-    # in flight the watchdog would have tripped (it did, with FlightGc.begin emptied).
-    limit_ms = cfg.failsafe.watchdog_periods * d.period_s * 1e3
+    # The allocations did set collections off in flight, and every one was short: the due full
+    # pass had run before offboard (with FlightGc.begin emptied it ran here, and took 0.3 s).
+    assert in_flight_collections
+    limit_ms = DEFAULT_WATCHDOG_PERIODS * d.period_s * 1e3  # what the product flies with
+    assert max(ms for _, ms in in_flight_collections) < 0.1 * limit_ms, in_flight_collections
+    # The premise: a full pass over this heap is longer than the product's watchdog limit.
     assert g["collect_before_offboard_ms"] > limit_ms
-    assert g["max_pause_in_flight_ms"] < limit_ms

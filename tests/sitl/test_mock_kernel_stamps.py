@@ -37,10 +37,15 @@ def test_kernel_stamps_measure_the_sender_not_the_busy_reader(mock: MockPX4) -> 
     """Three setpoints 50 ms apart, all read at once 50 ms after the last (the mock 'busy')."""
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        # Each send is bracketed by two clock reads: on loopback the datagram is queued (and
+        # stamped) inside sendto, so its stamp lies between them. A single clock read before
+        # the call is not enough here: CI once saw this machine pause for 151 ms between it
+        # and the send.
         sent = []
         for k in range(3):
-            sent.append(time.monotonic())
+            t_before = time.monotonic()
             s.sendto(_setpoint(tx, 0.1 * (k + 1)), ("127.0.0.1", mock.mavlink_port))
+            sent.append((t_before, time.monotonic()))
             time.sleep(0.05)
         mock._drain()
     rows = mock.truth.setpoint_dicts()
@@ -48,14 +53,13 @@ def test_kernel_stamps_measure_the_sender_not_the_busy_reader(mock: MockPX4) -> 
     read = [r["t_s"] for r in rows]
     kernel = [r["t_kernel_s"] for r in rows]
     assert all(k <= u for k, u in zip(kernel, read, strict=True))
-    assert max(read) - min(read) < 0.01  # user-space stamps: all "arrived" together
+    assert max(read) - min(read) < 0.03  # user-space stamps: all "arrived" together
     if sys.platform.startswith("linux"):
         assert mock.kernel_rx_stamps and mock.counters["rx_unstamped"] == 0
-        for k, t_send in zip(kernel, sent, strict=True):
-            assert t_send - 0.002 <= k <= t_send + 0.02  # the kernel stamp is the send time
-        for (a, b), (sa, sb) in zip(itertools.pairwise(kernel), itertools.pairwise(sent),
-                                    strict=True):
-            assert (b - a) == pytest.approx(sb - sa, abs=0.01)  # ~50 ms, not ~0
+        for k, (t_before, t_after) in zip(kernel, sent, strict=True):
+            # the kernel stamp is the send time (1 ms for the realtime-to-monotonic offset)
+            assert t_before - 0.001 <= k <= t_after + 0.001
+        assert all(b - a >= 0.045 for a, b in itertools.pairwise(kernel))  # ~50 ms, not ~0
         assert read[0] - kernel[0] >= 0.14  # it sat 150 ms in the socket buffer
     else:  # no kernel stamps: the arrival stamp falls back to the read time
         assert kernel == read
@@ -80,13 +84,14 @@ def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
     mock.delay_s = 0.1
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        t_send = time.monotonic()
+        t_before = time.monotonic()
         s.sendto(_setpoint(tx, 0.5), ("127.0.0.1", mock.mavlink_port))
+        t_after = time.monotonic()
         time.sleep(0.02)
         mock._drain()
         assert not mock.truth.setpoint_dicts()
         time.sleep(0.12)
         mock._flush_delayed(time.monotonic())
     (row,) = mock.truth.setpoint_dicts()
-    assert row["t_kernel_s"] == pytest.approx(t_send + 0.1, abs=0.01)
+    assert t_before + 0.1 - 0.001 <= row["t_kernel_s"] <= t_after + 0.1 + 0.001
     assert row["t_s"] >= row["t_kernel_s"]
