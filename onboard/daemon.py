@@ -105,8 +105,12 @@ class Counters:
     bad_datagrams: int = 0
     datagrams_received: int = 0
     datagrams_superseded: int = 0  # replaced by a newer one before it was parsed
+    # Still waiting, or mid-parse, when the camera stopped (the flight ended): with it,
+    # datagrams_received == frames + bad_datagrams + datagrams_superseded + this, always.
+    datagrams_unparsed: int = 0
     bad_by_reason: dict[str, int] = field(default_factory=dict)  # WireError.reason: a fixed set
     detections: int = 0
+    detections_nonfinite: int = 0  # a good datagram whose gate maps to a non-finite world point
     ticks: int = 0
     deadline_misses: int = 0
     miss_streak: int = 0
@@ -694,6 +698,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         transport, proto = await loop.create_datagram_endpoint(
             lambda: _LatestDatagram(self.clock, self.counters), local_addr=(src.bind, src.port))
+        parsing = False
         try:
             while True:
                 await proto.event.wait()
@@ -702,9 +707,12 @@ class Daemon:
                     continue
                 data, arrival_s = proto.latest
                 proto.latest = None
+                parsing = True
                 await self._handle_datagram(data, arrival_s)
+                parsing = False
         finally:
-            transport.close()
+            transport.close()  # reads stop here: nothing arrives after the count below
+            self.counters.datagrams_unparsed += int(proto.latest is not None) + int(parsing)
 
     async def _handle_datagram(self, data: bytes, arrival_s: float) -> None:
         n_gates = len(self.course.gates)
@@ -756,7 +764,7 @@ class Daemon:
         world = camera_to_world([c for _, c in found], self.course.camera, pos, yaw, roll, pitch)
         for (gi, _), (z, rng) in zip(found, world, strict=True):
             if not (math.isfinite(z[0]) and math.isfinite(z[1]) and math.isfinite(z[2])):
-                self.counters.bad_datagrams += 1
+                self.counters.detections_nonfinite += 1
                 continue
             self.counters.detections += 1
             self.pending[int(gi)] = Measurement(
@@ -942,6 +950,8 @@ class Daemon:
             "detections": c.detections, "bad_datagrams": c.bad_datagrams,
             "datagrams_received": c.datagrams_received,
             "datagrams_superseded": c.datagrams_superseded,
+            "datagrams_unparsed": c.datagrams_unparsed,
+            "detections_nonfinite": c.detections_nonfinite,
             "bad_by_reason": dict(c.bad_by_reason),
             "deadline_misses": c.deadline_misses, "coasting_ticks": c.coasting_ticks,
             "late_ticks": c.late_ticks,

@@ -48,8 +48,11 @@ def test_F06_bad_detections(tmp_path: Path, model_paths) -> None:
     assert len(f.daemon.gates_passed) == 2
     c = f.daemon.counters
     n_bad = sum(v for k, v in sent.items() if k != "outlier")
-    # Every datagram is parsed or superseded by a newer one before parsing (counted too).
-    assert c.datagrams_received == c.frames + c.bad_datagrams + c.datagrams_superseded
+    # Every datagram is parsed, superseded by a newer one before parsing, or still unparsed
+    # when the camera stopped at the end of the flight: each counted.
+    assert c.datagrams_received == (c.frames + c.bad_datagrams + c.datagrams_superseded
+                                    + c.datagrams_unparsed)
+    assert c.datagrams_unparsed <= 2  # at most one waiting and one mid-parse at the end
     assert c.bad_datagrams >= 0.5 * n_bad and c.bad_datagrams <= n_bad
     assert sum(c.bad_by_reason.values()) == c.bad_datagrams
     assert {"nonfinite", "distance", "gate", "magic"} & set(c.bad_by_reason)

@@ -142,7 +142,9 @@ def test_F20_F21_foreign_system_and_hostile_datagrams(tmp_path: Path, model_path
     c = f.daemon.counters
     n_sent = sum(v for k, v in sent.items() if k != "send_failed")
     assert n_sent > 500
-    assert c.datagrams_received == c.frames + c.bad_datagrams + c.datagrams_superseded
+    assert c.datagrams_received == (c.frames + c.bad_datagrams + c.datagrams_superseded
+                                    + c.datagrams_unparsed)
+    assert c.datagrams_unparsed <= 2  # at most one waiting and one mid-parse at the end
     assert c.bad_datagrams + c.datagrams_superseded >= 0.5 * n_sent
     assert c.bad_datagrams > 100 and set(c.bad_by_reason) >= {"magic"}
     grown_mib = (f.marks["rss1_kib"] - f.marks["rss0_kib"]) / 1024

@@ -112,3 +112,52 @@ def test_fuzz_daemon_counts_every_bad_datagram() -> None:
     assert sum(c.bad_by_reason.values()) == c.bad_datagrams
     grown_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
     assert grown_kib < 20 * 1024
+
+
+def test_datagrams_left_when_the_camera_stops_are_counted_unparsed() -> None:
+    """The flight ends while one frame is being decoded and a newer one waits: neither is a
+    frame nor bad, and both are counted, so received = frames + bad + superseded + unparsed.
+    (A full run once ended with one datagram in none of the first three.)"""
+    import socket
+    import threading
+
+    from onboard.demo import free_udp_port
+
+    cfg = load_config(None)
+    port = free_udp_port()
+    cfg = replace(cfg, camera=CameraConfig(source="udp-frames", bind="127.0.0.1", port=port))
+    d = daemon.Daemon(cfg)
+    d.load()
+    decoding, release = threading.Event(), threading.Event()
+
+    def slow_detect(_jpeg: bytes) -> list:
+        decoding.set()
+        release.wait(5.0)
+        return []
+
+    d._detect_jpeg = slow_detect  # type: ignore[method-assign]
+
+    async def scenario() -> None:
+        task = asyncio.create_task(d._camera())
+        rng = random.Random(3)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            await asyncio.sleep(0.05)  # bound
+            s.sendto(valid_frame(rng), ("127.0.0.1", port))
+            while not decoding.is_set():
+                await asyncio.sleep(0.005)
+            s.sendto(valid_frame(rng), ("127.0.0.1", port))
+            while d.counters.datagrams_received < 2:
+                await asyncio.sleep(0.005)
+        task.cancel()
+        release.set()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        release.set()
+        d._executor.shutdown(wait=True)
+    c = d.counters
+    assert (c.datagrams_received, c.frames, c.bad_datagrams, c.datagrams_superseded) == (2, 0, 0, 0)
+    assert c.datagrams_unparsed == 2
