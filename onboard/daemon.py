@@ -809,10 +809,11 @@ class Daemon:
                 self.counters.miss_streak += 1
                 if -delay > period:
                     next_s = self.clock()  # skip the missed ticks instead of bursting them
-                elif last_tick_s is not None and self.clock() - last_tick_s < 0.5 * period:
+                if last_tick_s is not None and self.clock() - last_tick_s < 0.5 * period:
                     # The previous tick ran late, moments ago (a stall before it): ticking
                     # again now would send two setpoints in a burst. This deadline is missed;
-                    # wait for the next one on the grid.
+                    # wait for the next one on the grid (re-anchored above if the stall was
+                    # longer than a period).
                     continue
                 await asyncio.sleep(0)
             if delay > 0.0:
@@ -959,6 +960,10 @@ class Daemon:
             "nonfinite_actions": self.pipeline.safety.nonfinite_total
             if hasattr(self, "pipeline") else 0,
             "watchdog_tripped": bool(self.watchdog and self.watchdog.tripped),
+            # When it tripped (the flight clock) and how stale the loop was then: a trip before
+            # anything else went wrong points at a stall or a pause of the host.
+            "watchdog_tripped_at_s": self.watchdog.tripped_at_s if self.watchdog else None,
+            "watchdog_stale_s": round(self.watchdog.stale_s, 4) if self.watchdog else 0.0,
             "gc": self.gc.summary(),
             "latency": tick_lat,
             "log_failed": bool(self.flightlog and self.flightlog.failed),

@@ -605,7 +605,40 @@ class MockPX4:
         except OSError as e:
             log.info("no kernel receive timestamps (%s): setpoints stamped when read", e)
             return False
+        self._await_kernel_stamping()
         return True
+
+    def _await_kernel_stamping(self, timeout_s: float = 0.5) -> bool:
+        """Wait until the kernel really stamps datagrams on arrival. The first socket to ask
+        for timestamps turns them on through deferred work (``net_enable_timestamp``); until
+        that has run, a datagram is stamped when it is *read* instead. Measured here: 43 of 50
+        datagrams sent right after the option was set were stamped 100 ms late, at the read;
+        0 of 50 after a 10 ms wait. A probe socket of our own checks it (never the MAVLink
+        socket, whose datagrams are someone's)."""
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as rx, \
+                socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            rx.bind(("127.0.0.1", 0))
+            rx.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+            rx.settimeout(0.05)
+            t_end = time.monotonic() + timeout_s
+            while time.monotonic() < t_end:
+                tx.sendto(b"probe", rx.getsockname())
+                time.sleep(0.002)
+                try:
+                    _data, ancdata, _flags, _addr = rx.recvmsg(16, _ANCILLARY_BYTES)
+                except OSError:
+                    continue
+                t_read_s = time.monotonic()
+                offset_ns = self._realtime_minus_monotonic_ns()
+                for level, ctype, cdata in ancdata:
+                    if level == socket.SOL_SOCKET and ctype == _SO_TIMESTAMPNS \
+                            and len(cdata) >= _TIMESPEC.size:
+                        sec, nsec = _TIMESPEC.unpack_from(cdata)
+                        if t_read_s - (sec * 1_000_000_000 + nsec - offset_ns) / 1e9 > 0.001:
+                            return True  # stamped on arrival, 2 ms before the read
+        log.info("kernel receive timestamps not live after %.1f s: early setpoints may be "
+                 "stamped when read", timeout_s)
+        return False
 
     def _recv(self, rt_minus_mono_ns: int) -> tuple[bytes, tuple[str, int], float | None]:
         """One datagram, its sender and its kernel arrival time on the monotonic clock."""

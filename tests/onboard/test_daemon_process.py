@@ -118,26 +118,38 @@ def test_sigterm_mid_flight_holds_flushes_and_exits_zero(tmp_path: Path, model_p
     assert summary["exit_code"] == 0
 
 
-def test_watchdog_zeroes_a_stalled_loop_then_holds(tmp_path: Path, model_paths) -> None:
-    stall_s = 1.0
-    with running_mock(tmp_path / "mock", seed=6, camera="detections") as mock:
-        cfg = with_product_watchdog(
-            config_for(mock, model_paths["pursuit"], tmp_path, "udp-detections"))
-        toml = write_toml(cfg, tmp_path / "flight.toml")
-        log_dir = tmp_path / "log"
+def _stalled_flight(tmp: Path, model: Path, stall_s: float):
+    tmp.mkdir(parents=True, exist_ok=True)
+    with running_mock(tmp / "mock", seed=6, camera="detections") as mock:
+        cfg = with_product_watchdog(config_for(mock, model, tmp, "udp-detections"))
+        toml = write_toml(cfg, tmp / "flight.toml")
+        log_dir = tmp / "log"
         proc = _daemon(["--config", str(toml), "--log-dir", str(log_dir),
-                        "--fault-stall-at-s", "1.5", "--fault-stall-for-s", str(stall_s)],
-                       tmp_path)
+                        "--fault-stall-at-s", "1.5", "--fault-stall-for-s", str(stall_s)], tmp)
         try:
             code = proc.wait(timeout=60)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
-        sps = setpoints(mock)
-        t = truth(mock)
-    assert code == daemon.EXIT_FAILSAFE, (tmp_path / "daemon.err").read_text()[-3000:]
-    _, records = flightlog.read_log(log_dir)
+        return code, log_dir, setpoints(mock), truth(mock)
+
+
+def test_watchdog_zeroes_a_stalled_loop_then_holds(tmp_path: Path, model_paths) -> None:
+    stall_s = 1.0
+    for attempt in range(2):
+        tmp = tmp_path / f"flight{attempt}"
+        code, log_dir, sps, t = _stalled_flight(tmp, model_paths["pursuit"], stall_s)
+        assert code == daemon.EXIT_FAILSAFE, (tmp / "daemon.err").read_text()[-3000:]
+        _, records = flightlog.read_log(log_dir)
+        stalls = [r for r in records if r.get("event") == "fault_stall"]
+        tripped_at_s = json.loads((log_dir / flightlog.SUMMARY_NAME).read_text())[
+            "watchdog_tripped_at_s"]
+        if stalls and tripped_at_s is not None and tripped_at_s > stalls[0]["t"]:
+            break
+        # The watchdog tripped before the stall: only a pause of the host (up to 175 ms seen
+        # on this VM) does that to the product's 100 ms watchdog. Fly again.
+    assert stalls and tripped_at_s > stalls[0]["t"], (stalls, tripped_at_s)
     # The stalled tick kicked the watchdog at its start (its "t"), then blocked the loop.
     stall = next(r for r in records if r.get("event") == "fault_stall")
     last_kick = stall["t"]

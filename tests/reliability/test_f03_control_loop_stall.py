@@ -25,8 +25,17 @@ POLL_AND_DELIVERY_S = 0.01 + 0.02  # watchdog poll + loopback delivery and the m
 
 
 def test_F03_control_loop_stall(tmp_path: Path, model_paths, caplog) -> None:
-    f = fly(tmp_path, model_paths["pursuit"], seed=6, tweak=with_product_watchdog,
-            faults=Faults(stall_at_s=1.5, stall_for_s=STALL_S))
+    for attempt in range(2):
+        f = fly(tmp_path / f"flight{attempt}", model_paths["pursuit"], seed=6,
+                tweak=with_product_watchdog, faults=Faults(stall_at_s=1.5, stall_for_s=STALL_S))
+        stalls = f.events("fault_stall")
+        tripped_at_s = f.daemon.watchdog.tripped_at_s
+        if stalls and (tripped_at_s is None or tripped_at_s > stalls[0]["t"]):
+            break
+        # The watchdog tripped before the fault: only a pause of the host (this VM pauses for
+        # up to 175 ms now and then) does that to the product's 100 ms limit. Fly again.
+        assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "watchdog"
+        caplog.clear()
     assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "watchdog"
     stall = f.events("fault_stall")[0]
     last_kick = stall["t"]  # the stalled tick kicked the watchdog at its start, then blocked

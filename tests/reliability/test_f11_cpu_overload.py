@@ -21,6 +21,8 @@ import pytest
 from onboard import daemon
 from onboard.contract import DT_S
 
+from tests.onboard._daemon_support import with_product_watchdog
+
 from ._flight import (
     assert_setpoints_safe,
     burners,
@@ -42,6 +44,10 @@ OVERLOAD_OUTCOMES = ("hold:deadline_misses", "hold:late_ticks", "watchdog")
 def _loaded_flight(tmp_path: Path, model: Path, period_s: float = DT_S,
                    realtime_priority: int = 0):
     def tweak(c):
+        # The product's watchdog (2 periods), as the load benchmark flies: a stall that long
+        # under load, or a pause of this VM (up to 175 ms seen), must end in Hold, which is an
+        # outcome this test accepts, not in a late setpoint that the p99 then carries.
+        c = with_product_watchdog(c)
         return replace(c, limits=replace(c.limits, realtime_priority=realtime_priority))
 
     procs = burners(2)
@@ -146,14 +152,18 @@ def test_F11_sustained_misses_hold(tmp_path: Path, model_paths, monkeypatch, cap
     assert f"flight ended by failsafe: {outcome}" in caplog.text
 
 
+@pytest.mark.parametrize("stall_periods", [1.3, 3.5])
 def test_F11_a_stall_before_a_tick_does_not_cause_a_burst(tmp_path: Path, model_paths,
-                                                          monkeypatch) -> None:
+                                                          monkeypatch, stall_periods) -> None:
     """Seen in a full test run: the loop stalled 65 ms on its way to a deadline, ticked late,
     then ticked again 0.7 ms later for the next deadline, already past: two setpoints in a
     burst. (The watchdog, 2 periods from the last tick, was stalled too and did not trip; a
-    stall that long otherwise trips it.) Here the watchdog is given 4 periods and the
-    pre-deadline wait stalls once for 1.3 periods: the next deadline is missed and counted, and
-    skipped rather than run at once."""
+    stall that long otherwise trips it.) Here the watchdog is given 10 periods (room for the
+    stall and a pause of this VM, up to 175 ms seen) and the pre-deadline wait stalls once for
+    1.3 periods: the next deadline is missed and counted, and skipped rather than run at once.
+    And for 3.5 periods, a pause of this VM (175 ms): the loop re-anchors its grid, and the
+    pause-injection run (tests/benchmarks/pause_chaos.py) showed it then ticked twice in a row
+    too."""
     original = daemon.Daemon._sleep_until
     stalled: list[float] = []
 
@@ -162,10 +172,10 @@ def test_F11_a_stall_before_a_tick_does_not_cause_a_burst(tmp_path: Path, model_
         if (self.phase == "fly" and not stalled and self.flight_t0_s is not None
                 and self.clock() - self.flight_t0_s > 1.0):
             stalled.append(self.clock())
-            time.sleep(1.3 * self.period_s)  # blocks the loop, as the stall did
+            time.sleep(stall_periods * self.period_s)  # blocks the loop, as the stall did
 
     def tweak(c):
-        return replace(c, failsafe=replace(c.failsafe, watchdog_periods=4.0))
+        return replace(c, failsafe=replace(c.failsafe, watchdog_periods=10.0))
 
     monkeypatch.setattr(daemon.Daemon, "_sleep_until", stall_once)
     f = fly(tmp_path, model_paths["pursuit"], seed=5, tweak=tweak)
@@ -175,7 +185,10 @@ def test_F11_a_stall_before_a_tick_does_not_cause_a_burst(tmp_path: Path, model_
                         if r.get("kind") == "tick" and r["phase"] == "fly"])
     iv = np.diff(ticks)
     k = int(np.argmax(ticks > stalled[0]))  # the late tick
-    assert iv[k - 1] > 1.2 * DT_S  # it did come late
-    assert iv.min() > 0.5 * DT_S, f"burst: {iv.min() * 1e3:.1f} ms between two ticks"
+    assert iv[k - 1] > (stall_periods - 0.1) * DT_S  # it did come late
+    # The next tick waits for the grid (35 ms here); without the rule it came 0.9 ms later.
+    # (Checked on this tick only: a pause of the host elsewhere in the flight can leave a
+    # short interval to the next grid deadline, which is no burst.)
+    assert iv[k] > 0.5 * DT_S, f"burst: {iv[k] * 1e3:.1f} ms between two ticks"
     assert f.daemon.counters.deadline_misses >= 1  # the skipped deadline is counted
     assert_setpoints_safe(f.setpoints)

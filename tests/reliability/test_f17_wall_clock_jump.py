@@ -5,6 +5,7 @@ early or late."""
 from __future__ import annotations
 
 import ast
+import math
 import time
 from pathlib import Path
 
@@ -39,7 +40,9 @@ def test_F17_wall_clock_jump(tmp_path: Path, model_paths, monkeypatch) -> None:
     f = fly(tmp_path, model_paths["pursuit"], seed=4, fault=jump)
     assert f.code == daemon.EXIT_OK and f.daemon.exit_reason == "done"
     assert not f.daemon.watchdog.tripped
-    assert f.daemon.counters.deadline_misses <= 3
+    # A few misses are the host's (a 175 ms pause of this VM misses 4 deadlines); a loop timed
+    # on the wall clock would find every deadline of the hour past, or none for an hour.
+    assert f.daemon.counters.deadline_misses <= 10
     ticks = [r["t"] for r in f.records() if r.get("kind") == "tick" and r["phase"] == "fly"]
     iv = np.diff(ticks)
     # No long sleep, and no burst. A sleep computed on the wall clock would last the jump
@@ -55,27 +58,53 @@ def test_F17_wall_clock_jump(tmp_path: Path, model_paths, monkeypatch) -> None:
     assert_setpoints_safe(f.setpoints)
 
 
-def test_F17_watchdog_ignores_wall_clock(monkeypatch) -> None:
-    """A watchdog kicked every 10 ms never trips however the wall clock moves, and trips on
-    its (monotonic) clock once the kicks stop."""
+def _watch_once(monkeypatch) -> tuple[list[float], float, float]:
+    """Kick every 10 ms for 0.3 s while the wall clock flips +-2 h, then stop kicking. Returns
+    the trip times during the kicks, the trip's delay after the last kick, and the longest
+    gap this thread saw between two of its own clock reads (a pause of the host)."""
     tripped: list[float] = []
     w = Watchdog(0.05, lambda: tripped.append(time.monotonic())).start()
     w.arm()
     real_time = time.time
+    t_prev = time.monotonic()
+    gap_max_s = 0.0
     try:
         for k in range(30):
-            monkeypatch.setattr(time, "time", lambda k=k: real_time() + (-1) ** k * 7200.0)
             w.kick()
-            time.sleep(0.01)
-        assert not tripped
+            for half in range(2):
+                time.sleep(0.005)
+                now = time.monotonic()
+                gap_max_s, t_prev = max(gap_max_s, now - t_prev), now
+                if half == 0:  # the wall clock jumps half-way between two kicks
+                    monkeypatch.setattr(time, "time",
+                                        lambda k=k: real_time() + (-1) ** k * 7200.0)
+        while_kicked = list(tripped)
         t_last = time.monotonic()
         w.kick()
         deadline = time.monotonic() + 1.0
-        while not tripped and time.monotonic() < deadline:
+        t_prev = t_last
+        while not tripped[len(while_kicked):] and time.monotonic() < deadline:
             time.sleep(0.005)
+            now = time.monotonic()
+            gap_max_s, t_prev = max(gap_max_s, now - t_prev), now
     finally:
         w.stop()
-    assert tripped and 0.05 <= tripped[0] - t_last <= 0.05 + 0.04
+    after = tripped[len(while_kicked):]
+    return while_kicked, (after[0] - t_last) if after else math.inf, gap_max_s
+
+
+def test_F17_watchdog_ignores_wall_clock(monkeypatch) -> None:
+    """A watchdog kicked every 10 ms never trips however the wall clock moves, and trips on
+    its (monotonic) clock once the kicks stop. A run in which the host paused this process
+    (a gap of 30 ms or more between two 5 ms sleeps; this VM pauses for up to 175 ms now
+    and then) proves nothing either way and is repeated, up to three runs."""
+    for _ in range(3):
+        while_kicked, trip_delay_s, gap_max_s = _watch_once(monkeypatch)
+        if gap_max_s < 0.03:
+            break
+    assert gap_max_s < 0.03, f"the host paused in all three runs ({gap_max_s * 1e3:.0f} ms)"
+    assert not while_kicked
+    assert 0.05 <= trip_delay_s <= 0.05 + 0.04
 
 
 def test_F17_no_wall_clock_in_onboard_deadlines() -> None:

@@ -95,3 +95,26 @@ def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
     (row,) = mock.truth.setpoint_dicts()
     assert t_before + 0.1 - 0.001 <= row["t_kernel_s"] <= t_after + 0.1 + 0.001
     assert row["t_s"] >= row["t_kernel_s"]
+
+
+def test_stamps_are_live_from_the_first_datagram() -> None:
+    """The kernel turns receive timestamps on through deferred work, so a datagram that comes
+    right after the option is set is stamped when read (CI: 151 ms late, at the read). The
+    mock waits for the stamps to be live before it is used."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("kernel receive timestamps are Linux-only here")
+    tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
+    for _ in range(5):
+        m = MockPX4(MockConfig(api_port=9, camera="off"))
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                t_before = time.monotonic()
+                s.sendto(_setpoint(tx, 0.1), ("127.0.0.1", m.mavlink_port))
+                t_after = time.monotonic()
+                time.sleep(0.03)
+                m._drain()
+            (row,) = m.truth.setpoint_dicts()
+            assert t_before - 0.001 <= row["t_kernel_s"] <= t_after + 0.001
+        finally:
+            m._sock.close()
+        time.sleep(0.02)  # the closed socket's share of the kernel's stamping winds down

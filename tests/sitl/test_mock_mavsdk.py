@@ -152,8 +152,6 @@ def _predict_north_displacement(sps: list[dict], t_end: float) -> float:
 @pytest.mark.parametrize(("axis", "step_m_s", "table"), [(0, 2.0, SIH_NORTH_2), (1, 3.0, SIH_EAST_3)],
                          ids=["north_0_to_2", "east_0_to_3"])
 def test_velocity_step_response_matches_px4_sih(mock, axis, step_m_s, table):
-    mock.ctl.reset(position_m=[0.0, 0.0, -4.0], hovering=True)
-
     async def run() -> tuple[np.ndarray, np.ndarray, float]:
         async with connect(mock.api_port) as d:
             await start_offboard_hover(d)
@@ -175,9 +173,22 @@ def test_velocity_step_response_matches_px4_sih(mock, axis, step_m_s, table):
             task.cancel()
             s = np.array(samples)
             return s[:, 0] - t_step, s[:, 1], t_step
-    t, v, t_step = asyncio.run(run())
-    # The step's true start is when the mock got the setpoint (MAVSDK adds ~0.5 ms).
-    first = mock.ctl.setpoints(since_s=t_step)[0]["t_s"]
+
+    # A measurement is only valid if neither process was paused during it: a paused mock
+    # drops the physics beyond 100 ms of catch-up (``resyncs``), a paused client stamps late
+    # telemetry as it drains. This VM pauses for up to 175 ms now and then, so up to three
+    # measurements are taken and the first undisturbed one is judged.
+    for _attempt in range(3):
+        mock.ctl.reset(position_m=[0.0, 0.0, -4.0], hovering=True)
+        resyncs_before = mock.ctl.status()["counters"]["resyncs"]
+        t, v, t_step = asyncio.run(run())
+        # The step's true start is when the mock got the setpoint (MAVSDK adds ~0.5 ms).
+        first = mock.ctl.setpoints(since_s=t_step)[0]["t_s"]
+        paused = (mock.ctl.status()["counters"]["resyncs"] > resyncs_before
+                  or np.diff(t).max() > 0.1 or first - t_step > 0.05)
+        if not paused:
+            break
+    assert not paused, "the host paused during all three measurements"
     measured = np.interp(SIH_T_S, t - (first - t_step), v)
     # 15 % of the table value; at 0.2 s (0.07 m/s) one 10 ms physics tick and the 33 ms telemetry
     # sampling alone are worth ~0.02 m/s, hence the absolute floor.
