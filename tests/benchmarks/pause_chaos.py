@@ -77,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--every-s", type=float, nargs=2, default=(2.0, 5.0), metavar=("MIN", "MAX"),
                    help="time between pauses, uniform in [MIN, MAX] s (default 2 5)")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--out", type=Path, default=None, help="also write pytest's output here")
     p.add_argument("pytest_args", nargs="*", help="passed to pytest (after --)")
     a = p.parse_args(argv)
     if not sys.platform.startswith("linux"):
@@ -97,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
     assert proc.stdout is not None
     out = proc.stdout.read()
     code = proc.wait()
+    if a.out is not None:
+        a.out.write_text(out)
     th.join(timeout=hi + 1.0)
     wall_s = time.monotonic() - t0
     failed = re.findall(r"^FAILED (\S+)", out, flags=re.M)
