@@ -43,6 +43,7 @@ import logging
 import math
 import os
 import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -326,19 +327,11 @@ class Daemon:
         prio = self.cfg.limits.realtime_priority
         if prio == 0:
             return
-        why = ""
-        if not hasattr(os, "sched_setscheduler"):
-            why = "this platform has no sched_setscheduler"
-        else:
-            try:
-                before = (os.sched_getscheduler(0), os.sched_getparam(0))
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            except OSError as e:  # PermissionError (EPERM) without the privilege
-                why = f"{e.strerror or e} (needs root, CAP_SYS_NICE or an rtprio limit)"
-            else:
-                self._sched_before = before
-                self.realtime_priority = prio
-                log.info("control loop thread at SCHED_FIFO priority %d", prio)
+        before, why = _set_fifo(prio)
+        if before is not None:
+            self._sched_before = before
+            self.realtime_priority = prio
+            log.info("control loop thread at SCHED_FIFO priority %d", prio)
         if why:
             log.warning("limits.realtime_priority = %d not applied: %s; the control loop runs "
                         "at normal priority", prio, why)
@@ -972,16 +965,49 @@ class Daemon:
         }
 
 
+def _set_fifo(prio: int) -> tuple[tuple[int, Any] | None, str]:
+    """SCHED_FIFO at ``prio`` for the calling thread: (the policy and parameters it had, "")
+    or (None, why not)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return None, "this platform has no sched_setscheduler"
+    try:
+        before = (os.sched_getscheduler(0), os.sched_getparam(0))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+    except OSError as e:  # PermissionError (EPERM) without the privilege
+        return None, f"{e.strerror or e} (needs root, CAP_SYS_NICE or an rtprio limit)"
+    return before, ""
+
+
+def realtime_refusal(prio: int) -> str:
+    """Why ``limits.realtime_priority = prio`` would not be applied here ("" if it would).
+    Tried on a thread of its own, which ends with the try: the caller's scheduling is never
+    touched."""
+    box: list[str] = []
+    t = threading.Thread(target=lambda: box.append(_set_fifo(prio)[1]), name="kfrl-rt-probe")
+    t.start()
+    t.join()
+    return box[0]
+
+
 def check(cfg: FlightConfig) -> tuple[int, str]:
-    """``--check`` without a vehicle: config, course, parameter file and model."""
+    """``--check`` without a vehicle: config, course, parameter file, model, and whether the
+    configured real-time priority can be had (a warning, not a refusal: the flight would run
+    at normal priority, as it says then too)."""
     d = Daemon(cfg)
     try:
         d.load()
     except FlightAbort as e:
         return e.code, e.reason
-    return EXIT_OK, (f"ok: course {d.course.name!r} ({len(d.course.gates)} gates), model "
-                     f"{d.policy.path} ({d.policy.scenario.name}, sha256 {d.policy.sha256[:12]}), "
-                     f"{len(d.expected_params)} expected parameters")
+    msg = (f"ok: course {d.course.name!r} ({len(d.course.gates)} gates), model "
+           f"{d.policy.path} ({d.policy.scenario.name}, sha256 {d.policy.sha256[:12]}), "
+           f"{len(d.expected_params)} expected parameters")
+    prio = cfg.limits.realtime_priority
+    if prio:
+        why = realtime_refusal(prio)
+        msg += (f"\nwarning: limits.realtime_priority = {prio} not available: {why}; the "
+                "control loop would run at normal priority" if why else
+                f"; limits.realtime_priority = {prio} available (SCHED_FIFO)")
+    return EXIT_OK, msg
 
 
 async def check_vehicle(cfg: FlightConfig, timeout_s: float) -> tuple[int, str]:

@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -111,3 +112,66 @@ def test_off_touches_nothing(monkeypatch) -> None:
     d._enter_realtime()
     d._leave_realtime()
     assert d.realtime_priority == 0
+
+
+@linux_only
+def test_check_says_whether_the_priority_can_be_had(monkeypatch) -> None:
+    """``--check`` tries SCHED_FIFO on a thread of its own: the answer, never a change to the
+    caller's scheduling, and a warning (exit 0: the flight would still fly) where refused."""
+    cfg = replace(load_config(None), limits=LimitsConfig(realtime_priority=20))
+    before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+    code, msg = daemon.check(cfg)
+    assert code == daemon.EXIT_OK
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+    if "available (SCHED_FIFO)" not in msg:  # not root, no CAP_SYS_NICE here
+        assert "limits.realtime_priority = 20 not available" in msg
+        return
+
+    def refuse(*_a: object) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    code, msg = daemon.check(cfg)
+    assert code == daemon.EXIT_OK
+    assert ("warning: limits.realtime_priority = 20 not available: Operation not permitted "
+            "(needs root, CAP_SYS_NICE or an rtprio limit)") in msg
+    assert "normal priority" in msg
+
+
+def test_check_says_nothing_of_priority_when_it_is_off() -> None:
+    code, msg = daemon.check(load_config(None))
+    assert code == daemon.EXIT_OK and "realtime" not in msg
+
+
+DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
+
+
+def test_the_deployment_unit_and_config_agree() -> None:
+    """deploy/flight.toml asks for SCHED_FIFO; deploy/kfrl-onboard.service must grant exactly
+    that (CAP_SYS_NICE, an rtprio limit at least as high), run that config, and never start a
+    flight by itself (no [Install], no restart: a restart would arm again)."""
+    cfg = load_config(DEPLOY / "flight.toml")
+    assert cfg.limits.realtime_priority == 20
+    assert cfg.link.url.startswith("serial://")
+    assert cfg.camera.bind == "127.0.0.1"
+    assert cfg.log_dir == Path("/var/lib/kfrl/flights")
+    unit: dict[str, dict[str, str]] = {}
+    section = ""
+    for line in (DEPLOY / "kfrl-onboard.service").read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if line.startswith("["):
+            section = line.strip("[]")
+            unit[section] = {}
+        else:
+            key, _, value = line.partition("=")
+            unit[section][key] = value
+    svc = unit["Service"]
+    assert "Install" not in unit and svc["Restart"] == "no"
+    assert svc["ExecStart"].split()[1:] == ["--config", "/etc/kfrl/flight.toml"]
+    assert svc["ExecStart"].split()[0].endswith("/kfrl-onboard")
+    assert svc["AmbientCapabilities"] == "CAP_SYS_NICE" == svc["CapabilityBoundingSet"]
+    assert int(svc["LimitRTPRIO"]) >= cfg.limits.realtime_priority
+    assert svc["KillSignal"] == "SIGTERM"  # the daemon's plan.on_signal
+    assert "/var/lib/kfrl" in svc["ReadWritePaths"].split()  # the log directory above
