@@ -26,6 +26,17 @@ def _setpoint(tx: mavlink.MAVLink, vx: float) -> bytes:
     return buf
 
 
+def _send_timed(s: socket.socket, port: int, tx: mavlink.MAVLink,
+                vx: float) -> tuple[float, float]:
+    """Send one setpoint; the clock before and after the call. On loopback the datagram is
+    queued, and stamped, inside sendto, so its stamp lies between the two. (With one clock
+    read before the call, a pause of the host between it and the send, up to 175 ms here,
+    would look like a late stamp.)"""
+    t_before = time.monotonic()
+    s.sendto(_setpoint(tx, vx), ("127.0.0.1", port))
+    return t_before, time.monotonic()
+
+
 @pytest.fixture
 def mock():
     m = MockPX4(MockConfig(api_port=9, camera="off"))  # never started: we drain by hand
@@ -37,15 +48,9 @@ def test_kernel_stamps_measure_the_sender_not_the_busy_reader(mock: MockPX4) -> 
     """Three setpoints 50 ms apart, all read at once 50 ms after the last (the mock 'busy')."""
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        # Each send is bracketed by two clock reads: on loopback the datagram is queued (and
-        # stamped) inside sendto, so its stamp lies between them. A single clock read before
-        # the call is not enough here: CI once saw this machine pause for 151 ms between it
-        # and the send.
         sent = []
         for k in range(3):
-            t_before = time.monotonic()
-            s.sendto(_setpoint(tx, 0.1 * (k + 1)), ("127.0.0.1", mock.mavlink_port))
-            sent.append((t_before, time.monotonic()))
+            sent.append(_send_timed(s, mock.mavlink_port, tx, 0.1 * (k + 1)))
             time.sleep(0.05)
         mock._drain()
     rows = mock.truth.setpoint_dicts()
@@ -84,9 +89,7 @@ def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
     mock.delay_s = 0.1
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        t_before = time.monotonic()
-        s.sendto(_setpoint(tx, 0.5), ("127.0.0.1", mock.mavlink_port))
-        t_after = time.monotonic()
+        t_before, t_after = _send_timed(s, mock.mavlink_port, tx, 0.5)
         time.sleep(0.02)
         mock._drain()
         assert not mock.truth.setpoint_dicts()
@@ -99,7 +102,8 @@ def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
 
 def test_stamps_are_live_from_the_first_datagram() -> None:
     """The kernel turns receive timestamps on through deferred work, so a datagram that comes
-    right after the option is set is stamped when read (CI: 151 ms late, at the read). The
+    right after the option is set is stamped when read (CI: 151 ms late, at the read; that was
+    this, not a pause). The
     mock waits for the stamps to be live before it is used."""
     if not sys.platform.startswith("linux"):
         pytest.skip("kernel receive timestamps are Linux-only here")
@@ -108,9 +112,7 @@ def test_stamps_are_live_from_the_first_datagram() -> None:
         m = MockPX4(MockConfig(api_port=9, camera="off"))
         try:
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-                t_before = time.monotonic()
-                s.sendto(_setpoint(tx, 0.1), ("127.0.0.1", m.mavlink_port))
-                t_after = time.monotonic()
+                t_before, t_after = _send_timed(s, m.mavlink_port, tx, 0.1)
                 time.sleep(0.03)
                 m._drain()
             (row,) = m.truth.setpoint_dicts()
