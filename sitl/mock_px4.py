@@ -108,6 +108,18 @@ _MAX_DATAGRAMS_PER_WAKE = 256
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _TIMESPEC = struct.Struct("@ll")
 _ANCILLARY_BYTES = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+
+
+def _kernel_stamp_ns(ancdata: list[tuple[int, int, bytes]]) -> int | None:
+    """The SO_TIMESTAMPNS receive stamp (CLOCK_REALTIME, ns) in ``recvmsg``'s ancillary data."""
+    for level, ctype, cdata in ancdata:
+        if level == socket.SOL_SOCKET and ctype == _SO_TIMESTAMPNS \
+                and len(cdata) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(cdata)
+            return sec * 1_000_000_000 + nsec
+    return None
+
+
 _MAX_STAMP_AGE_S = 5.0  # an older (or future) kernel stamp means the wall clock stepped
 
 # The sensors PX4 reports present/enabled/healthy in SYS_STATUS (what MAVSDK's health reads).
@@ -629,13 +641,10 @@ class MockPX4:
                 except OSError:
                     continue
                 t_read_s = time.monotonic()
-                offset_ns = self._realtime_minus_monotonic_ns()
-                for level, ctype, cdata in ancdata:
-                    if level == socket.SOL_SOCKET and ctype == _SO_TIMESTAMPNS \
-                            and len(cdata) >= _TIMESPEC.size:
-                        sec, nsec = _TIMESPEC.unpack_from(cdata)
-                        if t_read_s - (sec * 1_000_000_000 + nsec - offset_ns) / 1e9 > 0.001:
-                            return True  # stamped on arrival, 2 ms before the read
+                stamp_ns = _kernel_stamp_ns(ancdata)
+                if stamp_ns is not None and t_read_s - (
+                        stamp_ns - self._realtime_minus_monotonic_ns()) / 1e9 > 0.001:
+                    return True  # stamped on arrival, 2 ms before the read
         log.info("kernel receive timestamps not live after %.1f s: early setpoints may be "
                  "stamped when read", timeout_s)
         return False
@@ -646,13 +655,11 @@ class MockPX4:
             data, addr = self._sock.recvfrom(_RECV_BYTES)
             return data, addr, None
         data, ancdata, _flags, addr = self._sock.recvmsg(_RECV_BYTES, _ANCILLARY_BYTES)
-        for level, ctype, cdata in ancdata:
-            if level == socket.SOL_SOCKET and ctype == _SO_TIMESTAMPNS \
-                    and len(cdata) >= _TIMESPEC.size:
-                sec, nsec = _TIMESPEC.unpack_from(cdata)
-                t_s = (sec * 1_000_000_000 + nsec - rt_minus_mono_ns) / 1e9
-                if 0.0 <= time.monotonic() - t_s <= _MAX_STAMP_AGE_S:
-                    return data, addr, t_s
+        stamp_ns = _kernel_stamp_ns(ancdata)
+        if stamp_ns is not None:
+            t_s = (stamp_ns - rt_minus_mono_ns) / 1e9
+            if 0.0 <= time.monotonic() - t_s <= _MAX_STAMP_AGE_S:
+                return data, addr, t_s
         self.counters["rx_unstamped"] += 1
         return data, addr, None
 
