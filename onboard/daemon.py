@@ -794,15 +794,16 @@ class Daemon:
         while True:
             next_s += period
             deadline_s = next_s  # before a skip-ahead moves next_s: lateness is against this
-            delay = next_s - self.clock()
+            now = self.clock()
+            delay = next_s - now
             if delay > 0.0:
                 await self._sleep_until(next_s, delay)
             else:
                 self.counters.deadline_misses += 1
                 self.counters.miss_streak += 1
                 if -delay > period:
-                    next_s = self.clock()  # skip the missed ticks instead of bursting them
-                if last_tick_s is not None and self.clock() - last_tick_s < 0.5 * period:
+                    next_s = now  # skip the missed ticks instead of bursting them
+                if last_tick_s is not None and now - last_tick_s < 0.5 * period:
                     # The previous tick ran late, moments ago (a stall before it): ticking
                     # again now would send two setpoints in a burst. This deadline is missed;
                     # wait for the next one on the grid (re-anchored above if the stall was

@@ -363,8 +363,8 @@ class OnnxPolicy:
         for inputs in between). The runs double as the warm-up: the first call allocates ORT's
         arena, which must never happen in flight."""
         sc = self.scenario
-        grid = itertools.product((-1.0, 0.0, 1.0), repeat=sc.obs_dim)
-        for point in grid:
+        has_q = Q_VALUES_NAME in self.output_names
+        for point in itertools.product((-1.0, 0.0, 1.0), repeat=sc.obs_dim):
             self._obs_row[:] = point
             self._run()
             bad = ""
@@ -374,8 +374,7 @@ class OnnxPolicy:
                     bad = f"move index {move} (expected 0..{sc.act_dim - 1})"
             elif not np.all(np.isfinite(self._action_row)):
                 bad = f"non-finite action {self._action_row.tolist()}"
-            if not bad and Q_VALUES_NAME in self.output_names and not np.all(
-                    np.isfinite(self.q_values)):
+            if not bad and has_q and not np.all(np.isfinite(self.q_values)):
                 bad = f"non-finite Q-values {self.q_values[0].tolist()}"
             if bad:
                 raise PolicyError(f"{self.path}: self-test: {bad} for observation "

@@ -620,7 +620,7 @@ class MockPX4:
         self._await_kernel_stamping()
         return True
 
-    def _await_kernel_stamping(self, timeout_s: float = 0.5) -> bool:
+    def _await_kernel_stamping(self, timeout_s: float = 0.5) -> None:
         """Wait until the kernel really stamps datagrams on arrival. The first socket to ask
         for timestamps turns them on through deferred work (``net_enable_timestamp``); until
         that has run, a datagram is stamped when it is *read* instead. Measured here: 43 of 50
@@ -644,10 +644,9 @@ class MockPX4:
                 stamp_ns = _kernel_stamp_ns(ancdata)
                 if stamp_ns is not None and t_read_s - (
                         stamp_ns - self._realtime_minus_monotonic_ns()) / 1e9 > 0.001:
-                    return True  # stamped on arrival, 2 ms before the read
+                    return  # stamped on arrival, 2 ms before the read
         log.info("kernel receive timestamps not live after %.1f s: early setpoints may be "
                  "stamped when read", timeout_s)
-        return False
 
     def _recv(self, rt_minus_mono_ns: int) -> tuple[bytes, tuple[str, int], float | None]:
         """One datagram, its sender and its kernel arrival time on the monotonic clock."""
