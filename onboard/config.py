@@ -21,6 +21,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
+from onboard.textio import read_bounded
+
 MAX_CONFIG_BYTES = 64 * 1024
 CAMERA_SOURCES = ("udp-frames", "udp-detections", "opencv")
 FINAL_ACTIONS = ("hold", "land")
@@ -273,13 +275,8 @@ def load_config(path: str | Path | None = None) -> FlightConfig:
         source, base = "onboard/data/flight.toml", Path.cwd()
     else:
         p = Path(path)
-        try:
-            size = p.stat().st_size
-        except OSError as e:
-            raise ConfigError(f"{p}: cannot read config: {e.strerror}") from e
-        if size > MAX_CONFIG_BYTES:
-            raise ConfigError(f"{p}: config is {size} bytes, more than {MAX_CONFIG_BYTES}")
-        text, source, base = p.read_bytes(), str(p), p.resolve().parent
+        text = read_bounded(p, MAX_CONFIG_BYTES, "config", ConfigError)
+        source, base = str(p), p.resolve().parent
     try:
         data = tomllib.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:

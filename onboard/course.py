@@ -19,6 +19,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from onboard.textio import read_bounded
+
 MAX_COURSE_BYTES = 64 * 1024
 MAX_GATES = 16
 MAX_MARKERS_PER_GATE = 16
@@ -427,15 +429,8 @@ def load_course(path: str | Path | None = None) -> Course:
         text = resources.files("onboard.data").joinpath("default_course.toml").read_bytes()
         source = "onboard/data/default_course.toml"
     else:
-        p = Path(path)
-        try:
-            size = p.stat().st_size
-        except OSError as e:
-            raise CourseError(f"{p}: cannot read course file: {e.strerror}") from e
-        if size > MAX_COURSE_BYTES:
-            raise CourseError(f"{p}: course file is {size} bytes, more than {MAX_COURSE_BYTES}")
-        text = p.read_bytes()
-        source = str(p)
+        text = read_bounded(path, MAX_COURSE_BYTES, "course file", CourseError)
+        source = str(Path(path))
     try:
         data = tomllib.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:

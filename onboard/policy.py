@@ -37,6 +37,7 @@ import onnxruntime as ort
 
 from onboard import contract
 from onboard.contract import ContractError, Scenario
+from onboard.textio import read_bounded
 
 log = logging.getLogger(__name__)
 
@@ -100,21 +101,6 @@ def write_manifest(
     return out
 
 
-def _read_bounded(path: Path, limit: int, what: str) -> bytes:
-    try:
-        size = path.stat().st_size
-    except FileNotFoundError:
-        raise PolicyError(f"{path}: {what} not found") from None
-    except OSError as e:
-        raise PolicyError(f"{path}: {what} cannot be read: {e}") from None
-    if size > limit:
-        raise PolicyError(f"{path}: {what} too large: {size} bytes, limit {limit}")
-    try:
-        return path.read_bytes()
-    except OSError as e:
-        raise PolicyError(f"{path}: {what} cannot be read: {e}") from None
-
-
 def _load_manifest(path: Path, manifest: str | os.PathLike[str] | Mapping[str, Any] | None,
                    allow_no_manifest: bool) -> dict[str, Any] | None:
     if isinstance(manifest, Mapping):
@@ -128,7 +114,7 @@ def _load_manifest(path: Path, manifest: str | os.PathLike[str] | Mapping[str, A
         raise PolicyError(
             f"{path}: manifest missing: expected {mpath} (pass allow_no_manifest=True to override)"
         )
-    raw = _read_bounded(mpath, MAX_MANIFEST_BYTES, "manifest")
+    raw = read_bounded(mpath, MAX_MANIFEST_BYTES, "manifest", PolicyError)
     try:
         parsed = json.loads(raw)
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
@@ -268,7 +254,7 @@ class OnnxPolicy:
                 expected_scenario = Scenario.from_name(expected_scenario)
             except ContractError as e:
                 raise PolicyError(f"{self.path}: expected_scenario: {e}") from None
-        data = _read_bounded(self.path, MAX_MODEL_BYTES, "model file")
+        data = read_bounded(self.path, MAX_MODEL_BYTES, "model file", PolicyError)
         self.manifest = _load_manifest(self.path, manifest, allow_no_manifest)
         if self.manifest is not None:
             self.sha256 = _check_integrity(self.path, data, self.manifest)
