@@ -1,8 +1,9 @@
 """Expected vehicle parameters (``firmware_params/kfrl.params``) and the check against a vehicle.
 
 File format: QGroundControl's ``.params`` (``# Vehicle-Id Component-Id Name Value Type`` header,
-tab- or space-separated rows, type 6 = INT32, 9 = REAL32). ``sitl/params.py`` has its own parser;
-``onboard`` imports nothing from ``sitl`` by rule, so the ~30 lines are duplicated on purpose.
+tab- or space-separated rows, type 6 = INT32, 9 = REAL32; QGC writes some INT32 values as
+"5.000000", read as the integer). This is the one parser: the mock (``sitl/params.py``) reads the
+same files through it and adds the MAVLink wire encoding.
 
 Comparison. MAVSDK hands INT32 parameters back as Python ints and REAL32 as floats that went
 through float32, so a REAL32 is compared with a relative tolerance of float32 round-off (a
@@ -16,6 +17,8 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+
+from onboard.textio import read_bounded_text
 
 PARAM_TYPE_INT32 = 6
 PARAM_TYPE_REAL32 = 9
@@ -55,54 +58,65 @@ def default_params_path() -> Path:
 
 
 def parse_params(text: str, source: str = "<memory>") -> dict[str, ExpectedParam]:
+    """Parameters of a ``.params`` text, in file order. Errors name ``source:line``."""
     out: dict[str, ExpectedParam] = {}
     for lineno, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
-        cols = line.split()
-        where = f"{source}:{lineno}"
-        if len(cols) != 5:
-            raise ParamsError(
-                f"{where}: expected 5 columns (vid cid name value type), got {len(cols)}"
-            )
-        _, _, name, value_s, type_s = cols
-        if not name.isascii() or len(name) > MAX_PARAM_NAME_CHARS:
-            raise ParamsError(f"{where}: name {name!r}: must be ASCII, at most 16 characters")
-        try:
-            ptype = int(type_s)
-        except ValueError:
-            raise ParamsError(f"{where}: {name}: type {type_s!r} is not an integer") from None
-        if ptype not in (PARAM_TYPE_INT32, PARAM_TYPE_REAL32):
-            raise ParamsError(f"{where}: {name}: type {ptype} not one of 6 (INT32), 9 (REAL32)")
-        try:
-            value: float | int = int(value_s) if ptype == PARAM_TYPE_INT32 else float(value_s)
-        except ValueError:
-            value = math.nan
-        # The vehicle stores INT32 / float32: a value outside their range is not a value it can
-        # hold, so comparing against it would report a difference that no setting could fix.
-        if not math.isfinite(value) or (
-                ptype == PARAM_TYPE_INT32 and not INT32_MIN <= value <= INT32_MAX) or (
-                ptype == PARAM_TYPE_REAL32 and abs(value) > REAL32_MAX):
-            raise ParamsError(f"{where}: {name}: value {value_s!r} does not fit type {ptype}")
-        if name in out:
-            raise ParamsError(f"{where}: {name}: listed twice")
-        out[name] = ExpectedParam(name, value, ptype)
+        param = _parse_line(line, f"{source}:{lineno}")
+        if param.name in out:
+            raise ParamsError(f"{source}:{lineno}: {param.name}: duplicate parameter, listed twice")
+        out[param.name] = param
     return out
+
+
+def _parse_line(line: str, where: str) -> ExpectedParam:
+    cols = line.split()
+    if len(cols) != 5:
+        raise ParamsError(f"{where}: expected 5 columns (5 fields: Vehicle-Id Component-Id Name "
+                          f"Value Type), got {len(cols)}")
+    _, _, name, value_s, type_s = cols
+    if not name.isascii() or len(name) > MAX_PARAM_NAME_CHARS:
+        raise ParamsError(f"{where}: name {name!r}: must be ASCII, at most 16 characters")
+    try:
+        ptype = int(type_s)
+    except ValueError:
+        raise ParamsError(f"{where}: {name}: type {type_s!r} is not an integer") from None
+    if ptype not in (PARAM_TYPE_INT32, PARAM_TYPE_REAL32):
+        raise ParamsError(f"{where}: {name}: type {ptype} not one of 6 (INT32), 9 (REAL32)")
+    value = _number(value_s, ptype, f"{where}: {name}")
+    # The vehicle stores INT32 / float32: a value outside their range is not a value it can
+    # hold, so comparing against it would report a difference that no setting could fix.
+    if not math.isfinite(value) or (
+            ptype == PARAM_TYPE_INT32 and not INT32_MIN <= value <= INT32_MAX) or (
+            ptype == PARAM_TYPE_REAL32 and abs(value) > REAL32_MAX):
+        raise ParamsError(f"{where}: {name}: value {value_s!r} does not fit type {ptype}")
+    return ExpectedParam(name, value, ptype)
+
+
+def _number(value_s: str, ptype: int, where: str) -> float | int:
+    """The file's number as the type's Python type. QGroundControl writes some INT32 values as
+    an integral float ("5.000000"): that is the integer."""
+    try:
+        return int(value_s) if ptype == PARAM_TYPE_INT32 else float(value_s)
+    except ValueError:
+        pass
+    try:
+        f = float(value_s)
+    except ValueError:
+        raise ParamsError(f"{where}: value {value_s!r} is not a number") from None
+    if ptype == PARAM_TYPE_INT32 and f.is_integer():
+        return int(f)
+    if ptype == PARAM_TYPE_INT32 and math.isfinite(f):
+        raise ParamsError(f"{where}: INT32 parameter needs an integer, value {value_s!r} does "
+                          f"not fit type 6")
+    return f  # nan / inf: refused by the range check with the value as written
 
 
 def load_params(path: str | Path | None = None) -> dict[str, ExpectedParam]:
     p = default_params_path() if path is None else Path(path)
-    try:
-        size = p.stat().st_size
-    except OSError as e:
-        raise ParamsError(f"{p}: cannot read parameter file: {e.strerror}") from e
-    if size > MAX_PARAMS_FILE_BYTES:
-        raise ParamsError(f"{p}: {size} bytes, more than {MAX_PARAMS_FILE_BYTES}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as e:
-        raise ParamsError(f"{p}: not UTF-8 text: {e}") from e
+    text = read_bounded_text(p, MAX_PARAMS_FILE_BYTES, "parameter file", ParamsError)
     return parse_params(text, str(p))
 
 

@@ -12,7 +12,9 @@ Wire quirk (PX4 and MAVSDK rely on it): an INT32 parameter travels *bytewise* in
 ``param_value`` field of PARAM_VALUE / PARAM_SET, i.e. ``struct.pack('<i', v)`` reinterpreted as
 ``<f``; it is not converted to a float number. ``encode_value`` / ``decode_value`` do that.
 
-The onboard daemon has its own parser on purpose (``onboard`` imports nothing from ``sitl``).
+Parsing is ``onboard.params``' (one parser, so the mock serves exactly the values the daemon
+checks against); this module adds the wire side: values rounded to what the wire carries, and
+the INT32 bytewise encoding.
 """
 
 from __future__ import annotations
@@ -21,23 +23,29 @@ import math
 import struct
 from pathlib import Path
 
-PARAM_TYPE_INT32 = 6
-PARAM_TYPE_REAL32 = 9
+from onboard import params as onboard_params
+from onboard.params import (
+    INT32_MAX,
+    INT32_MIN,
+    MAX_PARAM_NAME_CHARS,
+    MAX_PARAMS_FILE_BYTES,
+    PARAM_TYPE_INT32,
+    PARAM_TYPE_REAL32,
+    ExpectedParam,
+    ParamsError,
+    default_params_path,
+)
+
+__all__ = [
+    "INT32_MAX", "INT32_MIN", "MAX_PARAMS_FILE_BYTES", "MAX_PARAM_NAME_CHARS", "PARAM_TYPES",
+    "PARAM_TYPE_INT32", "PARAM_TYPE_REAL32", "ParamValue", "ParamsError", "check_value",
+    "decode_value", "default_params_path", "encode_value", "load_params", "parse_params",
+    "values",
+]
+
 PARAM_TYPES = (PARAM_TYPE_INT32, PARAM_TYPE_REAL32)
-MAX_PARAM_NAME_CHARS = 16  # MAVLink's param_id field
-MAX_PARAMS_FILE_BYTES = 1024 * 1024
-INT32_MIN, INT32_MAX = -(2**31), 2**31 - 1
 
 ParamValue = tuple[float | int, int]
-
-
-class ParamsError(ValueError):
-    """A ``.params`` file or a value breaks the format; the message names the line or field."""
-
-
-def default_params_path() -> Path:
-    """``firmware_params/kfrl.params`` of the source tree this package lives in."""
-    return Path(__file__).resolve().parent.parent / "firmware_params" / "kfrl.params"
 
 
 def check_value(name: str, value: float | int, param_type: int) -> float | int:
@@ -58,61 +66,20 @@ def check_value(name: str, value: float | int, param_type: int) -> float | int:
     raise ParamsError(f"{name}: type {param_type} not one of {PARAM_TYPES} (6 INT32, 9 REAL32)")
 
 
-def _parse_line(line: str, lineno: int, where: str) -> tuple[str, ParamValue]:
-    fields = line.split("\t") if "\t" in line else line.split()
-    fields = [f.strip() for f in fields if f.strip()]
-    if len(fields) != 5:
-        raise ParamsError(
-            f"{where}:{lineno}: expected 5 fields (Vehicle-Id Component-Id Name Value Type), "
-            f"got {len(fields)}"
-        )
-    _sys, _comp, name, raw_value, raw_type = fields
-    if not name or len(name) > MAX_PARAM_NAME_CHARS or not name.isascii():
-        raise ParamsError(f"{where}:{lineno}: name {name!r} must be 1..16 ASCII characters")
-    try:
-        param_type = int(raw_type)
-    except ValueError:
-        raise ParamsError(f"{where}:{lineno}: {name}: type {raw_type!r} is not an integer") from None
-    try:
-        number: float | int = int(raw_value) if param_type == PARAM_TYPE_INT32 else float(raw_value)
-    except ValueError:
-        try:  # QGC writes "5.000000" for some INT32s: accept an integral float
-            number = float(raw_value)
-        except ValueError:
-            raise ParamsError(f"{where}:{lineno}: {name}: value {raw_value!r} is not a number") from None
-    try:
-        return name, (check_value(name, number, param_type), param_type)
-    except ParamsError as e:
-        raise ParamsError(f"{where}:{lineno}: {e}") from None
+def _served(parsed: dict[str, ExpectedParam]) -> dict[str, ParamValue]:
+    return {name: (check_value(name, p.value, p.param_type), p.param_type)
+            for name, p in parsed.items()}
 
 
 def parse_params(text: str, where: str = "<memory>") -> dict[str, ParamValue]:
-    """Parameters of a ``.params`` text, in file order: name -> (value, MAV_PARAM_TYPE)."""
-    out: dict[str, ParamValue] = {}
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if not line.strip() or line.lstrip().startswith("#"):
-            continue
-        name, value = _parse_line(line, lineno, where)
-        if name in out:
-            raise ParamsError(f"{where}:{lineno}: {name}: duplicate parameter")
-        out[name] = value
-    return out
+    """Parameters of a ``.params`` text, in file order: name -> (value as the wire carries it,
+    MAV_PARAM_TYPE)."""
+    return _served(onboard_params.parse_params(text, where))
 
 
 def load_params(path: str | Path | None = None) -> dict[str, ParamValue]:
     """Read a QGroundControl ``.params`` file (default: ``firmware_params/kfrl.params``)."""
-    p = Path(path) if path is not None else default_params_path()
-    try:
-        size = p.stat().st_size
-    except OSError as e:
-        raise ParamsError(f"{p}: cannot read parameter file: {e.strerror}") from None
-    if size > MAX_PARAMS_FILE_BYTES:
-        raise ParamsError(f"{p}: {size} bytes, limit {MAX_PARAMS_FILE_BYTES}")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError:
-        raise ParamsError(f"{p}: not UTF-8 text") from None
-    return parse_params(text, str(p))
+    return _served(onboard_params.load_params(path))
 
 
 def values(params: dict[str, ParamValue]) -> dict[str, float]:

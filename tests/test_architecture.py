@@ -16,7 +16,8 @@ OURS = ("onboard", "sitl", "training")
 # Which of our modules each package may import (a prefix match on the dotted name).
 ALLOWED_OURS = {
     "onboard": ("onboard",),
-    "sitl": ("sitl", "onboard.course", "onboard.contract"),
+    # onboard.params: the one .params parser (the mock serves what the daemon checks against)
+    "sitl": ("sitl", "onboard.course", "onboard.contract", "onboard.params"),
     "training": (
         "training",
         "onboard.contract",

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from onboard.params import (
     PARAM_TYPE_INT32,
     ParamsError,
     compare,
+    default_params_path,
     load_params,
     parse_params,
     velocity_limits,
@@ -83,3 +86,35 @@ def test_the_type_limits_themselves_are_accepted() -> None:
     p = parse_params("1 1 A 2147483647 6\n1 1 B -2147483648 6\n1 1 C 3.4028234e38 9\n")
     assert p["A"].value == 2**31 - 1 and p["B"].value == -(2**31)
     assert p["C"].value == pytest.approx(3.4028234e38)
+
+
+def test_one_file_parses_the_same_for_the_daemon_and_the_mock(tmp_path: Path) -> None:
+    from sitl import params as px
+
+    text = ("# Vehicle-Id\tComponent-Id\tName\tValue\tType\n"
+            "1\t1\tCOM_OF_LOSS_T\t0.700000000000000000\t9\n"
+            "1 1 COM_OBL_RC_ACT 5.000000 6\n"  # QGC's integral float for an INT32
+            "1\t1\tMPC_XY_VEL_MAX\t-3.4028234e38\t9\n"
+            "1\t1\tNAV_DLL_ACT\t-2147483648\t6\n")
+    path = tmp_path / "x.params"
+    path.write_text(text)
+    for source in (path, default_params_path()):
+        daemon, mock = load_params(source), px.load_params(source)
+        assert list(mock) == list(daemon)
+        for name, p in daemon.items():
+            value, ptype = mock[name]
+            assert ptype == p.param_type
+            assert type(value) is type(p.value)
+            # the mock serves the float32 the wire carries; the daemon compares with that
+            # tolerance, so what the mock serves is never a difference
+            assert compare({name: p}, {name: value}) == []
+    assert load_params(path)["COM_OBL_RC_ACT"].value == px.load_params(path)["COM_OBL_RC_ACT"][0]
+    assert px.load_params(path)["COM_OBL_RC_ACT"][0] == 5
+    # and one refusal, one message, for both
+    bad = tmp_path / "bad.params"
+    bad.write_text("1\t1\tFOO\t1.5\t6\n")
+    with pytest.raises(ParamsError) as daemon_err:
+        load_params(bad)
+    with pytest.raises(px.ParamsError) as mock_err:
+        px.load_params(bad)
+    assert str(daemon_err.value) == str(mock_err.value)
