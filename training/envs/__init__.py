@@ -11,7 +11,14 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 from onboard.contract import MAX_EPISODE_STEPS
-from training.envs.core import FOV_NEAR_FIELD_M, EnvConfig, GatesCore, make_config
+from training.envs.core import (
+    ENV_OPTIONS,
+    FOV_NEAR_FIELD_M,
+    EnvConfig,
+    GatesCore,
+    env_kwargs,
+    make_config,
+)
 from training.envs.gates_env import GatesEnv
 from training.envs.vec_env import GatesVecEnv
 
@@ -28,10 +35,12 @@ for _dims, _id in ENV_IDS.items():
 
 __all__ = [
     "ENV_IDS",
+    "ENV_OPTIONS",
     "FOV_NEAR_FIELD_M",
     "EnvConfig",
     "GatesCore",
     "GatesEnv",
     "GatesVecEnv",
+    "env_kwargs",
     "make_config",
 ]

@@ -21,17 +21,18 @@ World rules (shared/spec/KFRL.md sections 1-3, with this project's choices):
 
 Randomness. Each copy owns one ``np.random.Generator``. At reset it draws, in this order, the gate
 swing (``sitl.world.sample_gates``), the start (``sample_starts``) and the vehicle randomisation
-(``VehicleBatch.reset``). Detection noise is drawn in blocks of ``NOISE_BLOCK_STEPS`` steps per
+(``VehicleBatch.reset``). Detection noise is drawn in blocks of ``sensing.NOISE_BLOCK_STEPS`` steps per
 copy (refilled when used up, discarded at reset), so a step gathers its noise with one fancy index
-over all copies instead of N generator calls.
+over all copies instead of N generator calls (``sensing.NoiseBlocks``).
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
@@ -48,6 +49,7 @@ from onboard.course import Course, load_course
 from onboard.estimator import BatchedTracker, TrackerConfig
 from onboard.pendulum_batched import BatchedPendulumEKF
 from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates, sample_starts
+from training.envs.sensing import NoiseBlocks, RawDetections
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +59,6 @@ logger = logging.getLogger(__name__)
 FOV_NEAR_FIELD_M = 1.0
 COLLISION_REWARD = -30.0
 SUCCESS_REWARD = 30.0
-NOISE_BLOCK_STEPS = 256
 
 OBSERVATIONS = ("kf", "truth", "raw")
 DYNAMICS = ("kinematic", "px4")
@@ -90,9 +91,8 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         if self.tracker_kind not in TRACKER_KINDS:
-            raise ValueError(
-                f"tracker_kind: must be one of {TRACKER_KINDS}, got {self.tracker_kind!r}"
-            )
+            raise ValueError(f"tracker_kind: must be one of {TRACKER_KINDS}, "
+                             f"got {self.tracker_kind!r}")
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"observation: must be one of {OBSERVATIONS}, got {self.observation!r}")
         if self.dynamics not in DYNAMICS:
@@ -122,45 +122,53 @@ class EnvConfig:
             )
 
 
-def make_config(
-    dims: str = "3d",
-    gates: str = "dynamic",
-    start: str = "random",
-    actions: str | None = None,
-    observation: str = "kf",
-    course: Course | str | Path | None = None,
-    dynamics: str = "px4",
-    randomise: bool = True,
-    detection_noise_m: float | None = None,
-    detection_noise_per_m: float | None = None,
-    detection_dropout: float | None = None,
-    omega_rad_s: float | None = None,
-    max_episode_steps: int = MAX_EPISODE_STEPS,
-    tracker: TrackerConfig | None = None,
-    tracker_kind: str = "cv",
-) -> EnvConfig:
-    """Resolve the env keyword options: ``actions=None`` is discrete in 2D and continuous in 3D
-    (the thesis), ``course`` a path or ``None`` (bundled default), noise defaults from the course."""
-    if actions is None:
-        actions = "discrete" if dims == "2d" else "continuous"
-    scenario = Scenario(dims=dims, gates=gates, start=start, actions=actions)  # type: ignore[arg-type]
+#: The scenario's keyword options; the dims usually come from the env id (``kfrl/Gates3D-v0``).
+SCENARIO_OPTIONS = ("dims", "gates", "start", "actions")
+_SCENARIO_DEFAULTS = {"dims": "3d", "gates": "dynamic", "start": "random", "actions": None}
+#: Every env keyword option: the scenario's, then ``EnvConfig``'s own fields. ``GatesEnv``,
+#: ``GatesVecEnv``, a run's ``env_kwargs`` and the exporter all take exactly these.
+ENV_OPTIONS: tuple[str, ...] = SCENARIO_OPTIONS + tuple(
+    f.name for f in fields(EnvConfig) if f.name != "scenario"
+)
+#: Options whose ``None`` means "the course's value".
+_COURSE_DEFAULTS = ("detection_noise_m", "detection_noise_per_m", "detection_dropout")
+
+
+def check_options(options: Mapping[str, Any]) -> None:
+    """``TypeError`` naming any option that is not one of ``ENV_OPTIONS``."""
+    unknown = sorted(set(options) - set(ENV_OPTIONS))
+    if unknown:
+        raise TypeError(f"unknown env option(s) {', '.join(unknown)}; the options are "
+                        f"{', '.join(ENV_OPTIONS)}")
+
+
+def make_config(**options: Any) -> EnvConfig:
+    """Resolve the env keyword options (``ENV_OPTIONS``): ``actions=None`` is discrete in 2D and
+    continuous in 3D (the thesis), ``course`` a path or ``None`` (bundled default), the
+    detection noise ``None`` the course's; the rest are ``EnvConfig``'s fields and defaults."""
+    check_options(options)
+    sc = {k: options.pop(k, d) for k, d in _SCENARIO_DEFAULTS.items()}
+    if sc["actions"] is None:
+        sc["actions"] = "discrete" if sc["dims"] == "2d" else "continuous"
+    course = options.pop("course", None)
     c = course if isinstance(course, Course) else load_course(course)
-    return EnvConfig(
-        scenario=scenario,
-        course=c,
-        observation=observation,
-        dynamics=dynamics,
-        randomise=bool(randomise),
-        detection_noise_m=c.detection_noise_m if detection_noise_m is None else detection_noise_m,
-        detection_noise_per_m=(
-            c.detection_noise_per_m if detection_noise_per_m is None else detection_noise_per_m
-        ),
-        detection_dropout=c.detection_dropout if detection_dropout is None else detection_dropout,
-        omega_rad_s=omega_rad_s,
-        max_episode_steps=max_episode_steps,
-        tracker=tracker,
-        tracker_kind=tracker_kind,
-    )
+    for name in _COURSE_DEFAULTS:
+        if options.get(name) is None:
+            options[name] = getattr(c, name)
+    if "randomise" in options:
+        options["randomise"] = bool(options["randomise"])
+    return EnvConfig(scenario=Scenario(**sc), course=c, **options)
+
+
+def env_kwargs(scenario: Scenario, **options: Any) -> dict[str, Any]:
+    """The keyword options of ``scenario``'s world with ``options`` on top, as a run's
+    config.json records them: gates, start, the options, and the actions in 2D only (3D is
+    continuous only). The dims are the env id's (``kfrl/Gates{2,3}D-v0``)."""
+    check_options(options)
+    kw: dict[str, Any] = {"gates": scenario.gates, "start": scenario.start, **options}
+    if scenario.dims == "2d":
+        kw["actions"] = scenario.actions
+    return kw
 
 
 def uses_pendulum_ekf(cfg: EnvConfig) -> bool:
@@ -208,23 +216,11 @@ class GatesCore:
         self.scenario = sc
         self.is_2d = sc.dims == "2d"
         self.n_gates = g = len(course.gates)
-        self.vehicle = VehicleBatch(
-            n,
-            DT_S,
-            cfg.dynamics,
-            randomisation=Randomisation() if cfg.randomise else None,
-        )
+        self.vehicle = VehicleBatch(n, DT_S, cfg.dynamics,
+                                    randomisation=Randomisation() if cfg.randomise else None)
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(n)]
         self.gates: GateMotions = sample_gates(course, np.random.default_rng(0), n, dynamic=False)
-        # One gate per row, as views: GateMotions.assign writes in place, so they stay current.
-        gm = self.gates
-        self._flat_gates = GateMotions(
-            gm.pivot_m.reshape(n * g, 1, 3),
-            gm.rod_length_m.reshape(n * g, 1),
-            gm.amplitude_rad.reshape(n * g, 1),
-            gm.omega_rad_s.reshape(n * g, 1),
-            gm.phase_rad.reshape(n * g, 1),
-        )
+        self._flat_gates = _one_gate_per_row(self.gates)
         self.t_s = np.zeros(n)
         self.steps = np.zeros(n, dtype=np.int64)
         self.target = np.zeros(n, dtype=np.int64)
@@ -239,10 +235,7 @@ class GatesCore:
         self.rel_vel_m_s = np.zeros((n, g, 3))
         self._dist_true_m = np.zeros((n, g))  # |rel_true_m|, from the last frame
         self._in_view = np.zeros((n, g), dtype=bool)  # true centre inside the FOV and range
-        # Noise blocks: standard normals (B, G, 3) and uniforms (B, G) per copy.
-        self._noise = np.zeros((n, NOISE_BLOCK_STEPS, g, 3))
-        self._uniform = np.zeros((n, NOISE_BLOCK_STEPS, g))
-        self._ptr = np.full(n, NOISE_BLOCK_STEPS, dtype=np.int64)
+        self._noise = NoiseBlocks(n, g)
         self._arange = np.arange(n)
         self.tracker: BatchedTracker | BatchedPendulumEKF
         if uses_pendulum_ekf(cfg):
@@ -251,11 +244,7 @@ class GatesCore:
             self.tracker = BatchedPendulumEKF(pivots, tracker_config(cfg))
         else:
             self.tracker = BatchedTracker(n * g, tracker_config(cfg))
-        # "raw": the latest and the previous detection (world frame) with their times.
-        self._det_last = np.full((n, g, 3), math.nan)
-        self._det_prev = np.full((n, g, 3), math.nan)
-        self._det_last_t = np.full((n, g), math.nan)
-        self._det_prev_t = np.full((n, g), math.nan)
+        self._raw = RawDetections(n, g)  # what the "raw" observation reads
         # Truth-free fallback before a gate's first detection: its nominal (static) centre.
         mid_rod = np.array([sum(gt.rod_length_m) / 2 for gt in course.gates])
         self.nominal_m = np.array([gt.pivot_m for gt in course.gates], dtype=np.float64)
@@ -321,7 +310,7 @@ class GatesCore:
             one[i] = True
             self.gates.assign(one, gm)
             self.vehicle.reset(one, start, rng if cfg.randomise else None)
-        self._ptr[mask] = NOISE_BLOCK_STEPS  # discard: the next frame draws a fresh block
+        self._noise.discard(mask)
         self.t_s[mask] = 0.0
         self.steps[mask] = 0
         self.target[mask] = 0
@@ -330,8 +319,7 @@ class GatesCore:
         self.collision[mask] = COLLISION_NONE
         self.miss_m[mask] = math.nan
         self.tracker.reset(np.repeat(mask, self.n_gates))
-        for arr in (self._det_last, self._det_prev, self._det_last_t, self._det_prev_t):
-            arr[mask] = math.nan
+        self._raw.reset(mask)
         self._refresh_truth(mask)
         # The first frame: the gate is in view at the start, so the track starts right away.
         self._sense(mask, predict=False)
@@ -414,21 +402,6 @@ class GatesCore:
         code[candidates & outside] = COLLISION_WORLD_BOX
         return code
 
-    def _draw_noise(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """One frame of noise for every copy; only copies in ``mask`` consume it."""
-        empty = mask & (self._ptr >= NOISE_BLOCK_STEPS)
-        g = self.n_gates
-        for i in np.flatnonzero(empty):
-            rng = self.rngs[i]
-            self._noise[i] = rng.standard_normal((NOISE_BLOCK_STEPS, g, 3))
-            self._uniform[i] = rng.random((NOISE_BLOCK_STEPS, g))
-            self._ptr[i] = 0
-        ptr = np.minimum(self._ptr, NOISE_BLOCK_STEPS - 1)
-        eps = self._noise[self._arange, ptr]
-        u = self._uniform[self._arange, ptr]
-        self._ptr += mask
-        return eps, u
-
     def _sense(self, mask: np.ndarray, predict: bool) -> None:
         """Simulated detections for the copies in ``mask``, the tracker, and the predictions."""
         cfg = self.cfg
@@ -437,7 +410,7 @@ class GatesCore:
         dist = np.sqrt((rel * rel).sum(axis=2))
         in_view = self._in_fov(rel, dist)
         self._dist_true_m, self._in_view = dist, in_view
-        eps, u = self._draw_noise(mask)
+        eps, u = self._noise.draw(mask, self.rngs)
         detected = in_view & (u >= cfg.detection_dropout) & mask[:, None]
         sigma = cfg.detection_noise_m + cfg.detection_noise_per_m * dist
         z = self.centres_m + sigma[..., None] * eps
@@ -496,20 +469,25 @@ class GatesCore:
     def _predict_raw(self, mask: np.ndarray, z: np.ndarray, detected: np.ndarray) -> None:
         """No prediction: the latest raw detection relative to the drone now, and a velocity by
         finite difference of the last two detections (zero until there are two)."""
-        t = np.broadcast_to(self.t_s[:, None], detected.shape)
-        self._det_prev[detected] = self._det_last[detected]
-        self._det_prev_t[detected] = self._det_last_t[detected]
-        self._det_last[detected] = z[detected]
-        self._det_last_t[detected] = t[detected]
-        pos = self.vehicle.pos_m
-        rel_pos = self._det_last - pos[:, None, :]
-        dt = self._det_last_t - self._det_prev_t
-        have_two = np.isfinite(dt) & (dt > 0.0)
-        gate_vel = np.zeros_like(rel_pos)
-        gate_vel[have_two] = (self._det_last - self._det_prev)[have_two] / dt[have_two, None]
-        rel_vel = gate_vel - self.vehicle.vel_m_s[:, None, :]
-        self._fallback(rel_pos, rel_vel, np.isfinite(self._det_last_t))
+        raw = self._raw
+        raw.record(z, detected, self.t_s)
+        rel_pos = raw.last_m - self.vehicle.pos_m[:, None, :]
+        rel_vel = raw.gate_velocity_m_s() - self.vehicle.vel_m_s[:, None, :]
+        self._fallback(rel_pos, rel_vel, raw.seen())
         self._store(mask, rel_pos, rel_vel)
+
+
+def _one_gate_per_row(gm: GateMotions) -> GateMotions:
+    """(N, G) gates as (N * G, 1), as views: ``GateMotions.assign`` writes in place, so the rows
+    stay current."""
+    m = gm.rod_length_m.size
+    return GateMotions(
+        gm.pivot_m.reshape(m, 1, 3),
+        gm.rod_length_m.reshape(m, 1),
+        gm.amplitude_rad.reshape(m, 1),
+        gm.omega_rad_s.reshape(m, 1),
+        gm.phase_rad.reshape(m, 1),
+    )
 
 
 def _segment_origin_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -2,15 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from onboard.course import Course
-from onboard.estimator import TrackerConfig
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore, make_config
 from training.envs.render import render_world
 
@@ -99,42 +96,15 @@ class GatesEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
 
-    def __init__(
-        self,
-        dims: str = "3d",
-        gates: str = "dynamic",
-        start: str = "random",
-        actions: str | None = None,
-        observation: str = "kf",
-        course: Course | str | Path | None = None,
-        dynamics: str = "px4",
-        randomise: bool = True,
-        detection_noise_m: float | None = None,
-        detection_noise_per_m: float | None = None,
-        detection_dropout: float | None = None,
-        omega_rad_s: float | None = None,
-        tracker: TrackerConfig | None = None,
-        tracker_kind: str = "cv",
-        render_mode: str | None = None,
-    ) -> None:
+    def __init__(self, render_mode: str | None = None, **options: Any) -> None:
+        """``options``: the env keyword options (``training.envs.core.ENV_OPTIONS``, listed
+        above) but ``max_episode_steps``, which is the registry's ``TimeLimit``."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")
-        self.config = make_config(
-            dims=dims,
-            gates=gates,
-            start=start,
-            actions=actions,
-            observation=observation,
-            course=course,
-            dynamics=dynamics,
-            randomise=randomise,
-            detection_noise_m=detection_noise_m,
-            detection_noise_per_m=detection_noise_per_m,
-            detection_dropout=detection_dropout,
-            omega_rad_s=omega_rad_s,
-            tracker=tracker,
-            tracker_kind=tracker_kind,
-        )
+        if "max_episode_steps" in options:
+            raise TypeError("max_episode_steps: the time limit is gym.make's (TimeLimit), not an "
+                            "env option")
+        self.config = make_config(**options)
         self.scenario = self.config.scenario
         self.render_mode = render_mode
         self.observation_space = observation_space(self.config)

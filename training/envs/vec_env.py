@@ -27,10 +27,9 @@ class GatesVecEnv(VecEnv):
     def __init__(
         self, num_envs: int, max_episode_steps: int = MAX_EPISODE_STEPS, **env_options: Any
     ) -> None:
-        """``env_options``: exactly ``GatesEnv``'s keyword options (``dims``, ``gates``,
-        ``start``, ``actions``, ``observation``, ``course``, ``dynamics``, ``randomise``, the
-        detection noise, ``omega_rad_s``, ``tracker``, ``tracker_kind``), resolved by the same
-        ``make_config``, so one option list serves both; an unknown option is a ``TypeError``."""
+        """``env_options``: the env keyword options (``training.envs.core.ENV_OPTIONS``, the
+        same as ``GatesEnv``'s), resolved by the same ``make_config``, so one option list serves
+        both; an unknown option is a ``TypeError``."""
         self.config = make_config(**env_options, max_episode_steps=max_episode_steps)
         self.scenario = self.config.scenario
         self.render_mode = None
