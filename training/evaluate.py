@@ -108,7 +108,7 @@ def onnx_actor(path: Path, scenario: Scenario | None = None) -> tuple[Actor, Sce
 
 
 def sb3_actor(run_dir: Path, conf: dict[str, Any]) -> Actor:
-    from training.train import algo_class
+    from training.algos.registry import algo_class
 
     zip_path = run_dir / "model.zip"
     if not zip_path.is_file():
@@ -129,6 +129,8 @@ def sb3_actor(run_dir: Path, conf: dict[str, Any]) -> Actor:
 
 
 def load_target(cfg: EvalConfig) -> Target:
+    from training import envs
+
     src = Path(cfg.source)
     if src.is_dir():
         conf_path = src / "config.json"
@@ -147,11 +149,9 @@ def load_target(cfg: EvalConfig) -> Target:
     elif src.is_file() and src.suffix == ".onnx":
         actor, sc = onnx_actor(src)
         # The env's tracker is the one the model says it was trained with, as onboard.
-        env_kwargs = {"gates": sc.gates, "start": sc.start, "observation": "kf",
-                      "dynamics": "px4", "randomise": cfg.randomise,
-                      "tracker_kind": getattr(actor, "tracker_kind", "cv")}
-        if sc.dims == "2d":
-            env_kwargs["actions"] = sc.actions
+        env_kwargs = envs.env_kwargs(sc, observation="kf", dynamics="px4",
+                                     randomise=cfg.randomise,
+                                     tracker_kind=getattr(actor, "tracker_kind", "cv"))
         target = Target(actor, sc, env_kwargs, "onnx", src, None, None)
     else:
         raise EvalError(f"source: {src} is neither a run directory nor an .onnx file")

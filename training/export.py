@@ -12,13 +12,19 @@ the daemon needs, so ``onboard.policy`` never has to know about SB3:
   for a discrete PPO the argmax of the logits.
 - DQN family (incl. ``training.algos`` D3QN/PERDQN): ``q_values`` and their argmax ``action``
   (int64 ``[1]``).
+
+Which of these an algorithm gets is its registry entry's export head (``training.algos.registry``;
+the graphs are in ``training.export_graph``).
 - A run trained under ``VecNormalize`` has its observation normalisation (mean, var, epsilon,
   clip) folded in front of the network.
 
 The contract (``onboard.contract.metadata``), algorithm, tracker settings, run id and exporter
 version go into ``metadata_props``; the manifest (``onboard.policy.write_manifest``) adds the
 sha256, size and the parity results. Parity: torch vs onnxruntime on uniform random observations
-and on observations from the real environment; a mismatch deletes the output and exits 1.
+and on observations from the run's environment; a mismatch deletes the output and exits 1, and
+so does (with exit 2) an environment that cannot be built: an export is never reported ok on
+random observations alone (``--n-env-obs 0`` skips that part on purpose, and the manifest says
+so).
 
 Exit codes: 0 exported, 1 parity mismatch, 2 bad input (missing files, unknown algorithm, ...).
 """
@@ -28,7 +34,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
-import importlib
 import io
 import json
 import logging
@@ -41,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import onnx
 import torch
@@ -49,29 +55,22 @@ from torch import nn
 from onboard import contract
 from onboard.contract import Scenario
 from onboard.policy import (
-    ACTION_NAME,
     INPUT_NAME,
-    Q_VALUES_NAME,
     OnnxPolicy,
     PolicyError,
     build_manifest,
     write_manifest,
 )
+from training import envs
+from training.algos.registry import ALGO_SPECS, spec
+from training.export_graph import ExportError, ObsStats, build_module
 
 log = logging.getLogger(__name__)
 
 EXPORTER_VERSION = "kfrl-export/1"
 OPSET = 17
 
-ALGOS_CONTINUOUS_ACTOR = ("sac", "td3", "ddpg")
-ALGOS_ON_POLICY = ("ppo",)
-ALGOS_Q = ("dqn", "d3qn", "perdqn", "ddqn", "dueling_dqn")
-#: kfrl-train's algorithm names -> training.algos class names (lower case)
-_ALGO_ALIASES = {"per": "perdqn", "per_dqn": "perdqn", "per-dqn": "perdqn"}
-
-
-class ExportError(RuntimeError):
-    """The export cannot proceed (bad input); the CLI exits 2 with this message."""
+__all__ = ["ExportError", "ParityError", "export", "main"]
 
 
 class ParityError(RuntimeError):
@@ -100,7 +99,7 @@ class ExportConfig:
     dynamic_batch: bool = False
     #: uniform random observations in the observation Box for the parity check
     n_random_obs: int = 10_000
-    #: observations from ``kfrl/Gates*-v0`` for the parity check (skipped if the env is missing)
+    #: observations from the run's ``kfrl/Gates*-v0`` for the parity check (0: skip that part)
     n_env_obs: int = 1_000
     #: continuous outputs / Q-values: max |torch - onnxruntime| allowed
     atol: float = 1e-5
@@ -129,51 +128,29 @@ def _zip_policy_module(model_zip: Path) -> str:
 
 
 def infer_algo(model_zip: Path) -> str:
-    """``stable_baselines3.sac.policies`` -> ``sac``; custom DQN subclasses give ``dqn``."""
+    """``stable_baselines3.sac.policies`` -> ``sac``: the registry's SB3 algorithm whose package
+    holds the zip's policy class (custom DQN subclasses give ``dqn``)."""
     module = _zip_policy_module(model_zip)
-    for name in (*ALGOS_CONTINUOUS_ACTOR, *ALGOS_ON_POLICY, "dqn"):
-        if f".{name}." in f".{module}.":
+    for name, algo_spec in ALGO_SPECS.items():
+        package = algo_spec.cls.__module__.rpartition(".")[0]  # stable_baselines3.sac
+        if package.startswith("stable_baselines3.") and module.startswith(package + "."):
             return name
     raise ExportError(f"{model_zip}: cannot infer the algorithm from policy module {module!r}; "
                       "pass --algo")
 
 
-def _algo_class(algo: str) -> type:
-    import stable_baselines3 as sb3
-
-    key = algo.lower()
-    key = _ALGO_ALIASES.get(key, key)
-    builtin = {"sac": sb3.SAC, "td3": sb3.TD3, "ddpg": sb3.DDPG, "ppo": sb3.PPO, "dqn": sb3.DQN}
-    if key in builtin:
-        return builtin[key]
-    # The training engineer's own algorithms (D3QN, PERDQN, ...) are DQN subclasses there.
-    try:
-        algos = importlib.import_module("training.algos")
-    except ImportError:
-        algos = None
-    if algos is not None:
-        norm = key.replace("_", "").replace("-", "")
-        for attr in dir(algos):
-            obj = getattr(algos, attr)
-            if isinstance(obj, type) and attr.lower().replace("_", "") == norm:
-                return obj
-    if key in ALGOS_Q:
-        log.warning("algo %r: training.algos has no such class; loading with DQN.load", algo)
-        return sb3.DQN
-    raise ExportError(
-        f"algo: expected one of sac, td3, ddpg, ppo, dqn or a training.algos class, got {algo!r}"
-    )
-
-
 def load_model(model_zip: Path, algo: str) -> Any:
-    cls = _algo_class(algo)
+    try:
+        cls = spec(algo).cls
+    except ValueError as e:
+        raise ExportError(str(e)) from None
     try:
         return cls.load(str(model_zip), device="cpu")
     except Exception as e:  # SB3 raises anything from zipfile to pickle errors
         raise ExportError(f"{model_zip}: cannot load as {cls.__name__}: {e}") from e
 
 
-def load_obs_normalization(path: Path) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+def load_obs_normalization(path: Path) -> ObsStats | None:
     """(mean, var, epsilon, clip) from a saved ``VecNormalize``, or None if it does not
     normalise observations. The pickle comes from our own training run (trusted input)."""
     try:
@@ -266,142 +243,6 @@ def resolve_source(
     )
 
 
-# --------------------------------------------------------------------------- graph
-
-
-class ObsNormalize(nn.Module):
-    """VecNormalize's ``clip((obs - mean) / sqrt(var + eps), -clip, clip)`` as a graph op."""
-
-    def __init__(self, mean: np.ndarray, var: np.ndarray, epsilon: float, clip: float) -> None:
-        super().__init__()
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("std", torch.as_tensor(np.sqrt(var + epsilon), dtype=torch.float32))
-        self.clip = float(clip)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.clamp((obs - self.mean) / self.std, -self.clip, self.clip)
-
-
-class _BoxRescale(nn.Module):
-    """SB3's ``unscale_action``: [-1, 1] -> [low, high]."""
-
-    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
-        super().__init__()
-        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32))
-        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32))
-
-    def forward(self, a: torch.Tensor) -> torch.Tensor:
-        return self.low + 0.5 * (a + 1.0) * (self.high - self.low)
-
-
-class SquashedActorPolicy(nn.Module):
-    """SAC (``tanh(mean)``) or TD3/DDPG (``mu`` ends in tanh), then SB3's rescaling."""
-
-    def __init__(self, model: Any, algo: str) -> None:
-        super().__init__()
-        self.actor = model.policy.actor
-        self.is_sac = algo == "sac"
-        space = model.action_space
-        self.rescale = _BoxRescale(space.low, space.high)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        if self.is_sac:
-            mean, _log_std, _kw = self.actor.get_action_dist_params(obs)
-            a = torch.tanh(mean)
-        else:
-            a = self.actor(obs)
-        return self.rescale(a)
-
-
-class OnPolicyMean(nn.Module):
-    """PPO: the mean action clipped to the Box, or the argmax of the logits if discrete."""
-
-    def __init__(self, model: Any, discrete: bool) -> None:
-        super().__init__()
-        self.policy = model.policy
-        self.discrete = discrete
-        if not discrete:
-            space = model.action_space
-            self.register_buffer("low", torch.as_tensor(space.low, dtype=torch.float32))
-            self.register_buffer("high", torch.as_tensor(space.high, dtype=torch.float32))
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        p = self.policy
-        features = p.extract_features(obs, p.pi_features_extractor)
-        out = p.action_net(p.mlp_extractor.forward_actor(features))
-        if self.discrete:
-            return torch.argmax(out, dim=1)
-        if p.squash_output:
-            out = torch.tanh(out)
-        return torch.maximum(torch.minimum(out, self.high), self.low)
-
-
-class QArgmax(nn.Module):
-    """DQN family: (argmax action int64 [B], Q-values [B, n])."""
-
-    def __init__(self, model: Any) -> None:
-        super().__init__()
-        self.q_net = model.q_net
-
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        q = self.q_net(obs)
-        return torch.argmax(q, dim=1), q
-
-
-class ExportedPolicy(nn.Module):
-    """Raw contract observation -> outputs; optional normalisation in front."""
-
-    def __init__(self, core: nn.Module, norm: ObsNormalize | None) -> None:
-        super().__init__()
-        self.core = core
-        self.norm = norm
-
-    def forward(self, obs: torch.Tensor) -> Any:
-        if self.norm is not None:
-            obs = self.norm(obs)
-        return self.core(obs)
-
-
-def build_module(model: Any, cfg: ExportConfig) -> tuple[nn.Module, list[str]]:
-    """The torch module to export and its output names."""
-    sc = cfg.scenario
-    algo = cfg.algo
-    obs_shape = tuple(model.observation_space.shape or ())
-    if obs_shape != (sc.obs_dim,):
-        raise ExportError(f"{cfg.model_zip}: observation space shape {obs_shape}, scenario "
-                          f"{sc.name} needs ({sc.obs_dim},)")
-    discrete_space = hasattr(model.action_space, "n")
-    if discrete_space != (sc.actions == "discrete"):
-        raise ExportError(f"{cfg.model_zip}: action space {model.action_space} does not fit "
-                          f"scenario {sc.name} ({sc.actions})")
-    n_act = int(model.action_space.n) if discrete_space else int(model.action_space.shape[0])
-    if n_act != sc.act_dim:
-        raise ExportError(f"{cfg.model_zip}: {n_act} actions, scenario {sc.name} needs "
-                          f"{sc.act_dim}")
-    import stable_baselines3 as sb3
-
-    if isinstance(model, sb3.DQN):
-        core: nn.Module = QArgmax(model)
-        names = [ACTION_NAME, Q_VALUES_NAME]
-    elif isinstance(model, sb3.PPO):
-        core = OnPolicyMean(model, discrete_space)
-        names = [ACTION_NAME]
-    elif isinstance(model, sb3.SAC | sb3.TD3):  # DDPG subclasses TD3
-        core = SquashedActorPolicy(model, "sac" if isinstance(model, sb3.SAC) else "td3")
-        names = [ACTION_NAME]
-    else:
-        raise ExportError(f"algo {algo!r}: {type(model).__name__} is not supported")
-    norm = None
-    if cfg.vecnormalize is not None:
-        stats = load_obs_normalization(cfg.vecnormalize)
-        if stats is not None:
-            norm = ObsNormalize(*stats)
-    module = ExportedPolicy(core, norm).eval()
-    for p in module.parameters():
-        p.requires_grad_(False)
-    return module, names
-
-
 def tracker_settings(scenario: Scenario, env_kwargs: dict[str, Any] | None) -> dict[str, str]:
     """The tracker the run's env fed the policy with: its kind and settings as JSON. The daemon
     builds the same tracker from these, so a policy never flies on an estimator it was not
@@ -413,10 +254,7 @@ def tracker_settings(scenario: Scenario, env_kwargs: dict[str, Any] | None) -> d
     kwargs.setdefault("gates", scenario.gates)
     kwargs.setdefault("start", scenario.start)
     kwargs.setdefault("actions", scenario.actions)
-    known = {"dims", "gates", "start", "actions", "observation", "course", "dynamics", "randomise",
-             "detection_noise_m", "detection_noise_per_m", "detection_dropout", "omega_rad_s",
-             "tracker_kind"}
-    env_cfg = make_config(**{k: v for k, v in kwargs.items() if k in known})
+    env_cfg = make_config(**{k: v for k, v in kwargs.items() if k in envs.ENV_OPTIONS})
     out = {
         "kfrl.tracker_kind": "pendulum_ekf" if uses_pendulum_ekf(env_cfg) else "cv",
         "kfrl.tracker_config": json.dumps(
@@ -482,25 +320,23 @@ def write_onnx(module: nn.Module, output_names: list[str], cfg: ExportConfig,
 
 def env_observations(scenario: Scenario, n: int, act: Callable[[np.ndarray], Any], seed: int,
                      env_id: str | None = None,
-                     env_kwargs: dict[str, Any] | None = None) -> np.ndarray | None:
-    """``n`` observations from the run's env (default ``kfrl/Gates{2,3}D-v0`` for the scenario)
-    flown by ``act``; None if the envs are not importable (or do not fit the scenario)."""
+                     env_kwargs: dict[str, Any] | None = None) -> np.ndarray:
+    """``n`` observations from the run's env (default ``kfrl/Gates{2,3}D-v0`` with the
+    scenario's options) flown by ``act``. An env that cannot be built, or whose observations do
+    not fit the scenario, is an ``ExportError``: the parity check would not have run."""
+    env_id = env_id or envs.ENV_IDS[scenario.dims]
+    options = envs.env_kwargs(scenario) if env_kwargs is None else env_kwargs
     try:
-        import gymnasium as gym
-
-        importlib.import_module("training.envs")
-        env_id = env_id or f"kfrl/Gates{scenario.dims.upper()}-v0"
-        if env_kwargs is None:
-            env_kwargs = {"gates": scenario.gates, "start": scenario.start,
-                          "actions": scenario.actions}
-        env = gym.make(env_id, **env_kwargs)
+        env = gym.make(env_id, **options)
+    except (TypeError, ValueError, gym.error.Error) as e:  # unknown option, bad value, bad id
+        raise ExportError(f"environment parity check cannot run: {env_id} with {options}: "
+                          f"{e}") from e
+    try:
         if env.observation_space.shape != (scenario.obs_dim,):
-            raise ValueError(f"{env_id}: observation shape {env.observation_space.shape}")
-    except Exception as e:  # the env module is being written by someone else right now
-        log.warning("parity on environment observations skipped: %s", e)
-        return None
-    out = np.zeros((n, scenario.obs_dim), dtype=np.float32)
-    try:
+            raise ExportError(f"environment parity check cannot run: {env_id} observes shape "
+                              f"{env.observation_space.shape}, scenario {scenario.name} needs "
+                              f"({scenario.obs_dim},)")
+        out = np.zeros((n, scenario.obs_dim), dtype=np.float32)
         obs, _ = env.reset(seed=seed)
         for i in range(n):
             out[i] = obs
@@ -565,10 +401,11 @@ def parity_check(module: nn.Module, cfg: ExportConfig) -> dict[str, Any]:
         a = policy.act(o)
         return a if discrete else np.asarray(a, dtype=np.float32)
 
-    env_obs = (env_observations(sc, cfg.n_env_obs, act, cfg.seed, cfg.env_id, cfg.env_kwargs)
-               if cfg.n_env_obs else None)
-    report["env"] = (compare(module, policy, env_obs, cfg.atol, discrete) if env_obs is not None
-                     else {"skipped": "training.envs not available"})
+    if cfg.n_env_obs:
+        env_obs = env_observations(sc, cfg.n_env_obs, act, cfg.seed, cfg.env_id, cfg.env_kwargs)
+        report["env"] = compare(module, policy, env_obs, cfg.atol, discrete)
+    else:
+        report["env"] = {"skipped": "n_env_obs is 0"}
     report["ok"] = bool(report["random"]["ok"] and report["env"].get("ok", True))
     return report
 
@@ -580,14 +417,19 @@ def export(cfg: ExportConfig) -> dict[str, Any]:
     """Export, check parity, write the manifest. Returns the parity report; raises ParityError
     (output removed) or ExportError."""
     model = load_model(cfg.model_zip, cfg.algo)
-    module, output_names = build_module(model, cfg)
-    meta = export_metadata(cfg, normalized=module.norm is not None)  # type: ignore[union-attr]
+    stats = load_obs_normalization(cfg.vecnormalize) if cfg.vecnormalize is not None else None
+    module, output_names = build_module(model, cfg.algo, cfg.scenario, cfg.model_zip, stats)
+    meta = export_metadata(cfg, normalized=module.norm is not None)
     write_onnx(module, output_names, cfg, meta)
-    report = parity_check(module, cfg)
-    if not report["ok"]:
+    try:
+        report = parity_check(module, cfg)
+        if not report["ok"]:
+            raise ParityError(f"parity check failed: {json.dumps(report)}", report)
+    except (ParityError, ExportError):
+        # No manifest is written, and no unchecked model is left where the daemon would look.
         with contextlib.suppress(FileNotFoundError):
             cfg.output.unlink()
-        raise ParityError(f"parity check failed: {json.dumps(report)}", report)
+        raise
     write_manifest(cfg.output, meta, report)
     return report
 
@@ -597,7 +439,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("source", type=Path, help="run directory (config.json + model.zip) or .zip")
     p.add_argument("-o", "--output", type=Path, default=Path("policy.onnx"))
     p.add_argument("--scenario", help="Scenario.name, e.g. 3d-RSP_DG-continuous (bare .zip)")
-    p.add_argument("--algo", help="sac, td3, ddpg, ppo, dqn, d3qn, perdqn (bare .zip)")
+    p.add_argument("--algo", help=f"{', '.join(ALGO_SPECS)} (bare .zip)")
     p.add_argument("--vecnormalize", type=Path, help="VecNormalize statistics (.pkl) to fold in")
     p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension")
     p.add_argument("--n-random-obs", type=int, default=10_000)
@@ -610,7 +452,7 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    torch.set_num_threads(1)  # 2-core machines shared with others; one thread is faster here
+    torch.set_num_threads(1)  # small graphs on shared cores: one thread (docs/training.md)
     try:
         cfg = resolve_source(
             args.source, args.output, scenario=args.scenario, algo=args.algo,

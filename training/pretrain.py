@@ -2,8 +2,8 @@
 
 Why: from a random initialisation the actors' mean action is ~0, so the first policies fly in
 random directions, crash into the gates' -30 often, and settle in a local optimum that drifts
-towards the gate and dithers in front of it until the time limit (measured: PPO 0 % success
-after 1e6 steps on 3d-RSP_DG). The scripted oracle (``training.envs.oracle``) flies 100 % of
+towards the gate and dithers in front of it until the time limit (docs/training.md has the
+measurement). The scripted oracle (``training.envs.oracle``) flies 100 % of
 those episodes but reads the world's truth; the policy only sees the contract observation (the
 Kalman prediction). DAgger (Ross et al. 2011) trains the actor to imitate the oracle *on the
 states the actor itself visits*: each round rolls out a mix of oracle and actor (the oracle's
@@ -43,10 +43,9 @@ class DaggerConfig:
     beta0: float = 1.0  # oracle share in round 0, decaying linearly to 0 in the last round
     # DART (Laskey et al. 2017): the executed action gets this much Gaussian noise (continuous;
     # discrete: this probability of a random move) while the label stays the oracle's, so the
-    # data set covers the states a noisy learner drifts into. Without it the fixed-start static
-    # gate scenario's straight-line demonstrations taught no correction: the DAgger policy flew
-    # 1.000 deterministically but 0.47 with PPO's exploration noise (std 0.22); with it, PPO
-    # flew 300 of its first 300 training episodes there.
+    # data set covers the states a noisy learner drifts into. Without it straight-line
+    # demonstrations (fixed start, static gates) teach no correction, and the imitation breaks
+    # under the RL algorithm's own exploration noise (docs/training.md).
     action_noise: float = 0.2
     seed: int = 0
     # SAC only: the actor's log-std head is set to this constant after imitation (an untrained
@@ -156,9 +155,9 @@ def regularise_actor(model: Any, data: tuple[np.ndarray, np.ndarray], bc_weight:
                      hold_until_steps: int, batch_size: int = 256, seed: int = 0) -> None:
     """Fine-tuning a warm-started off-policy actor (SAC, TD3, DDPG) without losing it.
 
-    Measured without this: SAC after DAgger flew 99 % of its first 125 training episodes, then
-    0 % within 50 more once its actor followed the gradient of a critic that had only seen the
-    imitated policy's own actions (the offline-to-online collapse). Two remedies, both applied
+    Without this the warm-started actor collapses within a few hundred episodes once it follows
+    the gradient of a critic that has only seen the imitated policy's own actions (the
+    offline-to-online collapse; docs/training.md has the measurement). Two remedies, both applied
     at the actor optimizer's ``step`` (SB3 has no hook for either; its ``train()`` resets the
     learning rate every call, so a schedule cannot do it):
 

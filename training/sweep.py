@@ -25,7 +25,8 @@ from pathlib import Path
 from typing import Any
 
 from onboard.contract import THESIS_SCENARIOS, ContractError, Scenario
-from training.train import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, default_run_id, is_done
+from training.algos.registry import ALGOS, spec
+from training.train import default_run_id, is_done
 
 log = logging.getLogger(__name__)
 
@@ -96,11 +97,7 @@ class Job:
 
 
 def compatible(algo: str, sc: Scenario) -> bool:
-    if algo in CONTINUOUS_ALGOS:
-        return sc.actions == "continuous"
-    if algo in DISCRETE_ALGOS:
-        return sc.actions == "discrete"
-    return True
+    return spec(algo).trains_on(sc.actions)
 
 
 def plan(cfg: SweepConfig) -> tuple[list[Job], list[str]]:

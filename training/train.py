@@ -8,17 +8,18 @@
     runs/<run_id>/tb/                TensorBoard logs
     runs/<run_id>/done               written last: the sweep skips runs that have it
 
-Hyperparameters come from ``training.algos.hparams.thesis_hparams`` (the thesis' listings) when
-that module is importable, else from :data:`FALLBACK_HPARAMS` (the same numbers from the spec's
-section 5); ``hparams`` overrides win over both. Torch runs on one thread: on these 2-core shared
-machines two threads were measured slower for every algorithm (PERFORMANCE_FACTS.md).
+Algorithms, their classes and hyperparameters come from the registry
+(``training.algos.registry``: the thesis' listings); ``--net-arch`` and ``--hparam`` overrides win
+over them. Torch runs on one thread by default (``--torch-threads``; docs/training.md has why).
+
+A run is four steps, each its own function: :func:`build_run` (config.json, env, model),
+:func:`warm_start` (DAgger, optional), :func:`fit` (``learn``) and :func:`write_run` (model,
+statistics, the final config.json and the ``done`` marker).
 """
 
 from __future__ import annotations
 
 import copy
-import csv
-import importlib
 import json
 import logging
 import math
@@ -30,44 +31,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback
 
 from onboard import contract
 from onboard.contract import ContractError, Scenario
+from training.algos.registry import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, spec
+from training.envs import ENV_IDS, GatesVecEnv, env_kwargs
+from training.episodes import EpisodeLogger
 
 log = logging.getLogger(__name__)
 
-ALGOS = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
-CONTINUOUS_ALGOS = ("ddpg", "td3", "sac")
-DISCRETE_ALGOS = ("dqn", "d3qn", "per")
 OBSERVATIONS = ("kf", "truth", "raw")
 DYNAMICS = ("kinematic", "px4")
-EPISODE_FIELDS = (
-    "episode", "score", "goal_reached", "steps", "elapsed_s", "avg_reward_per_step", "seed",
-)
 DONE_MARKER = "done"
-
-#: The spec's section 5 numbers, used until ``training.algos.hparams`` exists (and for any algo it
-#: does not cover). Networks 128x128, gamma 0.99 throughout.
-FALLBACK_HPARAMS: dict[str, dict[str, Any]] = {
-    "ddpg": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.001,
-             "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
-    "td3": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.005,
-            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
-    "sac": {"learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256, "tau": 0.005,
-            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
-    "ppo": {"learning_rate": 3e-4, "n_steps": 2048, "batch_size": 64, "n_epochs": 10,
-            "clip_range": 0.1, "target_kl": 0.02, "ent_coef": 0.015, "gae_lambda": 0.97,
-            "gamma": 0.99, "policy_kwargs": {"net_arch": [128, 128]}},
-    "dqn": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
-            "target_update_interval": 1000, "exploration_fraction": 0.2,
-            "policy_kwargs": {"net_arch": [64, 64]}},
-    "d3qn": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
-             "target_update_interval": 1000, "exploration_fraction": 0.2},
-    "per": {"learning_rate": 1e-3, "buffer_size": 100_000, "batch_size": 64, "gamma": 0.99,
-            "target_update_interval": 1000, "exploration_fraction": 0.2},
-}
-
 
 class TrainError(ValueError):
     """A training configuration is invalid; the message names the field."""
@@ -138,7 +113,7 @@ class TrainConfig:
     """DQN/D3QN/PER after a DAgger warm start: weight of the large-margin loss on the DAgger data
     kept in every RL update (0: warm start only)"""
     torch_threads: int = 1
-    """torch intra-op threads (1 was measured fastest on these 2-core machines)"""
+    """torch intra-op threads (1: see docs/training.md)"""
     verbose: int = 0
     """SB3 verbosity (0, 1, 2)"""
 
@@ -169,10 +144,10 @@ class TrainConfig:
             raise TrainError(f"torch_threads: must be in [1, 64], got {self.torch_threads}")
         parse_overrides(self.hparam)
         sc = self.resolved_scenario()
-        if self.algo in CONTINUOUS_ALGOS and sc.actions != "continuous":
-            raise TrainError(f"algo: {self.algo} needs continuous actions, scenario is {sc.name}")
-        if self.algo in DISCRETE_ALGOS and sc.actions != "discrete":
-            raise TrainError(f"algo: {self.algo} needs discrete actions (2D), scenario is {sc.name}")
+        if not spec(self.algo).trains_on(sc.actions):
+            kinds = " or ".join(spec(self.algo).actions)
+            need = "discrete actions (2D)" if kinds == "discrete" else f"{kinds} actions"
+            raise TrainError(f"algo: {self.algo} needs {need}, scenario is {sc.name}")
 
     def _check_fine_tuning(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -239,35 +214,17 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- pieces
 
 
-def algo_class(algo: str) -> type:
-    import stable_baselines3 as sb3
-
-    builtin = {"ddpg": sb3.DDPG, "td3": sb3.TD3, "sac": sb3.SAC, "ppo": sb3.PPO, "dqn": sb3.DQN}
-    if algo in builtin:
-        return builtin[algo]
-    from training import algos
-
-    return {"d3qn": algos.D3QN, "per": algos.PERDQN}[algo]
-
-
 def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int
                     ) -> tuple[dict[str, Any], str]:
-    """(SB3 kwargs, where they came from). The thesis' kwargs hold live objects (schedules,
-    action noise, torch classes): they go to the constructor as they are, and to config.json
-    through :func:`_json_safe`."""
-    try:
-        mod = importlib.import_module("training.algos.hparams")
-        hp = mod.thesis_hparams(algo, dims, total_timesteps=total_timesteps, n_envs=n_envs)
-        return dict(hp), "training.algos.hparams.thesis_hparams"
-    except ImportError:
-        log.warning("training.algos.hparams not importable; using the fallback hyperparameters")
-    except (KeyError, ValueError, TypeError) as e:
-        log.warning("thesis_hparams(%r, %r) failed (%s); using the fallback", algo, dims, e)
-    return copy.deepcopy(FALLBACK_HPARAMS[algo]), "training.train.FALLBACK_HPARAMS"
+    """(the registry's constructor kwargs, where they came from). The thesis' kwargs hold live
+    objects (schedules, action noise, torch classes): they go to the constructor as they are, and
+    to config.json through :func:`_json_safe`."""
+    algo_spec = spec(algo)
+    return dict(algo_spec.hparams(dims, total_timesteps, n_envs)), algo_spec.hparams_source
 
 
 def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
-    """The constructor kwargs of a run: thesis (or fallback), then --net-arch, then --hparam
+    """The constructor kwargs of a run: the registry's, then --net-arch, then --hparam
     overrides (``policy_kwargs`` merged key by key), then fitted to the budget."""
     sc = cfg.resolved_scenario()
     hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs)
@@ -306,32 +263,22 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
 
 def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool,
                    tracker_kind: str = "cv") -> dict[str, Any]:
-    """The ``kfrl/Gates*-v0`` keyword arguments for a scenario."""
-    kw: dict[str, Any] = {"gates": sc.gates, "start": sc.start, "observation": observation,
-                          "dynamics": dynamics, "randomise": randomise}
-    if tracker_kind != "cv":  # the env default; left out so older run configs stay identical
-        kw["tracker_kind"] = tracker_kind
-    if sc.dims == "2d":
-        kw["actions"] = sc.actions
-    return kw
+    """A run's ``kfrl/Gates*-v0`` keyword arguments (config.json's ``env_kwargs``)."""
+    # tracker_kind "cv" is the env default: left out so older run configs stay identical.
+    extra = {"tracker_kind": tracker_kind} if tracker_kind != "cv" else {}
+    return env_kwargs(sc, observation=observation, dynamics=dynamics, randomise=randomise,
+                      **extra)
 
 
 def env_id_for(sc: Scenario) -> str:
-    return f"kfrl/Gates{sc.dims.upper()}-v0"
+    return ENV_IDS[sc.dims]
 
 
-def make_vec_env(sc: Scenario, env_kwargs: dict[str, Any], n_envs: int, seed: int) -> Any:
-    """The numpy ``GatesVecEnv`` when it is there (one batched world, much faster), else SB3's
-    DummyVecEnv over ``gym.make`` copies."""
-    envs = importlib.import_module("training.envs")
-    GatesVecEnv = getattr(envs, "GatesVecEnv", None)
-    if GatesVecEnv is not None:
-        venv = GatesVecEnv(num_envs=n_envs, dims=sc.dims, **env_kwargs)
-        venv.seed(seed)
-        return venv
-    from stable_baselines3.common.env_util import make_vec_env as sb3_make_vec_env
-
-    return sb3_make_vec_env(env_id_for(sc), n_envs=n_envs, seed=seed, env_kwargs=env_kwargs)
+def make_vec_env(sc: Scenario, options: dict[str, Any], n_envs: int, seed: int) -> GatesVecEnv:
+    """The numpy ``GatesVecEnv``: one batched world of ``n_envs`` copies, seeded ``seed..``."""
+    venv = GatesVecEnv(num_envs=n_envs, dims=sc.dims, **options)
+    venv.seed(seed)
+    return venv
 
 
 def _json_safe(obj: Any) -> Any:
@@ -357,65 +304,6 @@ def _materialise(hp: dict[str, Any]) -> dict[str, Any]:
         pk["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}.get(
             name.lower(), getattr(nn, name, nn.ReLU))
     return hp
-
-
-# --------------------------------------------------------------------------- callback
-
-
-class EpisodeLogger(BaseCallback):
-    """Writes one CSV row per finished episode of any of the vec env's copies, from the step's
-    rewards/dones/infos (the same locals on- and off-policy SB3 algorithms expose), and stops
-    training after ``max_episodes`` if set. ``elapsed_s`` is the episode's wall-clock time."""
-
-    def __init__(self, path: Path, seed: int, max_episodes: int = 0) -> None:
-        super().__init__(verbose=0)
-        self.path = Path(path)
-        self.seed = seed
-        self.max_episodes = max_episodes
-        self.n_episodes = 0
-        self.n_success = 0
-        self._file: Any = None
-
-    def _on_training_start(self) -> None:
-        n = self.training_env.num_envs
-        self._score = np.zeros(n)
-        self._steps = np.zeros(n, dtype=np.int64)
-        self._t0 = np.full(n, time.perf_counter())
-        self._file = self.path.open("w", newline="")
-        self._writer = csv.writer(self._file)
-        self._writer.writerow(EPISODE_FIELDS)
-
-    def _on_step(self) -> bool:
-        rewards = np.asarray(self.locals["rewards"], dtype=np.float64).reshape(-1)
-        dones = np.asarray(self.locals["dones"], dtype=bool).reshape(-1)
-        infos = self.locals["infos"]
-        self._score += rewards
-        self._steps += 1
-        now = time.perf_counter()
-        for i in np.flatnonzero(dones):
-            if self.max_episodes and self.n_episodes >= self.max_episodes:
-                break
-            self.n_episodes += 1
-            success = bool(infos[i].get("success", False))
-            self.n_success += success
-            steps = int(self._steps[i])
-            self._writer.writerow([
-                self.n_episodes, f"{self._score[i]:.6g}", int(success), steps,
-                f"{now - self._t0[i]:.6g}", f"{self._score[i] / max(steps, 1):.6g}", self.seed,
-            ])
-            self._score[i] = 0.0
-            self._steps[i] = 0
-            self._t0[i] = now
-        if dones.any():
-            self._file.flush()
-            self.logger.record("kfrl/episodes", self.n_episodes)
-            self.logger.record("kfrl/success_rate", self.n_success / max(self.n_episodes, 1))
-        return not (self.max_episodes and self.n_episodes >= self.max_episodes)
-
-    def _on_training_end(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
 
 
 # --------------------------------------------------------------------------- driver
@@ -466,11 +354,27 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
     return conf, hp
 
 
-def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) -> RunResult:
-    """Train one seed; returns after writing model.zip, episodes.csv, config.json and ``done``.
-    ``extra_callbacks`` (SB3 callbacks) run after the episode logger (benchmarks stop early)."""
+@dataclass
+class Run:
+    """One seed's run while it trains: its config (as config.json has it), env and model."""
+
+    cfg: TrainConfig
+    seed: int
+    conf: dict[str, Any]
+    run_dir: Path
+    scenario: Scenario
+    venv: Any  # GatesVecEnv, or VecNormalize around it
+    model: Any  # the registry class' instance
+
+
+def _write_config(run_dir: Path, conf: dict[str, Any]) -> None:
+    (run_dir / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+
+
+def build_run(cfg: TrainConfig, seed: int) -> Run:
+    """Resolve the config, write the first config.json (the run has not finished: no ``done``),
+    and build the env and the untrained model."""
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
     from stable_baselines3.common.vec_env import VecNormalize
 
     torch.set_num_threads(cfg.torch_threads)
@@ -478,50 +382,66 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
     run_dir = Path(cfg.out) / conf["run_id"]
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / DONE_MARKER).unlink(missing_ok=True)
-    (run_dir / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+    _write_config(run_dir, conf)
     sc = Scenario.from_name(conf["scenario"])
-
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    model = algo_class(cfg.algo)(
+    model = spec(cfg.algo).cls(
         "MlpPolicy", venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )
-    if cfg.dagger_steps:
-        from training.pretrain import DaggerConfig, dagger_pretrain
+    return Run(cfg, seed, conf, run_dir, sc, venv, model)
 
-        t_dagger = time.perf_counter()
-        conf["dagger"], dagger_data = dagger_pretrain(model, sc, conf["env_kwargs"], DaggerConfig(
-            steps=cfg.dagger_steps, rounds=cfg.dagger_rounds, seed=seed))
-        conf["dagger"]["wall_time_s"] = round(time.perf_counter() - t_dagger, 3)
-        model.save(run_dir / "model_dagger.zip")
-        if cfg.algo in DISCRETE_ALGOS:
-            from training.pretrain import regularise_q
 
-            regularise_q(model, dagger_data, cfg.margin_weight, seed=seed)
-        elif cfg.actor_warmup_steps or cfg.bc_weight:
-            from training.pretrain import regularise_actor
+def warm_start(run: Run) -> None:
+    """DAgger from the scripted oracle (``--dagger-steps``), then the regulariser that keeps RL
+    near the imitation: a margin loss (DQN family) or a fixed actor / BC term (SAC/TD3/DDPG)."""
+    cfg = run.cfg
+    if not cfg.dagger_steps:
+        return
+    from training.pretrain import DaggerConfig, dagger_pretrain, regularise_actor, regularise_q
 
-            regularise_actor(model, dagger_data, cfg.bc_weight, cfg.actor_warmup_steps,
-                             seed=seed)
-    episodes = EpisodeLogger(run_dir / "episodes.csv", seed,
+    t_dagger = time.perf_counter()
+    run.conf["dagger"], dagger_data = dagger_pretrain(
+        run.model, run.scenario, run.conf["env_kwargs"],
+        DaggerConfig(steps=cfg.dagger_steps, rounds=cfg.dagger_rounds, seed=run.seed))
+    run.conf["dagger"]["wall_time_s"] = round(time.perf_counter() - t_dagger, 3)
+    run.model.save(run.run_dir / "model_dagger.zip")
+    if cfg.algo in DISCRETE_ALGOS:
+        regularise_q(run.model, dagger_data, cfg.margin_weight, seed=run.seed)
+    elif cfg.actor_warmup_steps or cfg.bc_weight:
+        regularise_actor(run.model, dagger_data, cfg.bc_weight, cfg.actor_warmup_steps,
+                         seed=run.seed)
+
+
+def fit(run: Run, extra_callbacks: Sequence[Any] = ()) -> tuple[EpisodeLogger, float]:
+    """``learn`` for the budget; returns the episode logger and the wall time in seconds."""
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+
+    cfg = run.cfg
+    episodes = EpisodeLogger(run.run_dir / "episodes.csv", run.seed,
                              max_episodes=0 if cfg.steps else cfg.episodes_budget())
     callbacks: list[Any] = [episodes, *extra_callbacks]
     if cfg.checkpoint_every:
         callbacks.append(CheckpointCallback(max(1, cfg.checkpoint_every // cfg.n_envs),
-                                            str(run_dir / "checkpoints"), name_prefix="model"))
+                                            str(run.run_dir / "checkpoints"), name_prefix="model"))
     t0 = time.perf_counter()
-    log.info("training %s (%s, seed %d) for up to %d steps", conf["run_id"], cfg.algo, seed,
-             cfg.budget_steps())
-    model.learn(total_timesteps=cfg.budget_steps(), callback=CallbackList(callbacks),
-                progress_bar=cfg.progress_bar, tb_log_name="run")
-    wall_s = time.perf_counter() - t0
+    log.info("training %s (%s, seed %d) for up to %d steps", run.conf["run_id"], cfg.algo,
+             run.seed, cfg.budget_steps())
+    run.model.learn(total_timesteps=cfg.budget_steps(), callback=CallbackList(callbacks),
+                    progress_bar=cfg.progress_bar, tb_log_name="run")
+    return episodes, time.perf_counter() - t0
+
+
+def write_run(run: Run, episodes: EpisodeLogger, wall_s: float) -> RunResult:
+    """model.zip (and vecnormalize.pkl), the final config.json with the result, then ``done``."""
+    model, conf, run_dir = run.model, run.conf, run.run_dir
     model.save(run_dir / "model.zip")
-    if cfg.normalize:
-        venv.save(str(run_dir / "vecnormalize.pkl"))
-    venv.close()
+    if run.cfg.normalize:
+        run.venv.save(str(run_dir / "vecnormalize.pkl"))
+    run.venv.close()
     conf["result"] = {
         "total_timesteps": int(model.num_timesteps), "n_episodes": episodes.n_episodes,
         "success_rate": episodes.n_success / max(episodes.n_episodes, 1),
@@ -529,12 +449,21 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
         "dagger_wall_time_s": conf.get("dagger", {}).get("wall_time_s", 0.0),
         "steps_per_s": round(model.num_timesteps / max(wall_s, 1e-9), 1),
     }
-    (run_dir / "config.json").write_text(json.dumps(conf, indent=2) + "\n")
+    _write_config(run_dir, conf)
     (run_dir / DONE_MARKER).write_text(time.strftime("%Y-%m-%dT%H:%M:%S%z") + "\n")
     log.info("%s: %d steps, %d episodes, success %.3f, %.1f s", conf["run_id"],
              model.num_timesteps, episodes.n_episodes, conf["result"]["success_rate"], wall_s)
-    return RunResult(run_dir, conf["run_id"], seed, int(model.num_timesteps), episodes.n_episodes,
-                     conf["result"]["success_rate"], wall_s, conf)
+    return RunResult(run_dir, conf["run_id"], run.seed, int(model.num_timesteps),
+                     episodes.n_episodes, conf["result"]["success_rate"], wall_s, conf)
+
+
+def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) -> RunResult:
+    """Train one seed; returns after writing model.zip, episodes.csv, config.json and ``done``.
+    ``extra_callbacks`` (SB3 callbacks) run after the episode logger (benchmarks stop early)."""
+    run = build_run(cfg, seed)
+    warm_start(run)
+    episodes, wall_s = fit(run, extra_callbacks)
+    return write_run(run, episodes, wall_s)
 
 
 def train(cfg: TrainConfig) -> list[RunResult]:

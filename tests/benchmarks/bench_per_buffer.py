@@ -60,7 +60,8 @@ def bench_thesis_updates(timed_steps: int = 500) -> None:
     """Wall time per env step of learn() with the thesis' 2D d3qn / per networks and batches."""
     import gymnasium as gym
 
-    from training.algos.hparams import algo_class, thesis_hparams
+    from training.algos.hparams import thesis_hparams
+    from training.algos.registry import algo_class
 
     print(f"\n{'algo':>6} {'batch':>6} {'ms/step (incl. 1 update)':>25}")
     for algo in ("d3qn", "per"):

@@ -27,6 +27,7 @@ from gymnasium import spaces
 from onboard.contract import Scenario
 from onboard.policy import OnnxPolicy
 from training import export
+from training.export_graph import build_module
 
 SCENARIO = Scenario("3d", "dynamic", "random", "continuous")
 
@@ -58,7 +59,8 @@ def _build(tmp: Path) -> tuple[Path, torch.nn.Module, object]:
     if export.main([str(run), "-o", str(out), "--n-env-obs", "0", "--n-random-obs", "2000"]):
         raise SystemExit("export failed")
     cfg = export.resolve_source(run, out)
-    module, _ = export.build_module(export.load_model(cfg.model_zip, "sac"), cfg)
+    module, _ = build_module(export.load_model(cfg.model_zip, "sac"), "sac", cfg.scenario,
+                             cfg.model_zip)
     return out, module, model
 
 

@@ -24,14 +24,12 @@ from training.algos import (
     importance_weights,
 )
 from training.algos.hparams import (
-    ALGOS,
     DEVIATIONS,
-    DISCRETE_ALGOS,
     ExpDecaySchedule,
     StepDecaySchedule,
-    algo_class,
     thesis_hparams,
 )
+from training.algos.registry import ALGOS, DISCRETE_ALGOS, algo_class
 
 th.set_num_threads(1)
 
@@ -348,18 +346,11 @@ def test_schedules() -> None:
     assert [step(p) for p in (1.0, 0.91, 0.9, 0.75)] == pytest.approx([1.0, 1.0, 0.5, 0.25])
 
 
-def _kfrl_2d_env() -> gym.Env:
-    try:
-        import training.envs  # noqa: F401  (registers the ids)
-
-        return gym.make("kfrl/Gates2D-v0", actions="discrete")
-    except Exception as exc:  # the env is written in parallel; it must not block these tests
-        pytest.skip(f"kfrl/Gates2D-v0 unavailable: {exc}")
-
-
 @pytest.mark.parametrize("algo_name", ["d3qn", "per"])
 def test_learn_on_kfrl_gates_2d(algo_name: str) -> None:
-    env = _kfrl_2d_env()
+    import training.envs  # noqa: F401  (registers the ids)
+
+    env = gym.make("kfrl/Gates2D-v0", actions="discrete")
     kwargs = _small(thesis_hparams(algo_name, "2d", total_timesteps=300))
     model = algo_class(algo_name)("MlpPolicy", env, seed=1, **kwargs)
     model.learn(300)

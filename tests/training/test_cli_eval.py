@@ -74,7 +74,8 @@ def test_eval_run_directory_writes_json_and_markdown(tiny_run, capsys):
 
 
 def test_exported_onnx_flies_like_the_checkpoint(tiny_run, tmp_path):
-    export = pytest.importorskip("training.export")
+    from training import export
+
     onnx_path = tmp_path / "policy.onnx"
     assert export.main([str(tiny_run), "-o", str(onnx_path), "--n-random-obs", "200",
                         "--n-env-obs", "50"]) == 0

@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 
 from training.cli import build_parser, field_docs, train_main
-from training.train import EPISODE_FIELDS, TrainConfig, TrainError, algo_class, train_one
+from training.algos.registry import algo_class
+from training.episodes import EPISODE_FIELDS
+from training.train import TrainConfig, TrainError, train_one
 
 TINY = ["--net-arch", "16", "16", "--no-progress-bar", "--no-tensorboard"]
 # Small batches and buffers: the thesis' PER batch of 6000 would dominate a smoke test.

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 import json
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from onboard.contract import Scenario
 from onboard.policy import OnnxPolicy, manifest_path_for
 from training import export
+from training.algos.registry import algo_class
 
 torch.set_num_threads(1)
 
@@ -74,7 +73,7 @@ def _train(algo: str, scenario: Scenario, out_dir: Path, *, vecnormalize: bool =
     else:
         kw.update(learning_starts=50, batch_size=32, train_freq=4, buffer_size=1000,
                   target_update_interval=50)
-    cls = export._algo_class(algo)
+    cls = algo_class(algo)
     model = cls("MlpPolicy", venv, **kw)
     model.learn(total_timesteps=200)
     model.save(out_dir / "model.zip")
@@ -87,7 +86,7 @@ def _train(algo: str, scenario: Scenario, out_dir: Path, *, vecnormalize: bool =
 
 
 def _sb3_actions(run_dir: Path, algo: str, obs: np.ndarray) -> np.ndarray:
-    model = export._algo_class(algo).load(str(run_dir / "model.zip"), device="cpu")
+    model = algo_class(algo).load(str(run_dir / "model.zip"), device="cpu")
     vn_path = run_dir / "vecnormalize.pkl"
     if vn_path.exists():
         venv = DummyVecEnv([lambda: TinyEnv(SC_3D)])
@@ -95,16 +94,6 @@ def _sb3_actions(run_dir: Path, algo: str, obs: np.ndarray) -> np.ndarray:
         obs = vn.normalize_obs(obs)
     actions, _ = model.predict(obs, deterministic=True)
     return np.asarray(actions)
-
-
-def _extra_dqn_algos() -> list[str]:
-    """D3QN/PERDQN from training.algos once the training engineer has written them."""
-    try:
-        algos = importlib.import_module("training.algos")
-    except ImportError:
-        return []
-    # kfrl-train's names: "per" is PERDQN (the exporter must know the alias).
-    return [name for name, cls in (("d3qn", "D3QN"), ("per", "PERDQN")) if hasattr(algos, cls)]
 
 
 CASES = [
@@ -116,7 +105,9 @@ CASES = [
     ("sac", SC_3D, True),
     ("dqn", SC_2D, False),
     ("ppo", SC_2D, False),
-] + [(a, SC_2D, False) for a in _extra_dqn_algos()]
+    ("d3qn", SC_2D, False),
+    ("per", SC_2D, False),  # kfrl-train's name for PERDQN
+]
 
 
 @pytest.mark.parametrize(("algo", "scenario", "vecnorm"), CASES,
@@ -133,9 +124,8 @@ def test_round_trip_matches_sb3_predict(tmp_path, algo, scenario, vecnorm):
     assert manifest["size_bytes"] == out.stat().st_size
     assert manifest["parity"]["ok"] is True
     assert manifest["parity"]["random"]["n"] == 10_000  # the CLI default
-    if importlib.util.find_spec("training.envs") is not None:
-        assert manifest["parity"]["env"]["n"] == 1000
-        assert manifest["parity"]["env"]["ok"] is True
+    assert manifest["parity"]["env"]["n"] == 1000
+    assert manifest["parity"]["env"]["ok"] is True
 
     policy = OnnxPolicy(out, expected_scenario=scenario)
     assert policy.metadata["kfrl.algo"] == algo
@@ -189,6 +179,29 @@ def test_parity_mismatch_exits_nonzero_and_leaves_no_file(tmp_path, monkeypatch,
     err = capsys.readouterr().err
     assert "parity check failed" in err and "max_abs_diff" in err
     assert not out.exists() and not manifest_path_for(out).exists()
+
+
+def test_export_fails_when_the_environment_parity_check_cannot_run(tmp_path, capsys):
+    run_dir = _train("sac", SC_3D, tmp_path / "run")
+    cfg = json.loads((run_dir / "config.json").read_text())
+    # An env option the world does not know: the run's env cannot be built, so the exported
+    # graph was never checked on the observations it will fly on.
+    (run_dir / "config.json").write_text(json.dumps({**cfg, "env_kwargs": {"no_such": 1}}))
+    out = tmp_path / "policy.onnx"
+    rc = export.main([str(run_dir), "-o", str(out), "--n-random-obs", "100"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "environment parity check cannot run" in err and "no_such" in err
+    assert not out.exists() and not manifest_path_for(out).exists()
+
+
+def test_algo_aliases_name_the_same_registry_entry(tmp_path):
+    run_dir = _train("per", SC_2D, tmp_path / "run")
+    out = tmp_path / "p.onnx"
+    rc = export.main([str(run_dir / "model.zip"), "-o", str(out), "--scenario", SC_2D.name,
+                      "--algo", "PERDQN", "--n-random-obs", "100", "--n-env-obs", "50"])
+    assert rc == 0
+    assert OnnxPolicy(out).metadata["kfrl.algo"] == "perdqn"
 
 
 def test_wrong_scenario_for_checkpoint_is_refused(tmp_path, capsys):

@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from training.pretrain import _actor_parts, regularise_actor
-from training.train import TrainConfig, TrainError, algo_class, make_vec_env, train_one
+from training.algos.registry import algo_class
+from training.train import TrainConfig, TrainError, make_vec_env, train_one
 from onboard.contract import Scenario
 
 

@@ -8,18 +8,32 @@ from training.algos.dqn_family import (
     double_dqn_targets,
     dueling_aggregate,
 )
-from training.algos.hparams import DEVIATIONS, algo_class, thesis_hparams
+from training.algos.hparams import DEVIATIONS, thesis_hparams
 from training.algos.per import (
     PrioritizedReplayBuffer,
     PrioritizedReplayBufferSamples,
     importance_weights,
 )
+from training.algos.registry import (
+    ALGO_SPECS,
+    ALGOS,
+    CONTINUOUS_ALGOS,
+    DISCRETE_ALGOS,
+    AlgoSpec,
+    algo_class,
+    spec,
+)
 from training.algos.sum_tree import SumTree
 
 __all__ = [
+    "ALGOS",
+    "ALGO_SPECS",
+    "CONTINUOUS_ALGOS",
     "D3QN",
     "DEVIATIONS",
+    "DISCRETE_ALGOS",
     "PERDQN",
+    "AlgoSpec",
     "DuelingDQNPolicy",
     "DuelingQNetwork",
     "PrioritizedReplayBuffer",
@@ -29,5 +43,6 @@ __all__ = [
     "double_dqn_targets",
     "dueling_aggregate",
     "importance_weights",
+    "spec",
     "thesis_hparams",
 ]

@@ -1,6 +1,7 @@
 """The thesis' hyperparameters (listings 4.1-4.7) as Stable-Baselines3 constructor kwargs.
 
 ``thesis_hparams(algo, dims)`` returns the kwargs for ``algo_class(algo)(policy, env, **kwargs)``
+(``training.algos.registry``)
 with ``policy="MlpPolicy"`` for every algorithm (for ``d3qn`` that alias is the dueling network).
 Where SB3 cannot say what a listing says, or a listing value cannot be used as written, the
 closest expression is chosen and the reason is recorded in ``DEVIATIONS`` (the training README
@@ -30,28 +31,16 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3 import DDPG, DQN, PPO, SAC, TD3
-from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.noise import NormalActionNoise
 from torch import nn
 
-from training.algos.dqn_family import D3QN, PERDQN
 from training.algos.per import PrioritizedReplayBuffer
 
-ALGOS: tuple[str, ...] = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
-DISCRETE_ALGOS: frozenset[str] = frozenset({"dqn", "d3qn", "per"})
+#: The algorithms with a thesis listing; the value-based ones are discrete (2D only).
+LISTED_ALGOS: tuple[str, ...] = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
+_VALUE_BASED: frozenset[str] = frozenset({"dqn", "d3qn", "per"})
 #: The thesis trained 1000 episodes of at most 1000 steps: at most 1e6 steps.
 DEFAULT_TOTAL_TIMESTEPS = 1_000_000
-
-_CLASSES: dict[str, type[BaseAlgorithm]] = {
-    "ddpg": DDPG,
-    "td3": TD3,
-    "sac": SAC,
-    "ppo": PPO,
-    "dqn": DQN,
-    "d3qn": D3QN,
-    "per": PERDQN,
-}
 
 DEVIATIONS: dict[str, list[str]] = {
     "ddpg": [
@@ -168,14 +157,6 @@ class StepDecaySchedule:
     def __call__(self, progress_remaining: float) -> float:
         step = max(_timestep(progress_remaining, self.total_timesteps), 0)
         return self.initial * self.gamma ** math.floor(step / self.step_every_steps)
-
-
-def algo_class(algo: str) -> type[BaseAlgorithm]:
-    """The SB3(-compatible) class for one of ``ALGOS``."""
-    try:
-        return _CLASSES[algo.lower()]
-    except KeyError:
-        raise ValueError(f"algo: must be one of {ALGOS}, got {algo!r}") from None
 
 
 def _noise(n_actions: int) -> NormalActionNoise:
@@ -295,15 +276,15 @@ def thesis_hparams(
     ``n_envs`` splits PPO's rollout. A fresh dict (and fresh noise/schedule objects) every call.
     """
     algo, dims = algo.lower(), dims.lower()
-    if algo not in ALGOS:
-        raise ValueError(f"algo: must be one of {ALGOS}, got {algo!r}")
+    if algo not in LISTED_ALGOS:
+        raise ValueError(f"algo: must be one of {LISTED_ALGOS}, got {algo!r}")
     if dims not in ("2d", "3d"):
         raise ValueError(f"dims: must be '2d' or '3d', got {dims!r}")
     if total_timesteps < 1:
         raise ValueError(f"total_timesteps: must be >= 1, got {total_timesteps}")
     if n_envs < 1:
         raise ValueError(f"n_envs: must be >= 1, got {n_envs}")
-    if algo in DISCRETE_ALGOS and dims == "3d":
+    if algo in _VALUE_BASED and dims == "3d":
         raise ValueError(f"dims: {algo} is discrete and 3D scenarios are continuous only; use '2d'")
     if algo in ("ddpg", "td3"):
         kwargs = _ddpg(dims)
