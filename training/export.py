@@ -247,7 +247,8 @@ def tracker_settings(scenario: Scenario, env_kwargs: dict[str, Any] | None) -> d
     """The tracker the run's env fed the policy with: its kind and settings as JSON. The daemon
     builds the same tracker from these, so a policy never flies on an estimator it was not
     trained with."""
-    from training.envs.core import make_config, tracker_config, uses_pendulum_ekf
+    from training.envs.core import tracker_config, uses_pendulum_ekf
+    from training.envs.options import make_config
 
     kwargs = dict(env_kwargs or {})
     kwargs.setdefault("dims", scenario.dims)

@@ -11,14 +11,8 @@ from __future__ import annotations
 from gymnasium.envs.registration import register, registry
 
 from onboard.contract import MAX_EPISODE_STEPS
-from training.envs.core import (
-    ENV_OPTIONS,
-    FOV_NEAR_FIELD_M,
-    EnvConfig,
-    GatesCore,
-    env_kwargs,
-    make_config,
-)
+from training.envs.core import FOV_NEAR_FIELD_M, EnvConfig, GatesCore
+from training.envs.options import ENV_OPTIONS, env_kwargs, make_config
 from training.envs.gates_env import GatesEnv
 from training.envs.vec_env import GatesVecEnv
 

@@ -8,7 +8,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore, make_config
+from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore
+from training.envs.options import make_config
 from training.envs.render import render_world
 
 
@@ -97,7 +98,7 @@ class GatesEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}  # noqa: RUF012
 
     def __init__(self, render_mode: str | None = None, **options: Any) -> None:
-        """``options``: the env keyword options (``training.envs.core.ENV_OPTIONS``, listed
+        """``options``: the env keyword options (``training.envs.options.ENV_OPTIONS``, listed
         above) but ``max_episode_steps``, which is the registry's ``TimeLimit``."""
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode: must be None or 'rgb_array', got {render_mode!r}")

@@ -17,7 +17,8 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from onboard.contract import MAX_EPISODE_STEPS
-from training.envs.core import GatesCore, make_config
+from training.envs.core import GatesCore
+from training.envs.options import make_config
 from training.envs.gates_env import action_space, core_infos, observation_space
 
 
@@ -27,7 +28,7 @@ class GatesVecEnv(VecEnv):
     def __init__(
         self, num_envs: int, max_episode_steps: int = MAX_EPISODE_STEPS, **env_options: Any
     ) -> None:
-        """``env_options``: the env keyword options (``training.envs.core.ENV_OPTIONS``, the
+        """``env_options``: the env keyword options (``training.envs.options.ENV_OPTIONS``, the
         same as ``GatesEnv``'s), resolved by the same ``make_config``, so one option list serves
         both; an unknown option is a ``TypeError``."""
         self.config = make_config(**env_options, max_episode_steps=max_episode_steps)
