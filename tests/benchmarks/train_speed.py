@@ -25,7 +25,7 @@ from onboard.contract import Scenario
 from training.evaluate import EVAL_SEED_BASE, run_episodes, summarise
 from training.report import read_episodes
 from training.thesis_results import thesis_row
-from training.train import TrainConfig, train_one
+from training.train import TrainConfig, env_kwargs_for, train_one
 
 SCENARIO = "3d-RSP_DG-continuous"
 
@@ -117,10 +117,9 @@ def main() -> None:
             cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
                               progress_bar=False, tensorboard=False, seed=(args.seed,), **recipe)
             t0 = time.perf_counter()
-            # Evaluated with the tracker the policy is trained on.
-            env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
-                          "dynamics": "px4", "randomise": True,
-                          "tracker_kind": recipe["tracker_kind"]}
+            # Evaluated in the env (and with the tracker) the policy is trained on.
+            env_kwargs = env_kwargs_for(cfg.resolved_scenario(), cfg.observation, cfg.dynamics,
+                                        cfg.randomise, cfg.tracker_kind)
             cb = StopAtSuccess(args.eval_every, args.eval_episodes, args.target, env_kwargs, t0)
             res = train_one(cfg, args.seed, extra_callbacks=[cb])
             ep = read_episodes(res.run_dir / "episodes.csv")
