@@ -243,7 +243,7 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
     """Shrink what would overrun a tiny budget (a PPO rollout larger than the whole run, a replay
     buffer larger than every transition the run will ever see)."""
     hp = dict(hp)
-    if algo == "ppo":
+    if spec(algo).on_policy:
         n_steps = int(hp.get("n_steps", 2048))
         cap = max(8, budget_steps // n_envs)
         if n_steps > cap:
@@ -387,8 +387,9 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    model = spec(cfg.algo).cls(
-        "MlpPolicy", venv, seed=seed, device="cpu", verbose=cfg.verbose,
+    algo_spec = spec(cfg.algo)
+    model = algo_spec.cls(
+        algo_spec.policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )

@@ -16,7 +16,8 @@ from training.train import TrainConfig, TrainError, env_kwargs_for
 
 def test_the_algorithm_lists_derive_from_the_specs() -> None:
     specs = registry.ALGO_SPECS
-    assert registry.ALGOS == ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
+    assert {"ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per"} <= set(registry.ALGOS)
+    assert len(set(registry.ALGOS)) == len(registry.ALGOS)
     assert set(registry.CONTINUOUS_ALGOS) == {n for n, s in specs.items()
                                              if s.actions == ("continuous",)}
     assert set(registry.DISCRETE_ALGOS) == {n for n, s in specs.items()
@@ -25,6 +26,15 @@ def test_the_algorithm_lists_derive_from_the_specs() -> None:
     assert registry.spec("PERDQN") is registry.spec("per") is specs["per"]
     with pytest.raises(ValueError, match="algo: must be one of"):
         registry.spec("a2c")
+
+
+def test_a_tiny_budget_shrinks_what_the_spec_says_it_fills() -> None:
+    from training.train import fit_to_budget
+
+    rollout = fit_to_budget("ppo", {"n_steps": 2048, "batch_size": 64}, 4, 400)
+    assert rollout["n_steps"] == 100 and "buffer_size" not in rollout
+    replay = fit_to_budget("sac", {"buffer_size": 1_000_000}, 4, 400)
+    assert replay["buffer_size"] == 1000 and "n_steps" not in replay
 
 
 def test_every_user_reads_the_registry() -> None:

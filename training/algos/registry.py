@@ -16,11 +16,12 @@ Export heads (``training.export_graph``): ``actor`` is a deterministic actor end
 ``ActorCriticPolicy``'s mean clipped to the Box (argmax of the logits when discrete); ``q`` the
 Q-values and their argmax.
 
-Adding an algorithm is one entry in ``_SPECS``: its class (SB3-compatible: ``cls("MlpPolicy",
-venv, seed=, device=, verbose=, tensorboard_log=, **hparams)``, ``learn``, ``save``, ``load``),
-the action kinds it trains on, the export head that maps its policy to the ONNX outputs, and a
-function ``(dims, total_timesteps, n_envs) -> constructor kwargs`` (and its name, for the run's
-config.json).
+Adding an algorithm is one entry in ``_SPECS``: its class (SB3-compatible: ``cls(policy, venv,
+seed=, device=, verbose=, tensorboard_log=, **hparams)``, ``learn(total_timesteps, callback=,
+progress_bar=, tb_log_name=)``, ``save``, ``load``, ``num_timesteps``), the action kinds it trains
+on, the export head that maps its policy to the ONNX outputs, a function ``(dims,
+total_timesteps, n_envs) -> constructor kwargs`` (and its name, for the run's config.json),
+whether it is rollout-based, and the constructor's policy argument if not ``"MlpPolicy"``.
 """
 
 from __future__ import annotations
@@ -51,8 +52,12 @@ class AlgoSpec:
     actions: tuple[ActionKind, ...]
     head: ExportHead
     hparams: HparamsFn
+    #: rollout-based (PPO: a tiny budget shrinks ``n_steps``) or replay-based (the buffer shrinks)
+    on_policy: bool = False
     #: where ``hparams`` comes from, recorded as a run's ``hparams_source``
     hparams_source: str = "training.algos.hparams.thesis_hparams"
+    #: the policy argument of the constructor (an SB3 alias or an ``ActorCriticPolicy`` class)
+    policy: str | type = "MlpPolicy"
     #: other spellings accepted by ``spec`` (kfrl-export's ``--algo perdqn``)
     aliases: tuple[str, ...] = ()
 
@@ -78,7 +83,7 @@ _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg")),
     AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3")),
     AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac")),
-    AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo")),
+    AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True),
     AlgoSpec("dqn", DQN, ("discrete",), "q", _thesis("dqn")),
     AlgoSpec("d3qn", D3QN, ("discrete",), "q", _thesis("d3qn")),
     AlgoSpec("per", PERDQN, ("discrete",), "q", _thesis("per"),
