@@ -12,11 +12,11 @@ the daemon needs, so ``onboard.policy`` never has to know about SB3:
   for a discrete PPO the argmax of the logits.
 - DQN family (incl. ``training.algos`` D3QN/PERDQN): ``q_values`` and their argmax ``action``
   (int64 ``[1]``).
+- A run trained under ``VecNormalize`` has its observation normalisation (mean, var, epsilon,
+  clip) folded in front of the network.
 
 Which of these an algorithm gets is its registry entry's export head (``training.algos.registry``;
 the graphs are in ``training.export_graph``).
-- A run trained under ``VecNormalize`` has its observation normalisation (mean, var, epsilon,
-  clip) folded in front of the network.
 
 The contract (``onboard.contract.metadata``), algorithm, tracker settings, run id and exporter
 version go into ``metadata_props``; the manifest (``onboard.policy.write_manifest``) adds the
@@ -69,9 +69,6 @@ log = logging.getLogger(__name__)
 
 EXPORTER_VERSION = "kfrl-export/1"
 OPSET = 17
-
-__all__ = ["ExportError", "ParityError", "export", "main"]
-
 
 class ParityError(RuntimeError):
     """torch and onnxruntime disagree; the CLI exits 1 with the numbers."""
