@@ -44,6 +44,7 @@ OBSERVATIONS = ("kf", "truth", "raw")
 DYNAMICS = ("kinematic", "px4")
 DONE_MARKER = "done"
 
+
 class TrainError(ValueError):
     """A training configuration is invalid; the message names the field."""
 
@@ -247,7 +248,7 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
         n_steps = int(hp.get("n_steps", 2048))
         cap = max(8, budget_steps // n_envs)
         if n_steps > cap:
-            log.info("ppo n_steps %d -> %d (budget %d steps over %d envs)", n_steps, cap,
+            log.info("%s n_steps %d -> %d (budget %d steps over %d envs)", algo, n_steps, cap,
                      budget_steps, n_envs)
             hp["n_steps"] = cap
         rollout = int(hp.get("n_steps", 2048)) * n_envs
