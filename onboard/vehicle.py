@@ -60,6 +60,13 @@ class PoseSample:
     vel_m_s: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class Attitude:
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
 def _mavsdk_log(level: Any, message: str, _file: str | None, _line: int) -> bool:
     # MAVSDK writes to stderr by default; route it into our logging instead.
     logging.getLogger("mavsdk").debug("%s: %s", getattr(level, "name", level), message)
@@ -119,10 +126,11 @@ class Vehicle:
             p, v = pv.position, pv.velocity
             yield PoseSample((p.north_m, p.east_m, p.down_m), (v.north_m_s, v.east_m_s, v.down_m_s))
 
-    async def yaws_rad(self) -> AsyncIterator[float]:
+    async def attitudes(self) -> AsyncIterator[Attitude]:
         assert self.telemetry is not None
         async for e in self.telemetry.subscribe_attitude_euler():
-            yield math.radians(e.yaw_deg)
+            yield Attitude(math.radians(e.roll_deg), math.radians(e.pitch_deg),
+                           math.radians(e.yaw_deg))
 
     async def flight_modes(self) -> AsyncIterator[str]:
         assert self.telemetry is not None

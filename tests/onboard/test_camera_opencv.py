@@ -26,8 +26,7 @@ def _video(path: Path) -> np.ndarray:
     """A still scene, N_FRAMES long, as MJPG in AVI (OpenCV's own writer, no ffmpeg needed).
     Returns the true gate centres."""
     d = daemon.Daemon(load_config(None))
-    d.load()
-    course = d.course
+    course = d.load().course
     pivots = np.array([g.pivot_m for g in course.gates])
     centres = pivots + ROD_M * np.array([0.0, 0.0, -1.0])
     cam = GateCamera(course, CameraOptions(noise_std=2.0, seed=1))
@@ -52,10 +51,10 @@ def test_opencv_source_reads_detects_and_places_every_frame(tmp_path: Path) -> N
     d.load()
     now = time.monotonic()
     for k in range(200):  # the vehicle sat still at POS_M for the last 10 s
-        d.poses.add(now - 10.0 + 0.05 * k, POS_M, np.zeros(3), 0.0)
+        d.telemetry.poses.add(now - 10.0 + 0.05 * k, POS_M, np.zeros(3), 0.0)
 
     async def read_all() -> None:
-        task = asyncio.create_task(d._camera_opencv())
+        task = asyncio.create_task(d.intake.run_opencv())
         t_end = time.monotonic() + 10.0
         while d.counters.frames < N_FRAMES and time.monotonic() < t_end:
             await asyncio.sleep(0.01)
@@ -67,9 +66,9 @@ def test_opencv_source_reads_detects_and_places_every_frame(tmp_path: Path) -> N
     try:
         asyncio.run(read_all())
     finally:
-        d._executor.shutdown(wait=True)
+        d.executor.shutdown(wait=True)
     assert d.counters.frames == N_FRAMES
     assert d.counters.detections >= N_FRAMES  # gate 1 in every frame (gate 2 too, mostly)
-    near, far = d.pending[0], d.pending[1]
+    near, far = d.intake.pending[0], d.intake.pending[1]
     assert np.linalg.norm(np.asarray(near.z_world_m) - centres[0]) < 0.05  # 5 m: within 5 cm
     assert np.linalg.norm(np.asarray(far.z_world_m) - centres[1]) < 0.3  # 13 m: within 30 cm

@@ -61,7 +61,7 @@ def test_flight_through_two_swinging_gates(tmp_path: Path, model_paths, camera, 
     # The log replays to the same setpoints, bit for bit.
     res = flightlog.replay(tmp_path / "log")
     assert res["ticks"] > 100 and res["mismatches"] == 0
-    assert d.pipeline.tracker_kind == ("pendulum_ekf" if model == "bundled" else "cv")
+    assert d.setup.pipeline.tracker_kind == ("pendulum_ekf" if model == "bundled" else "cv")
     summary = d.summary(code)
     assert summary["frames"] > 50 and summary["detections"] > 50
 
@@ -77,7 +77,7 @@ def test_nan_policy_never_reaches_the_vehicle(tmp_path: Path, model_paths) -> No
     assert velocity_setpoints_finite(sps)
     assert any(sp["vx_m_s"] > 0.0 for sp in sps)  # it flew towards gate 1 first
     assert sps[-1]["vx_m_s"] == sps[-1]["vy_m_s"] == sps[-1]["vz_m_s"] == 0.0
-    assert d.pipeline.safety.nonfinite_total >= cfg.limits.max_nonfinite_actions
+    assert d.setup.pipeline.safety.nonfinite_total >= cfg.limits.max_nonfinite_actions
     assert t["mode_changes"][-1]["to"] == "HOLD"
 
 

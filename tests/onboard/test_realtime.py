@@ -16,6 +16,7 @@ import pytest
 
 from onboard import daemon
 from onboard.config import ConfigError, FlightConfig, LimitsConfig, load_config
+from onboard.realtime import RealtimePriority
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="needs Linux")
 
@@ -58,7 +59,7 @@ _CHILD = textwrap.dedent("""
         t.start(); t.join()
         seen["new_thread"] = box[0]
         seen["detect_worker"] = await asyncio.get_running_loop().run_in_executor(
-            self._executor, os.sched_getscheduler, 0)
+            self.executor, os.sched_getscheduler, 0)
         await real_connect(self)
 
     daemon.Daemon.connect = connect
@@ -94,11 +95,9 @@ def test_not_permitted_warns_and_continues(monkeypatch, caplog) -> None:
         raise PermissionError(1, "Operation not permitted")
 
     monkeypatch.setattr(os, "sched_setscheduler", refuse)
-    d = daemon.Daemon(FlightConfig(limits=LimitsConfig(realtime_priority=10)))
-    with caplog.at_level(logging.WARNING):
-        d._enter_realtime()
-        d._leave_realtime()
-    assert d.realtime_priority == 0
+    with caplog.at_level(logging.WARNING), RealtimePriority(10) as rt:
+        assert rt.applied == 0
+    assert rt.reason.startswith("Operation not permitted")
     assert "limits.realtime_priority = 10 not applied: Operation not permitted" in caplog.text
     assert "normal priority" in caplog.text
 
@@ -108,10 +107,28 @@ def test_off_touches_nothing(monkeypatch) -> None:
         raise AssertionError("sched_setscheduler called with realtime_priority = 0")
 
     monkeypatch.setattr(os, "sched_setscheduler", boom, raising=False)
-    d = daemon.Daemon(FlightConfig())
-    d._enter_realtime()
-    d._leave_realtime()
-    assert d.realtime_priority == 0
+    with RealtimePriority(0) as rt:
+        rt.normal_priority()  # a worker's initializer: nothing to undo either
+    assert rt.applied == 0 and rt.reason == ""
+    assert daemon.Daemon(FlightConfig()).realtime_priority == 0
+
+
+@linux_only
+def test_leaving_restores_the_threads_scheduling(monkeypatch) -> None:
+    """Entered with the privilege (faked: the kernel's answer is what is not under test
+    here), left: the policy and parameters the thread had are set back, and a worker thread
+    started meanwhile asks for SCHED_OTHER."""
+    calls: list[tuple[int, int]] = []
+    monkeypatch.setattr(os, "sched_getscheduler", lambda _pid: os.SCHED_OTHER)
+    monkeypatch.setattr(os, "sched_getparam", lambda _pid: os.sched_param(0))
+    monkeypatch.setattr(os, "sched_setscheduler",
+                        lambda _pid, policy, param: calls.append((policy, param.sched_priority)))
+    with RealtimePriority(20) as rt:
+        assert rt.applied == 20 and rt.reason == ""
+        rt.normal_priority()
+    assert calls == [(os.SCHED_FIFO, 20), (os.SCHED_OTHER, 0), (os.SCHED_OTHER, 0)]
+    rt.normal_priority()  # left: nothing more to undo
+    assert len(calls) == 3
 
 
 @linux_only

@@ -110,7 +110,7 @@ def test_F09_model_wrong_signature(tmp_path: Path) -> None:
     ok = _model(tmp_path / "ok.onnx")
     d = daemon.Daemon(replace(load_config(None), model_path=ok))
     d.load()
-    assert json.loads(manifest_path_for(ok).read_text())["sha256"] == d.policy.sha256
+    assert json.loads(manifest_path_for(ok).read_text())["sha256"] == d.setup.policy.sha256
 
 
 def test_F10_model_that_outputs_nan_everywhere_is_refused_at_load(tmp_path: Path,

@@ -39,7 +39,7 @@ def test_F16_geofence(tmp_path: Path, model_paths, caplog) -> None:
 
     f = fly(tmp_path, model_paths["pursuit"], seed=2, fault=drift, settle_s=1.0)
     assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "hold:geofence_breach"
-    sc = f.daemon.safety_cfg
+    sc = f.daemon.setup.safety_cfg
     ticks = [r for r in f.records() if r.get("kind") == "tick" and r["phase"] == "fly"]
     assert all(_fence_ok(r["pos"], r["sp"], sc.world_min_m, sc.world_max_m, sc.brake_accel_m_s2,
                          sc.geofence_margin_m) for r in ticks)

@@ -80,7 +80,7 @@ def _daemon_for_detections() -> daemon.Daemon:
     d.load()
     now = time.monotonic()
     for k in range(10):  # a pose history, so good detections are placed in the world
-        d.poses.add(now - 0.5 + 0.05 * k, np.array([0.0, 0.0, -2.5]), np.zeros(3), 0.0)
+        d.telemetry.poses.add(now - 0.5 + 0.05 * k, np.array([0.0, 0.0, -2.5]), np.zeros(3), 0.0)
     return d
 
 
@@ -88,6 +88,8 @@ def test_fuzz_daemon_counts_every_bad_datagram() -> None:
     """Through the daemon's own handler: every datagram is either a frame or counted bad (by
     reason); the pending measurements stay bounded by the number of gates; memory is flat."""
     d = _daemon_for_detections()
+    intake = d.intake
+    assert intake is not None
     rng = random.Random(21)
     t = DATAGRAMS["detection datagram"]
     loop = asyncio.new_event_loop()
@@ -101,11 +103,11 @@ def test_fuzz_daemon_counts_every_bad_datagram() -> None:
                 parse_detection_datagram(x, 2)
             except WireError:
                 n_bad += 1
-            loop.run_until_complete(d._handle_datagram(x, time.monotonic()))
-            assert len(d.pending) <= len(d.course.gates)
+            loop.run_until_complete(intake.handle_datagram(x, time.monotonic()))
+            assert len(intake.pending) <= len(intake.course.gates)
     finally:
         loop.close()
-        d._executor.shutdown(wait=False)
+        d.executor.shutdown(wait=False)
     c = d.counters
     assert c.frames + c.bad_datagrams == n
     assert c.bad_datagrams == n_bad > 0 and c.frames > 0
@@ -135,10 +137,11 @@ def test_datagrams_left_when_the_camera_stops_are_counted_unparsed() -> None:
         release.wait(5.0)
         return []
 
-    d._detect_jpeg = slow_detect  # type: ignore[method-assign]
+    assert d.intake is not None
+    d.intake.detect_jpeg = slow_detect  # type: ignore[method-assign]
 
     async def scenario() -> None:
-        task = asyncio.create_task(d._camera())
+        task = asyncio.create_task(d.intake.run())
         rng = random.Random(3)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             await asyncio.sleep(0.05)  # bound
@@ -157,7 +160,7 @@ def test_datagrams_left_when_the_camera_stops_are_counted_unparsed() -> None:
         asyncio.run(scenario())
     finally:
         release.set()
-        d._executor.shutdown(wait=True)
+        d.executor.shutdown(wait=True)
     c = d.counters
     assert (c.datagrams_received, c.frames, c.bad_datagrams, c.datagrams_superseded) == (2, 0, 0, 0)
     assert c.datagrams_unparsed == 2

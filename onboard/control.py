@@ -1,0 +1,185 @@
+"""The control tick: on each deadline of the ``TickSchedule``, the newest pose and measurements
+through the pipeline, then (while we command) the flight checks and one setpoint.
+
+The tick runs from the daemon's start: the trackers lock before arming (``tracked`` is set once
+the target gate has a track, which ``wait_for_track`` waits for) and the log replays from the
+first detection. Setpoints go out only in the ``fly`` phase, between ``begin_flight`` and the
+first ``Outcome`` of ``flight_check``, which resolves the ``done`` future the plan waits on.
+
+Each tick kicks the watchdog *before* its work, so a send that hangs stops the next kick. The
+telemetry pose is up to one sample old; it is extrapolated to the tick's time with its velocity,
+at most ``_MAX_EXTRAPOLATION_S`` (older telemetry means link trouble, which the checks catch).
+Every tick writes one line to the flight log (``flightlog.tick_record``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from onboard import flightlog
+from onboard.checks import Limits, Outcome, Vitals, flight_check
+from onboard.config import FlightConfig
+from onboard.counters import Counters, bounded_append
+from onboard.intake import Intake
+from onboard.pipeline import TickOutput
+from onboard.preflight import Setup
+from onboard.schedule import TickSchedule, sleep_until
+from onboard.telemetry import TelemetryCache
+from onboard.vehicle import OFFBOARD, Vehicle, VehicleError
+from onboard.watchdog import Watchdog
+
+log = logging.getLogger(__name__)
+
+_MAX_EXTRAPOLATION_S = 0.1  # older telemetry is not extrapolated further (link trouble)
+
+
+@dataclass
+class Faults:
+    """Test hooks (``kfrl-onboard --fault-stall-at-s``): block the event loop to prove the
+    watchdog. Never set in a real flight."""
+
+    stall_at_s: float | None = None  # seconds after offboard start
+    stall_for_s: float = 1.0
+
+
+class ControlLoop:
+    def __init__(self, cfg: FlightConfig, period_s: float, clock: Callable[[], float],
+                 setup: Setup, intake: Intake, telemetry: TelemetryCache, counters: Counters,
+                 say: Callable[[str], None], faults: Faults) -> None:
+        self.cfg = cfg
+        self.period_s = period_s
+        self.clock = clock
+        self.setup = setup
+        self.intake = intake
+        self.telemetry = telemetry
+        self.counters = counters
+        self.flightlog: flightlog.FlightLog | None = None  # opened after the set-up loads
+        self._say = say
+        self.faults = faults
+        self._limits = Limits(cfg.failsafe.link_lost_s, cfg.limits.max_deadline_misses,
+                              cfg.limits.max_late_ticks)
+        self.tracked = asyncio.Event()
+        self.phase = "preflight"
+        self.commanding = False
+        self.seen_offboard = False
+        self.flight_t0_s: float | None = None
+        self.gates_passed: list[tuple[int, float]] = []
+        self.vehicle: Vehicle | None = None
+        self.watchdog: Watchdog | None = None
+        self.done: asyncio.Future[Outcome] | None = None
+        self._stalled = False
+
+    def begin_flight(self, t0_s: float, vehicle: Vehicle, watchdog: Watchdog,
+                     done: asyncio.Future[Outcome]) -> None:
+        """From the next tick on: checks and setpoints, the outcome into ``done``."""
+        self.flight_t0_s = t0_s
+        self.vehicle, self.watchdog, self.done = vehicle, watchdog, done
+        self.phase = "fly"
+        self.commanding = True
+
+    def end(self, outcome: Outcome) -> None:
+        self.commanding = False
+        if self.done is not None and not self.done.done():
+            self.done.set_result(outcome)
+
+    def on_mode(self, mode: str) -> None:
+        """The flight-mode stream's handler: a change is logged; OFFBOARD seen while we
+        command arms the takeover check (a flicker between two ticks counts too)."""
+        if mode != self.telemetry.mode:
+            log.info("flight mode %s", mode)
+            if self.flightlog is not None:
+                self.flightlog.event(self.clock(), "mode", mode=mode)
+        self.telemetry.on_mode(mode)
+        if mode == OFFBOARD and self.commanding:
+            self.seen_offboard = True
+
+    async def run(self) -> None:
+        lim = self.cfg.limits
+        schedule = TickSchedule(self.period_s, self.clock(), lim.late_tick_ms, self.counters)
+        warm = self.setup.pipeline.warm
+        while True:
+            slot = schedule.next(self.clock())
+            if slot.wait_s > 0.0:
+                await sleep_until(slot.deadline_s, slot.wait_s, clock=self.clock,
+                                  lead_s=lim.warm_lead_ms / 1e3, warm=warm)
+            elif not slot.run:
+                continue  # the no-burst rule: wait for the next deadline on the grid
+            else:
+                await asyncio.sleep(0)
+            now = self.clock()
+            interval_s = schedule.ticked(slot, now)
+            if interval_s is not None and self.phase == "fly":
+                bounded_append(self.counters.interval_ms, interval_s * 1e3)
+            self.tick(now)
+
+    def tick(self, now: float) -> None:
+        latest = self.telemetry.poses.latest()
+        if latest is None:
+            return
+        t_pose, pos, vel, _ = latest
+        # The pipeline wants the drone *now*: telemetry is up to one sample (33 ms) old.
+        age_s = min(max(now - t_pose, 0.0), _MAX_EXTRAPOLATION_S)
+        pos = pos + vel * age_s
+        if self.watchdog is not None and self.commanding:
+            self.watchdog.kick()  # the loop is alive; a send that hangs stops the next kick
+        self._maybe_stall(now)
+        t0 = time.perf_counter_ns()
+        meas = self.intake.take()
+        pipeline = self.setup.pipeline
+        out = pipeline.tick(now, pos, vel, meas)
+        self.counters.ticks += 1
+        if out.coasting:
+            self.counters.coasting_ticks += 1
+        if pipeline.target < len(self.setup.course.gates) and pipeline.has_track(pipeline.target):
+            self.tracked.set()
+        sent = False
+        if self.phase == "fly":
+            for k in out.passed:
+                t_rel = now - (self.flight_t0_s or now)
+                self.gates_passed.append((k, t_rel))
+                self._say(f"gate {k + 1} passed at t={t_rel:.2f} s")
+            if self.commanding:
+                sent = self._check_and_send(now, out)
+        t_end = time.perf_counter_ns()
+        bounded_append(self.counters.tick_us, (t_end - t0) / 1e3)
+        assert self.flightlog is not None
+        self.flightlog.write(flightlog.tick_record(now, self.phase, self.telemetry.mode, pos, vel,
+                                                   meas, out, sent, (t_end - t0) / 1e3))
+
+    def _check_and_send(self, now: float, out: TickOutput) -> bool:
+        """The flight checks, then the setpoint: whether it was sent."""
+        tm, c = self.telemetry, self.counters
+        self.seen_offboard = self.seen_offboard or tm.mode == OFFBOARD
+        vitals = Vitals(now, self.flight_t0_s, tm.mode, self.seen_offboard,
+                        self.watchdog is not None and self.watchdog.tripped,
+                        tm.last_telemetry_s, tm.connected, c.miss_streak, c.late_streak)
+        outcome = flight_check(vitals, self._limits, out.done, out.hold, out.reason)
+        if outcome is not None:
+            self.end(outcome)
+            return False
+        assert self.vehicle is not None
+        sent = False
+        t1 = time.perf_counter_ns()
+        try:
+            self.vehicle.set_velocity_ned_now(out.velocity_m_s)
+            sent = True
+            c.setpoints += 1
+        except VehicleError as e:
+            log.error("setpoint not sent: %s", e)
+        bounded_append(c.send_us, (time.perf_counter_ns() - t1) / 1e3)
+        return sent
+
+    def _maybe_stall(self, now: float) -> None:
+        f = self.faults
+        if (f.stall_at_s is None or self._stalled or self.phase != "fly"
+                or self.flight_t0_s is None or now - self.flight_t0_s < f.stall_at_s):
+            return
+        self._stalled = True
+        log.warning("fault injection: blocking the event loop for %.2f s", f.stall_for_s)
+        if self.flightlog is not None:
+            self.flightlog.event(now, "fault_stall", seconds=f.stall_for_s)
+        time.sleep(f.stall_for_s)  # deliberately blocks the loop: what the watchdog must catch
