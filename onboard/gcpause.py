@@ -1,11 +1,10 @@
 """Keep the garbage collector's full collections out of the flight.
 
 A full (oldest-generation) collection scans every tracked object in the process and holds the
-GIL while it does. In the daemon's own process (~82 k objects) that is ~16 ms on this machine,
-and several times that on a small companion computer; in a host process with a larger heap it
-is longer: inside the test suite (~280 k objects once torch and Stable-Baselines3 are imported)
-it took 126-172 ms, and one such collection, falling due mid-flight, stalled the control loop
-for 136 ms and tripped the 100 ms watchdog (F3) on a CI run.
+GIL while it does: tens of milliseconds for the daemon's own heap, more on a small companion
+computer or in a host process with a larger heap (the test suite, with torch imported), where
+one that fell due mid-flight stalled the control loop past the 100 ms watchdog (F3). The
+measured durations are in docs/onboard.md.
 
 So before offboard (the vehicle hovers under PX4's own control, no setpoint is ours yet)
 ``FlightGc.begin`` runs one full collection, then ``gc.freeze()``: everything alive at that

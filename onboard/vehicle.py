@@ -206,9 +206,9 @@ class Vehicle:
     def set_velocity_ned_now(
         self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
     ) -> None:
-        """The control tick's send: the sync plugin called on the loop thread. Measured ~10 us
-        p50 / ~130 us p99 against ~240 / ~740 us for the executor round trip of the async
-        wrapper (it only queues one MAVLink message). Should it ever block, the watchdog trips."""
+        """The control tick's send: the sync plugin called on the loop thread. It only queues one
+        MAVLink message, a fraction of the async wrapper's executor round trip (docs/onboard.md
+        has both). Should it ever block, the watchdog trips."""
         assert self._sync_offboard is not None
         if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
             raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")

@@ -11,7 +11,10 @@ dt_s to it), so a trained policy has no 50 Hz mode and none is added. The 50 Hz 
 same daemon with its benchmark hook ``Daemon(control_period_s=0.02)`` and the *pursuit* test
 policy (action = the predicted gate's direction, which does not depend on the period): that
 measures the control loop and the link at 50 Hz, not a policy trained for 50 Hz. The same 3 ms
-bar is applied at both rates.
+bar is applied at both rates. This script holds the F11 timing bars that used to be asserted in
+``tests/reliability/test_f11_cpu_overload.py`` (that test now checks the outcome only): the
+kernel deviation p99 (3 ms with SCHED_FIFO; at normal priority the test's bar was half a period,
+no setpoint slipping by a cycle) and the daemon's tick duration p99 (1.5 ms under SCHED_FIFO).
 
 Measured at the mock, per flight: the interval between arrivals of each new setpoint value
 (MAVSDK's own 20 Hz re-send repeats the last value and is filtered out by taking first
