@@ -32,7 +32,7 @@ from onboard.telemetry import TelemetryCache
 from onboard.vehicle import OFFBOARD, Vehicle, VehicleError
 from onboard.watchdog import Watchdog
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 _MAX_EXTRAPOLATION_S = 0.1  # older telemetry is not extrapolated further (link trouble)
 
@@ -81,10 +81,15 @@ class ControlLoop:
         self.phase = "fly"
         self.commanding = True
 
-    def end(self, outcome: Outcome) -> None:
-        self.commanding = False
+    def resolve(self, outcome: Outcome) -> None:
+        """End the plan's wait for the flight with ``outcome`` (the first one counts)."""
         if self.done is not None and not self.done.done():
             self.done.set_result(outcome)
+
+    def end(self, outcome: Outcome) -> None:
+        """A check fired: no setpoint from this tick on, and the plan finishes."""
+        self.commanding = False
+        self.resolve(outcome)
 
     def on_mode(self, mode: str) -> None:
         """The flight-mode stream's handler: a change is logged; OFFBOARD seen while we

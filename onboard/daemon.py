@@ -9,8 +9,10 @@ Flight plan (``Daemon._fly``), each step a named coroutine whose bound the calle
 
 The parts it orchestrates, each testable on its own:
 
+    onboard.preflight  load_setup: course, parameters, model, pipeline (what --check checks)
     onboard.telemetry  TelemetryCache: the streams' samples, one synchronous on_* call each
     onboard.intake     Intake: camera datagrams / frames -> Measurements (newest per gate)
+    onboard.control    ControlLoop: each tick's pipeline, flight checks and setpoint
     onboard.schedule   TickSchedule: the tick's deadline grid, skip-ahead and no-burst rules
     onboard.checks     flight_check: the per-tick failsafes, an Outcome
     onboard.realtime   RealtimePriority: SCHED_FIFO for the run (limits.realtime_priority)
@@ -213,7 +215,7 @@ class Daemon:
             return
         self.signalled = name
         if self.control is not None and self.control.phase == "fly":
-            self.control.end(Outcome.SIGNAL)
+            self.control.resolve(Outcome.SIGNAL)
         elif self._plan_task is not None:
             self._plan_task.cancel()
 
@@ -354,7 +356,7 @@ class Daemon:
         c.begin_flight(t0_s, v, self.watchdog, done)
         self._say("offboard")
         if self.signalled is not None:
-            c.end(Outcome.SIGNAL)
+            c.resolve(Outcome.SIGNAL)
         return done
 
     async def finish(self, outcome: Outcome) -> int:

@@ -38,7 +38,7 @@ from onboard.pipeline import Measurement
 from onboard.telemetry import TelemetryCache
 from onboard.wire import WireError, decode_jpeg, parse_detection_datagram, parse_frame_datagram
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 Found = list[tuple[int, np.ndarray]]  # (gate index, gate centre in the camera frame, m)
 

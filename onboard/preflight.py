@@ -41,7 +41,7 @@ from onboard.realtime import realtime_refusal
 from onboard.safety import Safety, SafetyConfig
 from onboard.vehicle import Vehicle, VehicleError
 
-log = logging.getLogger("onboard.daemon")  # the daemon's refusals, under the daemon's name
+log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 EXIT_OK = 0
 EXIT_INTERNAL = 1

@@ -22,7 +22,7 @@ import threading
 from types import TracebackType
 from typing import Any
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 
 def set_fifo(prio: int) -> tuple[tuple[int, Any] | None, str]:

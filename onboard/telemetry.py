@@ -28,7 +28,7 @@ import numpy as np
 from onboard.pipeline import PoseHistory
 from onboard.vehicle import Attitude, PoseSample
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 
 class TelemetryCache:
