@@ -25,7 +25,7 @@ import concurrent.futures
 import logging
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,11 @@ from onboard.wire import WireError, decode_jpeg, parse_detection_datagram, parse
 log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
 Found = list[tuple[int, np.ndarray]]  # (gate index, gate centre in the camera frame, m)
+
+
+def _found(detections: Iterable[Any]) -> Found:
+    """Detections (the detector's or the wire's: both have these two fields) as ``Found``."""
+    return [(d.gate_index, d.centre_cam_m) for d in detections]
 
 
 class LatestDatagram(asyncio.DatagramProtocol):
@@ -123,7 +128,7 @@ class Intake:
             else:
                 dmsg = parse_detection_datagram(data, len(self.course.gates))
                 msg = dmsg  # type: ignore[assignment]
-                found = [(d.gate_index, d.centre_cam_m) for d in dmsg.detections]
+                found = _found(dmsg.detections)
         except WireError as e:
             self.counters.bad_datagrams += 1
             br = self.counters.bad_by_reason
@@ -140,7 +145,7 @@ class Intake:
 
     def detect_jpeg(self, jpeg: bytes) -> Found:
         assert self.detector is not None
-        return [(d.gate_index, d.centre_cam_m) for d in self.detector.detect(decode_jpeg(jpeg))]
+        return _found(self.detector.detect(decode_jpeg(jpeg)))
 
     def add_measurements(self, capture_s: float, found: Found) -> None:
         pose = self.telemetry.poses.at(capture_s)
@@ -178,7 +183,6 @@ class Intake:
                 assert self.detector is not None
                 dets = await loop.run_in_executor(self.executor, self.detector.detect, frame)
                 self.counters.frames += 1
-                self.add_measurements(arrival - self.latency_s(),
-                                      [(d.gate_index, d.centre_cam_m) for d in dets])
+                self.add_measurements(arrival - self.latency_s(), _found(dets))
         finally:
             cap.release()

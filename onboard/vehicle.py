@@ -67,6 +67,12 @@ class Attitude:
     yaw_rad: float
 
 
+def _refuse_nonfinite(v_m_s: tuple[float, float, float], yaw_deg: float) -> None:
+    # Last line of defence: nothing non-finite may reach the autopilot.
+    if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
+        raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+
+
 def _mavsdk_log(level: Any, message: str, _file: str | None, _line: int) -> bool:
     # MAVSDK writes to stderr by default; route it into our logging instead.
     logging.getLogger("mavsdk").debug("%s: %s", getattr(level, "name", level), message)
@@ -195,9 +201,7 @@ class Vehicle:
         self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
     ) -> None:
         assert self.offboard is not None
-        # Last line of defence: nothing non-finite may reach the autopilot.
-        if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
-            raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+        _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             await self.offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
         except OffboardError as e:
@@ -210,8 +214,7 @@ class Vehicle:
         MAVLink message, a fraction of the async wrapper's executor round trip (docs/onboard.md
         has both). Should it ever block, the watchdog trips."""
         assert self._sync_offboard is not None
-        if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
-            raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+        _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             self._sync_offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
         except OffboardError as e:
