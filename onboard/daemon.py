@@ -20,12 +20,10 @@ The parts it orchestrates, each testable on its own:
     onboard.watchdog   Watchdog: zero velocity and Hold from its own thread (F3)
     onboard.counters   Counters and summary.json
 
-Tasks (one ``asyncio.TaskGroup``): the plan, one per telemetry stream (position/velocity,
-attitude, flight mode, armed, home, connection), the camera intake, and the control tick at
-1/DT_S Hz on absolute deadlines. The control tick runs from the start (so trackers lock before
-arming and the log replays from the first detection) but sends setpoints only during the
-``fly`` phase. Whatever happens, the ``finally`` leaves the vehicle in Hold (or Land on a signal
-if configured) and closes the log.
+Tasks (one ``asyncio.TaskGroup``): the plan, one per telemetry stream, the camera intake and
+the control loop (which ticks from the start, so trackers lock before arming, and commands only
+in the ``fly`` phase). Whatever happens, the ``finally`` leaves the vehicle in Hold (or Land on
+a signal if configured) and closes the log.
 
 Exit codes (``kfrl-onboard``): ``onboard.preflight`` lists them, ``EXIT_*`` here too.
 """
@@ -65,7 +63,6 @@ from onboard.preflight import (
     FlightAbort,
     Setup,
     check,
-    check_vehicle,
     load_setup,
     log_header,
     refuse_differences,
@@ -475,6 +472,25 @@ async def _feed(samples: AsyncIterator[T], on_sample: Callable[[T], None]) -> No
     """A telemetry stream's task: every sample to its ``on_*`` handler."""
     async for x in samples:
         on_sample(x)
+
+
+async def check_vehicle(cfg: FlightConfig, timeout_s: float) -> tuple[int, str]:
+    """``--check`` with a reachable vehicle: compare its parameters, never arm."""
+    v = Vehicle(cfg.link.url, cfg.link.autopilot_sysid)
+    expected = params.load_params(cfg.params_file)
+    try:
+        async with asyncio.timeout(timeout_s):
+            await v.connect()
+        async with asyncio.timeout(cfg.timeouts.params_s):
+            found = await v.all_params()
+    except (TimeoutError, VehicleError) as e:
+        return EXIT_CONNECT, f"vehicle not checked: {e!r}"
+    finally:
+        v.close()
+    diffs = params.compare(expected, found)
+    if diffs:
+        return EXIT_PARAMS, "parameters differ: " + "; ".join(str(x) for x in diffs)
+    return EXIT_OK, f"vehicle parameters match ({len(expected)} checked)"
 
 
 def run(cfg: FlightConfig, **kw: Any) -> tuple[int, Daemon]:

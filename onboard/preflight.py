@@ -4,8 +4,8 @@
 contract and load-time self-test ``OnnxPolicy`` checks), derives the safety layer's limits and
 builds the pipeline with the estimator the policy was trained with. Anything refused is a
 ``FlightAbort(EXIT_CONFIG, why)`` before any link is opened (F8, F9, F10 at load time).
-``check`` is the same without flying; ``check_vehicle`` also compares a reachable vehicle's
-parameters (F12) and never arms.
+``check`` is the same without flying (``daemon.check_vehicle`` also compares a reachable
+vehicle's parameters, F12, and never arms: it needs the link and a timeout).
 
 Exit codes (``kfrl-onboard``):
 
@@ -26,7 +26,6 @@ Exit codes (``kfrl-onboard``):
 
 from __future__ import annotations
 
-import asyncio
 import logging
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -39,7 +38,6 @@ from onboard.pipeline import Pipeline, tracker_for_policy
 from onboard.policy import OnnxPolicy, PolicyError
 from onboard.realtime import realtime_refusal
 from onboard.safety import Safety, SafetyConfig
-from onboard.vehicle import Vehicle, VehicleError
 
 log = logging.getLogger("onboard.daemon")  # a part of the daemon: its log lines read as before
 
@@ -165,24 +163,3 @@ def check(cfg: FlightConfig) -> tuple[int, str]:
                 "control loop would run at normal priority" if why else
                 f"; limits.realtime_priority = {prio} available (SCHED_FIFO)")
     return EXIT_OK, msg
-
-
-async def check_vehicle(cfg: FlightConfig, timeout_s: float) -> tuple[int, str]:
-    """``--check`` with a reachable vehicle: compare its parameters, never arm."""
-    v = Vehicle(cfg.link.url, cfg.link.autopilot_sysid)
-    expected = params.load_params(cfg.params_file)
-    try:
-        async with asyncio.timeout(timeout_s):
-            await v.connect()
-        async with asyncio.timeout(cfg.timeouts.params_s):
-            found = await v.all_params()
-    except (TimeoutError, VehicleError) as e:
-        return EXIT_CONNECT, f"vehicle not checked: {e!r}"
-    finally:
-        v.close()
-    diffs = params.compare(expected, found)
-    if diffs:
-        return EXIT_PARAMS, "parameters differ: " + "; ".join(str(x) for x in diffs)
-    return EXIT_OK, f"vehicle parameters match ({len(expected)} checked)"
-
-
