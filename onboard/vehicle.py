@@ -60,6 +60,19 @@ class PoseSample:
     vel_m_s: tuple[float, float, float]
 
 
+@dataclass(frozen=True)
+class Attitude:
+    roll_rad: float
+    pitch_rad: float
+    yaw_rad: float
+
+
+def _refuse_nonfinite(v_m_s: tuple[float, float, float], yaw_deg: float) -> None:
+    # Last line of defence: nothing non-finite may reach the autopilot.
+    if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
+        raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+
+
 def _mavsdk_log(level: Any, message: str, _file: str | None, _line: int) -> bool:
     # MAVSDK writes to stderr by default; route it into our logging instead.
     logging.getLogger("mavsdk").debug("%s: %s", getattr(level, "name", level), message)
@@ -119,10 +132,11 @@ class Vehicle:
             p, v = pv.position, pv.velocity
             yield PoseSample((p.north_m, p.east_m, p.down_m), (v.north_m_s, v.east_m_s, v.down_m_s))
 
-    async def yaws_rad(self) -> AsyncIterator[float]:
+    async def attitudes(self) -> AsyncIterator[Attitude]:
         assert self.telemetry is not None
         async for e in self.telemetry.subscribe_attitude_euler():
-            yield math.radians(e.yaw_deg)
+            yield Attitude(math.radians(e.roll_deg), math.radians(e.pitch_deg),
+                           math.radians(e.yaw_deg))
 
     async def flight_modes(self) -> AsyncIterator[str]:
         assert self.telemetry is not None
@@ -187,9 +201,7 @@ class Vehicle:
         self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
     ) -> None:
         assert self.offboard is not None
-        # Last line of defence: nothing non-finite may reach the autopilot.
-        if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
-            raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+        _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             await self.offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
         except OffboardError as e:
@@ -198,12 +210,11 @@ class Vehicle:
     def set_velocity_ned_now(
         self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
     ) -> None:
-        """The control tick's send: the sync plugin called on the loop thread. Measured ~10 us
-        p50 / ~130 us p99 against ~240 / ~740 us for the executor round trip of the async
-        wrapper (it only queues one MAVLink message). Should it ever block, the watchdog trips."""
+        """The control tick's send: the sync plugin called on the loop thread. It only queues one
+        MAVLink message, a fraction of the async wrapper's executor round trip (docs/onboard.md
+        has both). Should it ever block, the watchdog trips."""
         assert self._sync_offboard is not None
-        if not all(math.isfinite(x) for x in v_m_s) or not math.isfinite(yaw_deg):
-            raise VehicleError("set_velocity_ned", detail=f"non-finite setpoint {v_m_s}")
+        _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             self._sync_offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
         except OffboardError as e:
