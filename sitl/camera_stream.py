@@ -1,8 +1,9 @@
 """Streams the synthetic camera (``sitl.camera``) over UDP at a fixed rate, in its own thread.
 
 ``mode="frames"`` sends one JPEG frame datagram per capture, ``mode="detections"`` one
-detection datagram (the pixel-free path). ``capture_time_s`` is the host ``time.monotonic()`` at
-capture: the mock and the daemon share that clock. Faults: ``blackout`` sends nothing,
+detection datagram (the pixel-free path). ``capture_time_s`` is the mock's clock at capture
+(``clock``, default the host ``time.monotonic()``: the mock and the daemon share that clock);
+the frame rate itself is paced on the host clock. Faults: ``blackout`` sends nothing,
 ``garble`` sends the datagram with its bytes scrambled (so the receiver's parser is exercised).
 """
 
@@ -34,6 +35,7 @@ class CameraStreamer:
         port: int = 5600,
         rate_hz: float = 20.0,
         seed: int = 0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         if mode not in ("frames", "detections"):
             raise ValueError(f"mode: must be 'frames' or 'detections', got {mode!r}")
@@ -44,6 +46,7 @@ class CameraStreamer:
         self.camera = GateCamera(course, CameraOptions(seed=seed))
         self.course, self.gates, self.t0_s = course, gates, t0_s
         self.pose, self.mode = pose, mode
+        self.clock = clock
         self.addr = (host, port)
         self.period_s = 1.0 / rate_hz
         self.blackout = False
@@ -76,7 +79,7 @@ class CameraStreamer:
         if p is None:
             return None
         pos, yaw = p
-        t_cap = time.monotonic()
+        t_cap = self.clock()
         t_gate = t_cap - self.t0_s
         centres = self.gates.centres_m(t_gate)[0]
         if self.mode == "frames":

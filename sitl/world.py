@@ -265,6 +265,12 @@ class VehicleBatch:
         self._slow[mask] = self._g_slow[mask] * cmd
         self._hist[mask] = cmd[:, None, :]
 
+    def set_limits(self, params: dict[str, float]) -> None:
+        """Take new speed and acceleration limits from PX4 parameters (a parameter set in
+        flight, as on PX4); the velocity response and its state are kept."""
+        self.base = self.base.with_limits_from_params(params)
+        self._acc_max[:] = self.base.acc_max_h_m_s2
+
     def clamp_command(self, cmd_m_s: np.ndarray) -> np.ndarray:
         """The autopilot's own speed limits (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN)."""
         b = self.base

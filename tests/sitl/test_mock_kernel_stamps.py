@@ -41,7 +41,7 @@ def _send_timed(s: socket.socket, port: int, tx: mavlink.MAVLink,
 def mock():
     m = MockPX4(MockConfig(api_port=9, camera="off"))  # never started: we drain by hand
     yield m
-    m._sock.close()
+    m.link.close()
 
 
 def test_kernel_stamps_measure_the_sender_not_the_busy_reader(mock: MockPX4) -> None:
@@ -78,15 +78,15 @@ def test_failsafe_clock_stays_the_read_time(mock: MockPX4) -> None:
         time.sleep(0.05)
         t_before = time.monotonic()
         mock._drain()
-    assert mock._setpoint_times[-1] >= t_before
-    assert mock._setpoint is not None and mock._setpoint.t_s >= t_before
+    assert mock.commander.setpoint_times[-1] >= t_before
+    assert mock.commander.setpoint is not None and mock.commander.setpoint.t_s >= t_before
     assert mock.truth.setpoint_dicts()[-1]["t_kernel_s"] < t_before
 
 
 def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
     """With the ``delay`` fault the arrival is the kernel stamp plus the delay (the link's
     latency), so a delayed stream's intervals are still the sender's."""
-    mock.delay_s = 0.1
+    mock.link.delay_s = 0.1
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         t_before, t_after = _send_timed(s, mock.mavlink_port, tx, 0.5)
@@ -118,5 +118,5 @@ def test_stamps_are_live_from_the_first_datagram() -> None:
             (row,) = m.truth.setpoint_dicts()
             assert t_before - 0.001 <= row["t_kernel_s"] <= t_after + 0.001
         finally:
-            m._sock.close()
+            m.link.close()
         time.sleep(0.02)  # the closed socket's share of the kernel's stamping winds down

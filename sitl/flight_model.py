@@ -1,0 +1,231 @@
+"""The mock's physics: ``sitl.world.VehicleBatch`` (the PX4-SIH-fitted velocity response,
+limits from the parameters) for one vehicle, plus what the autopilot adds around it.
+
+- Ground contact at z = 0 (NED: z < 0 is up), a landed state, and free fall under gravity
+  when disarmed in the air.
+- Yaw with a rate limit (MPC_YAWRAUTO_MAX), a P loop on the yaw target or an offboard yaw rate.
+- Attitude: roll and pitch are the tilt that produces the horizontal acceleration, low-passed.
+- Small P position loops for Hold / Takeoff / Land / RTL and for offboard position setpoints;
+  velocity setpoints go straight into the velocity response (what PX4's offboard velocity
+  control does). Acceleration-only setpoints are not modelled (zero velocity).
+- The ``drift`` fault: the reported (estimated) position walks away from the truth.
+
+Nothing here reads a clock: ``step`` advances by the fixed ``dt_s``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from sitl.world import GRAVITY_M_S2, VehicleBatch, VehicleParams
+
+# Position-loop gains of the mock's own controllers (Hold, Takeoff, Land, RTL, position setpoints)
+KP_XY_1_S = 1.0
+KP_Z_1_S = 1.5
+KP_YAW_1_S = 2.0
+TAKEOFF_CLIMB_CMD_M_S = -0.1  # an upward command stronger than this lifts the vehicle off
+_TILT_TAU_S = 0.05  # the airframe's tilt lag
+_RTL_AT_HOME_M = 0.3
+_RTL_CLIMB_FIRST_M = 1.0  # farther from home than this, climb to the return altitude first
+
+#: A parameter lookup: (name, default) -> value.
+ParamLookup = Callable[[str, float], float]
+
+
+@dataclass
+class Setpoint:
+    """The last valid offboard setpoint, resolved into the local NED frame at arrival."""
+
+    t_s: float
+    pos_m: np.ndarray  # NaN where not used
+    vel_m_s: np.ndarray  # NaN where not used
+    yaw_rad: float  # NaN = not used
+    yaw_rate_rad_s: float  # NaN = not used
+
+
+def wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def clamp_velocity(v: np.ndarray, xy_max: float, up_max: float, down_max: float) -> np.ndarray:
+    out = v.copy()
+    h = math.hypot(out[0], out[1])
+    if h > xy_max > 0:
+        out[:2] *= xy_max / h
+    out[2] = min(max(out[2], -up_max), down_max)
+    return out
+
+
+class FlightModel:
+    """One vehicle's state and the loops that move it; ``param`` reads the live parameters."""
+
+    def __init__(self, dt_s: float, param: ParamLookup) -> None:
+        self.dt_s = dt_s
+        self.param = param
+        self.drift_m_s = np.zeros(3)
+        self.drift_offset_m = np.zeros(3)
+        self.reset(np.zeros(3), {})
+
+    def reset(self, pos_m: np.ndarray, param_values: dict[str, float]) -> None:
+        """Disarmed and at rest at ``pos_m`` (on the ground if z >= 0); the drift stays."""
+        self.vehicle = VehicleBatch(
+            1, dt_s=self.dt_s, dynamics="px4",
+            params=VehicleParams().with_limits_from_params(param_values),
+        )
+        pos = np.asarray(pos_m, dtype=np.float64).reshape(3).copy()
+        pos[2] = min(pos[2], 0.0)
+        self.vehicle.reset(np.ones(1, dtype=bool), pos[None, :])
+        self.landed = pos[2] >= 0.0
+        self.armed = False
+        self.yaw_rad = 0.0
+        self.yaw_rate_rad_s = 0.0
+        self.yaw_target_rad = 0.0
+        self.roll_rad = 0.0
+        self.pitch_rad = 0.0
+        self._fall_vel_m_s = np.zeros(3)
+        self._prev_vel_m_s = np.zeros(3)
+
+    def set_limits(self, param_values: dict[str, float]) -> None:
+        self.vehicle.set_limits(param_values)
+
+    def set_armed(self, armed: bool) -> None:
+        if not armed and self.armed:
+            self._fall_vel_m_s = self.vehicle.vel_m_s[0].copy()
+        self.armed = armed
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.vehicle.pos_m[0].copy()
+
+    @property
+    def velocity_m_s(self) -> np.ndarray:
+        if self.landed:
+            return np.zeros(3)
+        if not self.armed:
+            return self._fall_vel_m_s.copy()
+        return self.vehicle.vel_m_s[0].copy()
+
+    @property
+    def reported_position_m(self) -> np.ndarray:
+        """What the estimator reports: the truth plus the injected drift (fault ``drift``)."""
+        return self.position_m + self.drift_offset_m
+
+    @property
+    def reported_velocity_m_s(self) -> np.ndarray:
+        return self.velocity_m_s + self.drift_m_s
+
+    # --- position loops -----------------------------------------------------------------
+    def _limits(self) -> tuple[float, float, float]:
+        return (self.param("MPC_XY_VEL_MAX", 12.0), self.param("MPC_Z_VEL_MAX_UP", 3.0),
+                self.param("MPC_Z_VEL_MAX_DN", 1.5))
+
+    def goto(self, target_m: np.ndarray, xy_max_m_s: float | None = None,
+             up_max_m_s: float | None = None) -> np.ndarray:
+        """A P position loop, clamped to the auto-mode speeds."""
+        e = target_m - self.position_m
+        v = np.array([KP_XY_1_S * e[0], KP_XY_1_S * e[1], KP_Z_1_S * e[2]])
+        xy_lim, up_lim, dn_lim = self._limits()
+        xy = self.param("MPC_XY_CRUISE", 5.0) if xy_max_m_s is None else xy_max_m_s
+        up = up_lim if up_max_m_s is None else up_max_m_s
+        return clamp_velocity(v, min(xy, xy_lim), up, dn_lim)
+
+    def offboard_command(self, sp: Setpoint | None) -> np.ndarray:
+        """Position components through the P loop, velocity components added as they are;
+        a setpoint's yaw becomes the yaw target."""
+        if sp is None:
+            return np.zeros(3)
+        pos_used = ~np.isnan(sp.pos_m)
+        vel_used = ~np.isnan(sp.vel_m_s)
+        cmd = np.zeros(3)
+        if np.any(pos_used):
+            target = np.where(pos_used, sp.pos_m, self.position_m)
+            cmd = np.where(pos_used, self.goto(target, xy_max_m_s=math.inf), 0.0)
+        cmd = cmd + np.where(vel_used, np.nan_to_num(sp.vel_m_s), 0.0)
+        if not math.isnan(sp.yaw_rad):
+            self.yaw_target_rad = sp.yaw_rad
+        return cmd
+
+    def takeoff_command(self, target_m: np.ndarray) -> np.ndarray:
+        return self.goto(target_m, up_max_m_s=self.param("MPC_TKO_SPEED", 1.5))
+
+    def land_command(self, hold_target_m: np.ndarray) -> np.ndarray:
+        cmd = self.goto(np.array([*hold_target_m[:2], self.position_m[2]]))
+        cmd[2] = self.param("MPC_LAND_SPEED", 0.7)
+        return cmd
+
+    def hold_command(self, hold_target_m: np.ndarray) -> np.ndarray:
+        return np.zeros(3) if self.landed else self.goto(hold_target_m)
+
+    def rtl_command(self) -> np.ndarray:
+        """Climb to RTL_RETURN_ALT (if far), fly home at that altitude, then descend."""
+        pos = self.position_m
+        alt = max(self.param("RTL_RETURN_ALT", 5.0), -pos[2])
+        if math.hypot(pos[0], pos[1]) > _RTL_AT_HOME_M:
+            if -pos[2] < alt - _RTL_AT_HOME_M and math.hypot(pos[0], pos[1]) > _RTL_CLIMB_FIRST_M:
+                return self.goto(np.array([pos[0], pos[1], -alt]))
+            return self.goto(np.array([0.0, 0.0, -alt]))
+        cmd = self.goto(np.array([0.0, 0.0, pos[2]]))
+        cmd[2] = self.param("MPC_LAND_SPEED", 0.7)
+        return cmd
+
+    # --- one physics step -----------------------------------------------------------------
+    def step(self, cmd_m_s: np.ndarray | None, yaw_rate_cmd_rad_s: float | None) -> tuple[bool, bool]:
+        """Advance by ``dt_s``: ``cmd_m_s`` is the armed vehicle's velocity command (NED),
+        ``yaw_rate_cmd_rad_s`` an offboard yaw rate (None: steer to the yaw target). Returns
+        (lifted off, touched down) in this step."""
+        dt = self.dt_s
+        lifted_off = False
+        if self.armed:
+            cmd = np.zeros(3) if cmd_m_s is None else cmd_m_s
+            if self.landed and cmd[2] < TAKEOFF_CLIMB_CMD_M_S:
+                self.landed = False
+                lifted_off = True
+            if not self.landed:
+                self.vehicle.step(cmd[None, :])
+            self._yaw_step(dt, yaw_rate_cmd_rad_s)
+        elif not self.landed:
+            # Disarmed in the air: motors off, the vehicle falls.
+            self._fall_vel_m_s[2] += GRAVITY_M_S2 * dt
+            self.vehicle.pos_m[0] += self._fall_vel_m_s * dt
+        self.drift_offset_m += self.drift_m_s * dt
+        touched_down = self._ground_contact()
+        self._attitude(dt)
+        return lifted_off, touched_down
+
+    def _yaw_step(self, dt_s: float, yaw_rate_cmd_rad_s: float | None) -> None:
+        max_rate = math.radians(self.param("MPC_YAWRAUTO_MAX", 45.0))
+        if yaw_rate_cmd_rad_s is not None:
+            rate = yaw_rate_cmd_rad_s
+            self.yaw_target_rad = self.yaw_rad
+        else:
+            rate = KP_YAW_1_S * wrap_pi(self.yaw_target_rad - self.yaw_rad)
+        rate = min(max(rate, -max_rate), max_rate) if not self.landed else 0.0
+        self.yaw_rate_rad_s = rate
+        self.yaw_rad = wrap_pi(self.yaw_rad + rate * dt_s)
+
+    def _ground_contact(self) -> bool:
+        pos = self.vehicle.pos_m[0]
+        # Touchdown: below the ground, or on it and not climbing (the dead time keeps a vehicle
+        # that is lifting off at z = 0 for a few steps: that is not a landing).
+        if self.landed or pos[2] < 0.0 or (pos[2] == 0.0 and self.vehicle.vel_m_s[0, 2] <= 0.0):
+            return False
+        pos[2] = 0.0
+        self.vehicle.reset(np.ones(1, dtype=bool), pos[None, :].copy())
+        self._fall_vel_m_s = np.zeros(3)
+        self.landed = True
+        return True
+
+    def _attitude(self, dt_s: float) -> None:
+        v = self.velocity_m_s
+        acc = (v - self._prev_vel_m_s) / dt_s
+        self._prev_vel_m_s = v
+        c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        a_fwd, a_right = c * acc[0] + s * acc[1], -s * acc[0] + c * acc[1]
+        # Tilt to produce the horizontal acceleration, low-passed as a real airframe.
+        k = min(1.0, dt_s / _TILT_TAU_S)
+        self.pitch_rad += k * (-math.atan2(a_fwd, GRAVITY_M_S2) - self.pitch_rad)
+        self.roll_rad += k * (math.atan2(a_right, GRAVITY_M_S2) - self.roll_rad)
