@@ -324,8 +324,9 @@ class GateCamera:
         if o.blur_px > 0.0:
             img = cv2.GaussianBlur(img, (0, 0), o.blur_px)
         if o.noise_std > 0.0:
-            # Fresh Gaussian noise per frame costs ~3 ms at 640x480; a bank of pre-drawn noise
-            # images, picked and shifted at random, looks the same to a detector for far less.
+            # Fresh Gaussian noise per frame is the render's dearest step (docs/sitl.md); a bank
+            # of pre-drawn noise images, picked and shifted at random, looks the same to a
+            # detector for far less.
             if self._noise_bank is None:
                 self._noise_bank = np.clip(
                     np.round(self._rng.normal(0.0, o.noise_std, (4, *img.shape))), -127, 127

@@ -168,8 +168,8 @@ class Link:
         stamp_ns = kernel_stamp_ns(ancdata)
         if stamp_ns is not None:
             t_s = (stamp_ns - rt_minus_mono_ns) / 1e9
-            # the kernel's timeline, so the host's monotonic clock judges its age
-            if 0.0 <= time.monotonic() - t_s <= MAX_STAMP_AGE_S:
+            # stamps are only on with the host clock (MockPX4), so the clock judges their age
+            if 0.0 <= self.clock() - t_s <= MAX_STAMP_AGE_S:
                 return data, addr, t_s
         self.counters["rx_unstamped"] += 1
         return data, addr, None

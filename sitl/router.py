@@ -1,5 +1,8 @@
 """MAVLink in: parse each datagram, keep what is for us, hand each message to its part.
 
+- Commands: ARM_DISARM (400), NAV_TAKEOFF (22), NAV_LAND (21), NAV_RETURN_TO_LAUNCH (20) and
+  DO_SET_MODE (176) go to the commander; REQUEST_MESSAGE (512), SET_MESSAGE_INTERVAL (511)
+  and REQUEST_AUTOPILOT_CAPABILITIES (520) to the telemetry.
 - Commands (COMMAND_LONG / COMMAND_INT) for another system or component are ignored and
   counted (``foreign_messages``); so are setpoints for another system. Unknown commands get
   UNSUPPORTED. The ACK is targeted at the sender; answers that follow it

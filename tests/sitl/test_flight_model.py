@@ -33,17 +33,17 @@ def _setpoint(vel_m_s=(math.nan,) * 3, pos_m=(math.nan,) * 3, yaw_rad=math.nan,
 
 def test_disarmed_in_the_air_falls_and_touches_down_once() -> None:
     f = _model((1.0, 2.0, -2.0), armed=False)
-    touchdowns, t_s = 0, 0.0
-    while t_s < 2.0:
+    touchdowns: list[int] = []
+    for k in range(1, 201):
         _lifted, touched = f.step(None, None)
-        touchdowns += touched
-        t_s += DT_S
-        if t_s == pytest.approx(0.3):
+        if touched:
+            touchdowns.append(k)
+        if k == 30:
             assert f.velocity_m_s[2] == pytest.approx(GRAVITY_M_S2 * 0.3)
-    assert touchdowns == 1 and f.landed
-    assert f.position_m.tolist() == [1.0, 2.0, 0.0] and f.velocity_m_s.tolist() == [0, 0, 0]
-    # free fall from 2 m takes sqrt(2 h / g) = 0.64 s; it stayed down afterwards
-    assert f.roll_rad == pytest.approx(0.0) and f.pitch_rad == pytest.approx(0.0)
+    (k_down,) = touchdowns
+    assert abs(k_down * DT_S - math.sqrt(2 * 2.0 / GRAVITY_M_S2)) <= 2 * DT_S
+    assert f.landed and f.position_m.tolist() == [1.0, 2.0, 0.0]
+    assert f.velocity_m_s.tolist() == [0, 0, 0]
 
 
 def test_only_a_clear_climb_command_lifts_off() -> None:

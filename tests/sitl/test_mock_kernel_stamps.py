@@ -30,8 +30,8 @@ def _send_timed(s: socket.socket, port: int, tx: mavlink.MAVLink,
                 vx: float) -> tuple[float, float]:
     """Send one setpoint; the clock before and after the call. On loopback the datagram is
     queued, and stamped, inside sendto, so its stamp lies between the two. (With one clock
-    read before the call, a pause of the host between it and the send, up to 175 ms here,
-    would look like a late stamp.)"""
+    read before the call, a pause of the host between it and the send would look like a late
+    stamp; docs/sitl.md has how long these hosts pause.)"""
     t_before = time.monotonic()
     s.sendto(_setpoint(tx, vx), ("127.0.0.1", port))
     return t_before, time.monotonic()
@@ -102,9 +102,8 @@ def test_delay_fault_arrives_late_by_the_delay(mock: MockPX4) -> None:
 
 def test_stamps_are_live_from_the_first_datagram() -> None:
     """The kernel turns receive timestamps on through deferred work, so a datagram that comes
-    right after the option is set is stamped when read (CI: 151 ms late, at the read; that was
-    this, not a pause). The
-    mock waits for the stamps to be live before it is used."""
+    right after the option is set is stamped when read (docs/sitl.md: the CI failure this
+    was). The mock waits for the stamps to be live before it is used."""
     if not sys.platform.startswith("linux"):
         pytest.skip("kernel receive timestamps are Linux-only here")
     tx = mavlink.MAVLink(None, srcSystem=1, srcComponent=195)

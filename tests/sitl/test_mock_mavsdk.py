@@ -176,8 +176,8 @@ def test_velocity_step_response_matches_px4_sih(mock, axis, step_m_s, table):
 
     # A measurement is only valid if neither process was paused during it: a paused mock
     # drops the physics beyond 100 ms of catch-up (``resyncs``), a paused client stamps late
-    # telemetry as it drains. This VM pauses for up to 175 ms now and then, so up to three
-    # measurements are taken and the first undisturbed one is judged.
+    # telemetry as it drains. Shared test hosts pause now and then (docs/sitl.md), so up to
+    # three measurements are taken and the first undisturbed one is judged.
     for _attempt in range(3):
         mock.ctl.reset(position_m=[0.0, 0.0, -4.0], hovering=True)
         resyncs_before = mock.ctl.status()["counters"]["resyncs"]
