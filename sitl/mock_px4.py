@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.course import Course, load_course
 from sitl import params as px
@@ -137,12 +138,12 @@ class MockPX4:
         self.link = Link(cfg.host, cfg.bind_port, dests, self.counters, clock,
                          kernel_stamps=clock is time.monotonic)
         self._dt_s = 1.0 / cfg.physics_rate_hz
-        self.param_server = ParamServer(self.params_path, encoder=None)
+        tx = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=1)  # one sequence
+        self.param_server = ParamServer(self.params_path, tx)
         self.flight = FlightModel(self._dt_s, self.param_server.get)
-        self.telemetry = Telemetry(cfg, self.flight, lambda: self.commander.mode, self.truth,
-                                   self.link, self._lock, clock, self.t0_s)
-        self.param_server.encoder = self.telemetry.tx
-        self.param_server.on_change = self.flight.set_limits
+        self.param_server.on_change = self.flight.set_limits  # the limits follow, as on PX4
+        self.telemetry = Telemetry(cfg, tx, self.flight, lambda: self.commander.mode,
+                                   self.truth, self.link, self._lock, clock, self.t0_s)
         self.commander = Commander(self.flight, self.param_server.get, self.truth,
                                    self.telemetry, cfg.home_alt_m)
         self.router = Router(cfg.sysid, self.commander, self.telemetry, self.param_server,

@@ -17,6 +17,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pymavlink.dialects.v20 import common as mavlink
+
 from sitl import params as px
 
 log = logging.getLogger(__name__)
@@ -30,9 +32,9 @@ def _param_id(msg: Any) -> str:
 class ParamServer:
     """The live parameters (loaded from ``path``) and the protocol around them."""
 
-    def __init__(self, path: Path, encoder: Any) -> None:
+    def __init__(self, path: Path, encoder: mavlink.MAVLink) -> None:
         self.path = path
-        self.encoder = encoder  # a pymavlink MAVLink, for param_value_encode
+        self.encoder = encoder
         self.boot = px.load_params(path)
         self.params: dict[str, px.ParamValue] = dict(self.boot)
         self.on_change: Callable[[dict[str, float]], None] = lambda _values: None

@@ -26,7 +26,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -36,6 +36,9 @@ from sitl.commander import PX4_MODES
 from sitl.flight_model import FlightModel
 from sitl.ground_truth import GroundTruth
 from sitl.link import Addr, Link
+
+if TYPE_CHECKING:
+    from sitl.mock_px4 import MockConfig
 
 log = logging.getLogger(__name__)
 
@@ -84,10 +87,11 @@ def euler_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, 
 class Telemetry:
     """Builds and sends what the autopilot reports; implements ``commander.Announcer``."""
 
-    def __init__(self, config: Any, flight: FlightModel, mode: Callable[[], str],
-                 truth: GroundTruth, link: Link, lock: threading.RLock, clock: Clock,
-                 t0_s: float) -> None:
+    def __init__(self, config: MockConfig, tx: mavlink.MAVLink, flight: FlightModel,
+                 mode: Callable[[], str], truth: GroundTruth, link: Link,
+                 lock: threading.RLock, clock: Clock, t0_s: float) -> None:
         self.config = config
+        self.tx = tx  # the mock's one encoder: one sequence number across all its messages
         self.flight = flight
         self.mode = mode
         self.truth = truth
@@ -95,7 +99,6 @@ class Telemetry:
         self.lock = lock
         self.clock = clock
         self.t0_s = t0_s
-        self.tx = mavlink.MAVLink(None, srcSystem=config.sysid, srcComponent=1)
         self.drop_heartbeats = False  # fault
         self.after_ack: list[Any] = []  # answers that follow the next COMMAND_ACK
         self.streams: dict[int, list[float]] = {}  # msgid -> [period_s, next_due_s]
