@@ -156,7 +156,9 @@ class MockPX4:
             self.camera_streamer = CameraStreamer(
                 self.course, self.gates, self.t0_s, self.pose, cfg.camera, cfg.host,
                 cfg.camera_port, cfg.camera_rate_hz, cfg.seed, clock=clock)
-        self.reset_vehicle(np.zeros(3), self.t0_s)
+        # now, not t0: the streams' phase starts when the mock is ready (after the kernel-stamp
+        # probe), as it always has; the daemon's timeline relative to the gates' swing follows
+        self.reset_vehicle(np.zeros(3), clock())
 
     def reset_vehicle(self, pos_m: np.ndarray, now_s: float, hovering: bool = False) -> None:
         """Disarmed (or ``hovering``: armed in Hold) at ``pos_m``, streams restarted."""
