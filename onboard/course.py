@@ -234,6 +234,13 @@ class Course:
                 f"course.detection_dropout: must be in [0, 1), got {self.detection_dropout}"
             )
 
+    def nominal_centre_m(self, k: int) -> Vec3:
+        """Gate ``k``'s centre at rest: the pivot plus the middle of its rod-length range,
+        upright (the fallback target before the gate's first detection)."""
+        g = self.gates[k]
+        rod_m = 0.5 * (g.rod_length_m[0] + g.rod_length_m[1])
+        return (g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - rod_m)
+
     def gate_by_marker(self) -> dict[int, int]:
         """Marker id -> gate index, for associating detections with gates."""
         return {mid: gi for gi, g in enumerate(self.gates) for mid in g.markers.ids}

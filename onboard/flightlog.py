@@ -254,7 +254,7 @@ def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[
 
     Exactness is the point: every logged setpoint must come out bit-identical."""
     from onboard.course import load_course
-    from onboard.estimator import PendulumEKFConfig, TrackerConfig
+    from onboard.estimation import PendulumEKFConfig, TrackerConfig
     from onboard.params import VelocityLimits
     from onboard.pipeline import Measurement, Pipeline
     from onboard.policy import OnnxPolicy

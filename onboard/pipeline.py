@@ -7,18 +7,17 @@ inputs back and must reproduce the logged setpoints bit for bit.
 
 Stages per tick:
 
-1. trackers, one per gate, the kind the policy was trained with: a CV Kalman filter
-   (``ScalarCVTracker``: ``BatchedTracker``'s arithmetic in plain floats, bit for bit) or the
-   pendulum EKF (``ScalarPendulumEKF``: ``PendulumEKF`` in plain floats, to round-off): predict to
-   each measurement's capture time, fuse it, predict to the tick time. A measurement older
-   than the trackers' clock (it arrived late) is fused at the trackers' current time rather
-   than dropped.
+1. trackers, one per gate, the kind the policy was trained with (``onboard.estimation``, on
+   filterpy): the CV Kalman filter or the pendulum EKF. Predict to each measurement's capture
+   time, fuse it, predict to the tick time. A measurement older than the trackers' clock (it
+   arrived late) is fused at the trackers' current time rather than dropped.
 2. target selection, mirroring the training envs ("target = first gate not yet reached"). Onboard
    we only know estimates, so gate k counts as reached when the *estimated* centre is within
    ``course.reach_radius_m`` of the drone, or the drone has crossed the gate's x plane
    (``drone_x >= gate.x_m``; gates swing in the y-z plane so their x is fixed).
 3. observation via ``onboard.contract.observation`` from the target tracker's
-   ``relative_prediction(drone_pos, drone_vel, V_MAX_M_S)``. A target that has never been seen
+   ``relative_prediction(drone_pos, drone_vel, V_MAX_M_S)`` (its centre at t + tau, tau the
+   time to reach it). A target that has never been seen
    uses the course's nominal centre (pivot + mid rod length, upright) with zero velocity, and
    its "detection age" counts from the moment it became the target.
 4. policy (anything with ``act(obs)``, normally ``OnnxPolicy``) -> velocity via
@@ -26,11 +25,9 @@ Stages per tick:
 5. after the last gate, the last command is kept for ``fly_through_s`` (still through the
    safety layer), then ``done``: the switch can come up to ``reach_radius_m`` before the plane.
 
-Latency. Everything per tick is plain Python floats (numpy's ~1 us per call on 3-vectors was
-most of the tick): ~55 us hot with the CV tracker, ~66 us with the pendulum EKF (its numpy
-form alone cost ~110 us of a ~200 us tick). After 50 ms of sleep the caches are cold and the same tick costs
-2-4x that (ONNX Runtime's ``run``: 3 us hot, ~100 us cold); :meth:`Pipeline.warm`, a shadow
-tick on copied state ~1.5 ms before the deadline, brings it back (tests/benchmarks/tick_latency).
+Caches. After 50 ms of sleep the tick's code and data are cold and the same tick costs several
+times a hot one; :meth:`Pipeline.warm`, a shadow tick on copied state ~1.5 ms before the
+deadline, brings it back (docs/onboard.md, "Estimation", has the measured costs).
 
 Also here: :class:`PoseHistory`, the short ring of telemetry poses stamped on arrival, from which
 the daemon interpolates the vehicle pose at a camera frame's capture time.
@@ -51,13 +48,7 @@ import numpy as np
 from onboard import contract
 from onboard.contract import ContractError, Scenario
 from onboard.course import Course
-from onboard.estimator import (
-    CODE_NAMES,
-    PendulumEKFConfig,
-    ScalarCVTracker,
-    ScalarPendulumEKF,
-    TrackerConfig,
-)
+from onboard.estimation import CODE_NAMES, PendulumEKFConfig, Tracker, TrackerConfig, make_tracker
 from onboard.safety import Safety
 
 
@@ -100,12 +91,6 @@ class TickOutput:
     latency_us: dict[str, float] = field(default_factory=dict)
 
 
-def nominal_centre(course: Course, gate_index: int) -> np.ndarray:
-    g = course.gates[gate_index]
-    rod = 0.5 * (g.rod_length_m[0] + g.rod_length_m[1])
-    return np.array([g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - rod])
-
-
 def _floats3(x: Any, name: str) -> list[float]:
     """A 3-vector as plain floats (``np.asarray(x, float64).reshape(3)``'s values, ~10x faster
     for the daemon's (3,) arrays)."""
@@ -146,10 +131,8 @@ def tracker_for_policy(policy: Any, scenario: Scenario, course: Course) -> Track
 
 
 class Pipeline:
-    """Per-tick work in plain Python floats (one :class:`ScalarCVTracker` per gate, the contract's
-    scalar paths): with two gates and three axes numpy's per-call overhead was most of the tick.
-    The arithmetic is the batched one's, operation for operation (``tests/onboard/
-    test_pipeline.py`` checks the setpoints bit for bit against the numpy formulation)."""
+    """One control tick: the gate trackers (one :class:`onboard.estimation.Tracker` per gate),
+    the target, the contract's observation, the policy and the safety layer."""
 
     def __init__(
         self,
@@ -181,22 +164,16 @@ class Pipeline:
             meas_noise_per_m=course.detection_noise_per_m,
             max_coast_s=1e4,  # the safety layer owns detection-age decisions
         )
-        if tracker_kind == "pendulum_ekf":
-            if scenario.dims != "3d" or scenario.gates != "dynamic":
-                raise ValueError(
-                    f"tracker_kind: pendulum_ekf needs a 3D dynamic-gate scenario, got {scenario.name}"
-                )
-            self.trackers: list[ScalarCVTracker | ScalarPendulumEKF] = [
-                ScalarPendulumEKF(g.pivot_m, self.tracker_cfg, ekf_cfg) for g in course.gates
-            ]
-        elif tracker_kind == "cv":
-            self.trackers = [ScalarCVTracker(self.tracker_cfg) for _ in range(self.n_gates)]
-        else:
-            raise ValueError(f"tracker_kind: must be 'cv' or 'pendulum_ekf', got {tracker_kind!r}")
+        if tracker_kind == "pendulum_ekf" and (scenario.dims != "3d" or scenario.gates != "dynamic"):
+            raise ValueError(
+                f"tracker_kind: pendulum_ekf needs a 3D dynamic-gate scenario, got {scenario.name}"
+            )
+        self.trackers: list[Tracker] = [
+            make_tracker(tracker_kind, self.tracker_cfg, g.pivot_m, ekf_cfg) for g in course.gates
+        ]
         self.tracker_kind = tracker_kind
         self.gate_x_m = [float(g.x_m) for g in course.gates]
-        self._nominal = [[float(c) for c in nominal_centre(course, k)]
-                         for k in range(self.n_gates)]
+        self._nominal = [course.nominal_centre_m(k) for k in range(self.n_gates)]
         self.target = 0
         self.target_since_s: float | None = None
         self.tracker_time_s: float | None = None
@@ -250,19 +227,9 @@ class Pipeline:
         if not tr.initialized:
             return False
         d = self.scenario.n_dims
+        p = tr.position_m.tolist()
         r = self.course.reach_radius_m
-        p = tr.p  # a property on the pendulum EKF (the centre from its angle): read it once
-        d2 = 0.0
-        for i in range(d):
-            e = p[i] - pos[i]
-            d2 += e * e
-        r2 = r * r
-        if abs(d2 - r2) > 1e-9 * max(d2, r2):
-            return d2 <= r2
-        # On the boundary: the previous formulation's exact rounding (a BLAS dot), so a
-        # replayed flight switches target at the very same tick.
-        diff = np.array(p[:d]) - np.array(pos[:d])
-        return float(np.linalg.norm(diff)) <= r
+        return sum((p[i] - pos[i]) ** 2 for i in range(d)) <= r * r
 
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
         passed = []
@@ -279,26 +246,13 @@ class Pipeline:
 
     def _relative(self, pos: list[float], vel: list[float]
                   ) -> tuple[list[float], list[float], float]:
-        """The target's ``relative_prediction`` (see ``BatchedTracker.relative_prediction``):
-        tau = |p - drone| / v_max over the tracked axes; a test checks both agree to 1e-12.
-        Any other tracker (``ScalarPendulumEKF``: a pendulum, not a straight line) gives its own
-        ``relative(pos, vel, v_max_m_s)``."""
+        """The target's ``relative_prediction`` and detection age; a target never seen gives
+        the course's nominal centre, zero velocity and an infinite age."""
         k = self.target
         tr = self.trackers[k]
-        if tr.initialized and not isinstance(tr, ScalarCVTracker):
-            rel_pos, rel_vel = tr.relative(pos, vel, self.v_max_m_s)
-            return rel_pos, rel_vel, tr.time_since_update_s
         if tr.initialized:
-            d = self.scenario.n_dims
-            p, v = tr.p, tr.v
-            dist = math.sqrt(sum((p[i] - pos[i]) ** 2 for i in range(d)))
-            tau = dist / self.v_max_m_s
-            rel_pos = [0.0, 0.0, 0.0]
-            rel_vel = [0.0, 0.0, 0.0]
-            for i in range(d):
-                rel_pos[i] = (p[i] + tau * v[i]) - pos[i]
-                rel_vel[i] = v[i] - vel[i]
-            return rel_pos, rel_vel, tr.time_since_update_s
+            rel_pos, rel_vel = tr.relative_prediction(pos, vel, self.v_max_m_s)
+            return rel_pos.tolist(), rel_vel.tolist(), tr.time_since_update_s
         c = self._nominal[k]
         rel = [c[0] - pos[0], c[1] - pos[1], c[2] - pos[2]]
         if self.scenario.n_dims == 2:
@@ -307,7 +261,8 @@ class Pipeline:
 
     def gate_estimates(self) -> list[list[float]]:
         """Tracker position per gate (``dims`` values; NaN rows: never seen)."""
-        return [list(tr.p) if tr.initialized else list(self._nan_est) for tr in self.trackers]
+        return [tr.position_m.tolist() if tr.initialized else list(self._nan_est)
+                for tr in self.trackers]
 
     def warm(self, t_s: float) -> None:
         """A shadow tick at ``t_s`` (the coming deadline) on copies of the state: nothing of this

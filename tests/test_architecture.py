@@ -21,8 +21,7 @@ ALLOWED_OURS = {
         "training",
         "onboard.contract",
         "onboard.course",
-        "onboard.estimator",
-        "onboard.pendulum_batched",  # the estimator's batched EKF, for vector envs
+        "onboard.estimation",  # the batched trackers, for vector envs
         "onboard.policy",
         "sitl.world",
     ),
@@ -40,7 +39,7 @@ def _imports(path: Path) -> list[tuple[int, str]]:
             found += [(node.lineno, a.name) for a in node.names]
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
             found.append((node.lineno, node.module))
-            # `from onboard import estimator` imports onboard.estimator
+            # `from onboard import estimation` imports onboard.estimation
             found += [(node.lineno, f"{node.module}.{a.name}") for a in node.names
                       if node.module in OURS]
     return found

@@ -424,7 +424,7 @@ def tracker_settings(scenario: Scenario, env_kwargs: dict[str, Any] | None) -> d
         ),
     }
     if out["kfrl.tracker_kind"] == "pendulum_ekf":
-        from onboard.estimator import PendulumEKFConfig
+        from onboard.estimation import PendulumEKFConfig
 
         out["kfrl.pendulum_ekf_config"] = json.dumps(
             dataclasses.asdict(PendulumEKFConfig()), sort_keys=True

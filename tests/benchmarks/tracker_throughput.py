@@ -4,7 +4,8 @@
     python -m tests.benchmarks.tracker_throughput --rmse     # prediction RMSE on swinging gates
 
 Throughput: microseconds per filter for one predict + update, medians over repeats, for the
-filterpy ``GateTracker`` (N = 1) and ``BatchedTracker`` at N = 1, 64, 1024, 16384.
+filterpy ``CVTracker`` and ``PendulumEKF`` (N = 1, what flies), and ``BatchedTracker`` and
+``BatchedPendulumEKF`` (what trains) at N = 1, 64, 1024, 16384.
 
 RMSE: the drone flies straight at gate 1 of the default course at 3 m/s from 8 m; the gate
 swings (``sitl.world.sample_gates``); every 0.05 s a detection with sigma = 0.03 + 0.01 range
@@ -23,11 +24,12 @@ from filterpy.kalman import KalmanFilter
 
 from onboard.contract import DT_S, V_MAX_M_S, time_to_reach_s
 from onboard.course import load_course
-from onboard.estimator import (
-    BatchedTracker,
-    GateTracker,
-    PendulumEKF,
+from onboard.estimation import (
     FAST_CV,
+    BatchedPendulumEKF,
+    BatchedTracker,
+    CVTracker,
+    PendulumEKF,
     TrackerConfig,
     make_tracker,
 )
@@ -50,21 +52,21 @@ def throughput_us(repeats: int = 7, seed: int = 0) -> dict[str, float]:
     """us per filter per predict + update: ``filterpy`` and ``batched N=...``."""
     rng = np.random.default_rng(seed)
     out: dict[str, float] = {}
-    single = GateTracker(TrackerConfig())
-    z1 = rng.normal(size=3)
-    single.update(z1, 5.0)
+    z1 = np.array([8.0, 0.5, -4.0 + 1.5])
+    for name, single in (("filterpy CVTracker (N=1)", CVTracker(TrackerConfig())),
+                         ("filterpy PendulumEKF (N=1)", PendulumEKF([8.0, 0.0, -4.0]))):
+        single.update(z1, 5.0)
 
-    def step_single() -> None:
-        single.predict(DT_S)
-        single.update(z1 + 0.01 * rng.normal(size=3), 5.0)
+        def step_single(single=single) -> None:
+            single.predict(DT_S)
+            single.update(z1 + 0.01 * rng.normal(size=3), 5.0)
 
-    out["filterpy GateTracker (N=1)"] = _time_per_call_s(step_single, 300, repeats) * 1e6
-    # The bare filterpy filter, without GateTracker's checks and Mahalanobis gate, for reference.
+        out[name] = _time_per_call_s(step_single, 300, repeats) * 1e6
+    # The bare filterpy filter, without the track management and Mahalanobis gate, for reference.
     bare = KalmanFilter(dim_x=6, dim_z=3)
-    bare.F, bare.Q = single.F, single.Q
-    bare.H, bare.R = single.H, single.R
-    bare.x = single.x
-    bare.P = single.P
+    bare.H = np.hstack([np.eye(3), np.zeros((3, 3))])
+    bare.F[:3, 3:] = DT_S * np.eye(3)
+    bare.R *= 0.01
 
     def step_bare() -> None:
         bare.predict()
@@ -85,7 +87,16 @@ def throughput_us(repeats: int = 7, seed: int = 0) -> dict[str, float]:
             k[0] += 1
 
         calls = max(5, 20000 // n)
-        out[f"batched N={n}"] = _time_per_call_s(step_batched, calls, repeats) * 1e6 / n
+        out[f"batched CV N={n}"] = _time_per_call_s(step_batched, calls, repeats) * 1e6 / n
+        be = BatchedPendulumEKF(np.tile([8.0, 0.0, -4.0], (n, 1)))
+        be.update(np.tile(z1, (n, 1)), r)
+
+        def step_ekf(be=be, zs=zs, r=r, k=k) -> None:
+            be.predict(DT_S)
+            be.update(np.tile(z1, (zs[0].shape[0], 1)) + 0.01 * zs[k[0] & 3], r)
+            k[0] += 1
+
+        out[f"batched EKF N={n}"] = _time_per_call_s(step_ekf, calls, repeats) * 1e6 / n
     return out
 
 
@@ -126,8 +137,7 @@ def approach_errors(
             tracker.predict(dt_s)
         tracker.update(z, rng_m)
         if k >= steps_lead:
-            est = tracker.predict_ahead(0.0)[0] if isinstance(tracker, GateTracker) else None
-            est = tracker.position_m if est is None else est
+            est = tracker.position_m
             tau = (
                 float(time_to_reach_s(np.linalg.norm(est - drone), speed_m_s))
                 if fixed_tau_s is None
@@ -166,8 +176,8 @@ def rmse_swinging_gate(
 
 def _print_throughput() -> None:
     res = throughput_us()
-    base = res["filterpy GateTracker (N=1)"]
-    print("| tracker | us per filter (predict + update) | speed-up vs filterpy GateTracker |")
+    base = res["filterpy CVTracker (N=1)"]
+    print("| tracker | us per filter (predict + update) | speed-up vs filterpy CVTracker |")
     print("|---|---|---|")
     for name, us in res.items():
         print(f"| {name} | {us:.3f} | {base / us:.1f}x |")
@@ -201,7 +211,7 @@ def main(argv: list[str] | None = None) -> None:
         _print_throughput()
 
 
-__all__ = ["PendulumEKF", "approach_errors", "rmse_swinging_gate", "throughput_us"]
+__all__ = ["approach_errors", "rmse_swinging_gate", "throughput_us"]
 
 if __name__ == "__main__":
     main()

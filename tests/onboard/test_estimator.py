@@ -1,4 +1,4 @@
-"""Gate trackers: filterpy CV, batched CV, pendulum EKF."""
+"""Gate trackers: the CV filter and the pendulum EKF, on filterpy and batched."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.course import load_course
-from onboard.estimator import (
+from onboard.estimation import (
     CHI2_999,
     CODE_GATED,
     CODE_INIT,
@@ -18,7 +18,7 @@ from onboard.estimator import (
     CODE_REINIT,
     SWINGING_GATE_CV,
     BatchedTracker,
-    GateTracker,
+    CVTracker,
     PendulumEKF,
     PendulumEKFConfig,
     TrackerConfig,
@@ -32,9 +32,9 @@ from tests.benchmarks.tracker_throughput import approach_errors, rmse_swinging_g
 DT = 0.05
 
 
-def _started(cfg: TrackerConfig | None = None, z=(8.0, 0.5, -2.5)) -> GateTracker:
-    tr = GateTracker(cfg or TrackerConfig())
-    assert tr.update(np.array(z), 8.0).reason == "init"
+def _started(cfg: TrackerConfig | None = None, z=(8.0, 0.5, -2.5)) -> CVTracker:
+    tr = CVTracker(cfg or TrackerConfig())
+    assert code_name(tr.update(np.array(z), 8.0)) == "init"
     for _ in range(20):
         tr.predict(DT)
         tr.update(np.array(z), 8.0)
@@ -42,69 +42,7 @@ def _started(cfg: TrackerConfig | None = None, z=(8.0, 0.5, -2.5)) -> GateTracke
 
 
 # --------------------------------------------------------------------------------------------
-# Batched == filterpy
-
-
-@pytest.mark.parametrize("dims", [2, 3])
-def test_batched_matches_filterpy_over_1000_steps(dims: int) -> None:
-    rng = np.random.default_rng(7)
-    n = 12
-    cfg = TrackerConfig(dims=dims, max_consecutive_rejects=3)
-    batched = BatchedTracker(n, cfg)
-    singles = [GateTracker(cfg) for _ in range(n)]
-    truth = rng.normal(size=(n, dims)) * 3.0
-    seen = set()
-    worst = 0.0
-    for k in range(1000):
-        dt = DT * (1.0 + 0.5 * rng.random())  # varying dt exercises F/Q rebuilding
-        batched.predict(dt)
-        for t in singles:
-            t.predict(dt)
-        truth += dt * np.sin(0.05 * k + np.arange(n))[:, None]
-        z = truth + 0.05 * rng.normal(size=(n, dims))
-        rng_m = 10.0 * rng.random(n)
-        u = rng.random(n)
-        z[u < 0.10] = np.nan  # dropouts
-        z[(u >= 0.10) & (u < 0.16)] += 10.0  # outliers: 10 m jumps
-        z[(u >= 0.16) & (u < 0.18), 0] = np.inf
-        z[(u >= 0.18) & (u < 0.20), -1] = np.nan  # partial NaN
-        if 500 <= k < 505:
-            z[0] += 10.0  # a run of outliers long enough to re-initialise filter 0
-        codes = batched.update(z.copy(), rng_m)
-        for i, t in enumerate(singles):
-            zi = None if np.all(np.isnan(z[i])) else z[i]
-            res = t.update(zi, float(rng_m[i]))
-            assert code_name(codes[i]) == res.reason, (k, i)
-            seen.add(res.reason)
-            worst = max(worst, float(np.abs(t.x - batched.x[i]).max()))
-            worst = max(worst, float(np.abs(t.P - batched.P[i]).max()))
-            assert t.initialized == batched.initialized[i]
-            assert t.time_since_update_s == pytest.approx(batched.time_since_update_s[i])
-            if not math.isnan(res.mahalanobis2):
-                assert res.mahalanobis2 == pytest.approx(batched.mahalanobis2[i], rel=1e-9)
-    assert worst < 1e-9
-    assert seen == {"ok", "init", "none", "nonfinite", "gated", "reinit"}
-
-
-def test_batched_relative_prediction_matches_single() -> None:
-    rng = np.random.default_rng(3)
-    n = 5
-    bt = BatchedTracker(n)
-    singles = [GateTracker() for _ in range(n)]
-    for _ in range(30):
-        z = rng.normal(size=(n, 3)) * 0.1 + np.array([8.0, 0.0, -2.5])
-        bt.predict(DT)
-        bt.update(z, np.full(n, 8.0))
-        for i, t in enumerate(singles):
-            t.predict(DT)
-            t.update(z[i], 8.0)
-    drone = rng.normal(size=(n, 3))
-    dvel = rng.normal(size=(n, 3))
-    rp, rv = bt.relative_prediction(drone, dvel, 3.0)
-    for i, t in enumerate(singles):
-        sp, sv = t.relative_prediction(drone[i], dvel[i], 3.0)
-        np.testing.assert_allclose(rp[i], sp, atol=1e-12)
-        np.testing.assert_allclose(rv[i], sv, atol=1e-12)
+# Batched forms (their equality with the filterpy forms: test_estimator_equivalence.py)
 
 
 def test_batched_uninitialised_rows_are_nan_and_reset_mask() -> None:
@@ -168,17 +106,16 @@ def test_rejected_measurements_leave_state_untouched(bad: np.ndarray, reason: st
     tr = _started()
     tr.predict(DT)
     x0, p0 = tr.x.copy(), tr.P.copy()
-    res = tr.update(bad, 8.0)
-    assert not res.accepted and res.reason == reason
+    assert code_name(tr.update(bad, 8.0)) == reason
     assert np.array_equal(tr.x, x0) and np.array_equal(tr.P, p0)
     if reason == "gated":
-        assert res.mahalanobis2 > CHI2_999[3]
+        assert tr.mahalanobis2 > CHI2_999[3]
 
 
 def test_nonfinite_range_is_refused() -> None:
     tr = _started()
     x0 = tr.x.copy()
-    assert tr.update(np.array([8.0, 0.5, -2.5]), math.inf).reason == "nonfinite"
+    assert code_name(tr.update(np.array([8.0, 0.5, -2.5]), math.inf)) == "nonfinite"
     assert np.array_equal(tr.x, x0)
     with pytest.raises(ValueError, match="range_m"):
         tr.update(np.array([8.0, 0.5, -2.5]), -1.0)
@@ -191,12 +128,12 @@ def test_reinit_after_max_consecutive_rejects() -> None:
     reasons = []
     for _ in range(4):
         tr.predict(DT)
-        reasons.append(tr.update(jumped, 8.0).reason)
+        reasons.append(code_name(tr.update(jumped, 8.0)))
     assert reasons == ["gated", "gated", "gated", "reinit"]
     np.testing.assert_array_equal(tr.x[:3], jumped)
     np.testing.assert_array_equal(tr.x[3:], 0.0)
     tr.predict(DT)
-    assert tr.update(jumped, 8.0).reason == "ok"
+    assert code_name(tr.update(jumped, 8.0)) == "ok"
 
 
 def test_accepted_update_resets_reject_count() -> None:
@@ -206,7 +143,7 @@ def test_accepted_update_resets_reject_count() -> None:
     reasons = []
     for z in (jumped, jumped, good, jumped, jumped):
         tr.predict(DT)
-        reasons.append(tr.update(z, 8.0).reason)
+        reasons.append(code_name(tr.update(z, 8.0)))
     assert reasons == ["gated", "gated", "ok", "gated", "gated"]
 
 
@@ -216,7 +153,7 @@ def test_dropouts_coast_then_lose_track() -> None:
     assert not tr.coasting and not tr.lost
     for _ in range(5):
         tr.predict(DT)
-        assert tr.update(None).reason == "none"
+        assert code_name(tr.update(None)) == "none"
     assert tr.coasting and not tr.lost and tr.P[0, 0] > p_before
     for _ in range(6):
         tr.predict(DT)
@@ -226,11 +163,11 @@ def test_dropouts_coast_then_lose_track() -> None:
 
 
 def test_before_init() -> None:
-    tr = GateTracker()
+    tr = CVTracker()
     tr.predict(DT)
     assert not tr.initialized and tr.lost
-    assert tr.update(None).reason == "none"
-    assert tr.update(np.array([np.nan, 0.0, 0.0])).reason == "nonfinite"
+    assert code_name(tr.update(None)) == "none"
+    assert code_name(tr.update(np.array([np.nan, 0.0, 0.0]))) == "nonfinite"
     with pytest.raises(TrackerError):
         tr.relative_prediction(np.zeros(3), np.zeros(3), 3.0)
     with pytest.raises(TrackerError):
@@ -239,7 +176,7 @@ def test_before_init() -> None:
 
 def test_cv_tracks_constant_velocity_and_relative_prediction() -> None:
     rng = np.random.default_rng(0)
-    tr = GateTracker()
+    tr = CVTracker()
     vel = np.array([0.0, 0.8, -0.3])
     p = np.array([8.0, 0.0, -2.5])
     v_est = []
@@ -262,7 +199,7 @@ def test_cv_tracks_constant_velocity_and_relative_prediction() -> None:
 
 
 def test_dims2_reports_zero_z() -> None:
-    tr = GateTracker(TrackerConfig(dims=2))
+    tr = CVTracker(TrackerConfig(dims=2))
     tr.update(np.array([8.0, 1.0, -2.5]), 8.0)  # the extra z is ignored
     rel_pos, rel_vel = tr.relative_prediction(np.array([0.0, 0.0, -1.0]), np.ones(3), 3.0)
     assert rel_pos[2] == 0.0 and rel_vel[2] == 0.0
@@ -270,7 +207,7 @@ def test_dims2_reports_zero_z() -> None:
 
 
 def test_update_relative_uses_range_noise() -> None:
-    near, far = GateTracker(), GateTracker()
+    near, far = CVTracker(), CVTracker()
     drone = np.array([1.0, 0.0, -2.0])
     near.update_relative(np.array([1.0, 0.0, 0.0]), drone)
     far.update_relative(np.array([20.0, 0.0, 0.0]), drone)
@@ -357,17 +294,17 @@ def test_ekf_gates_and_reinits() -> None:
     ekf.predict(DT)
     x1, p1 = ekf.x.copy(), ekf.P.copy()
     assert not np.array_equal(x0, x1)
-    res = ekf.update(np.array([8.0, 12.0, -2.5]), 8.0)
-    assert res.reason == "gated" and np.array_equal(ekf.x, x1) and np.array_equal(ekf.P, p1)
-    assert ekf.update(np.array([8.0, np.nan, -2.5]), 8.0).reason == "nonfinite"
-    reasons = [ekf.update(np.array([8.0, 12.0, -2.5]), 8.0).reason for _ in range(5)]
+    res = code_name(ekf.update(np.array([8.0, 12.0, -2.5]), 8.0))
+    assert res == "gated" and np.array_equal(ekf.x, x1) and np.array_equal(ekf.P, p1)
+    assert code_name(ekf.update(np.array([8.0, np.nan, -2.5]), 8.0)) == "nonfinite"
+    reasons = [code_name(ekf.update(np.array([8.0, 12.0, -2.5]), 8.0)) for _ in range(5)]
     assert reasons == ["gated"] * 4 + ["reinit"]
 
 
 def test_approach_errors_shapes() -> None:
     rng = np.random.default_rng(0)
     gates = sample_gates(load_course(), rng, n=1)
-    tr, raw = approach_errors(gates, GateTracker(), 0, rng)
+    tr, raw = approach_errors(gates, CVTracker(), 0, rng)
     # 8 m at 3 m/s in 0.05 s steps, stopping 0.3 m short of the pivot
     assert len(tr) == len(raw) == pytest.approx(7.7 / 3.0 / DT, abs=2)
 
@@ -408,13 +345,13 @@ def test_ekf_config_validation_and_factory() -> None:
         make_tracker("pendulum_ekf", TrackerConfig(dims=2), pivot_m=np.zeros(3))
     with pytest.raises(ValueError, match="kind"):
         make_tracker("ukf")  # type: ignore[arg-type]
-    assert isinstance(make_tracker("cv"), GateTracker)
+    assert isinstance(make_tracker("cv"), CVTracker)
     assert TrackerConfig(dims=2).gate == CHI2_999[2]
     assert TrackerConfig(gate_chi2=4.0).gate == 4.0
 
 
 def test_predict_rejects_bad_dt() -> None:
-    for tracker in (GateTracker(), BatchedTracker(2), _ekf_started()):
+    for tracker in (CVTracker(), BatchedTracker(2), _ekf_started()):
         with pytest.raises(ValueError, match="dt_s"):
             tracker.predict(-0.1)
         with pytest.raises(ValueError, match="dt_s"):

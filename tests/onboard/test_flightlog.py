@@ -12,7 +12,7 @@ import pytest
 
 from onboard import flightlog
 from onboard.course import load_course
-from onboard.estimator import TrackerConfig
+from onboard.estimation import TrackerConfig
 from onboard.params import load_params, velocity_limits
 from onboard.pipeline import Measurement, Pipeline
 from onboard.safety import Safety, SafetyConfig

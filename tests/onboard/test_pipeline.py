@@ -9,11 +9,10 @@ import pytest
 
 from onboard import contract
 from onboard.course import load_course
-from onboard.estimator import BatchedTracker
+from onboard.estimation import BatchedPendulumEKF, BatchedTracker, CVTracker, PendulumEKF, TrackerConfig
 from onboard.params import VelocityLimits
-from onboard.pipeline import Measurement, Pipeline, PoseHistory, nominal_centre
+from onboard.pipeline import Measurement, Pipeline, PoseHistory
 from onboard.safety import Safety, SafetyConfig
-from tests.onboard._pipeline_reference import ReferencePipeline
 
 COURSE = load_course(None)
 SC = contract.Scenario("3d", "dynamic", "random", "continuous")
@@ -58,7 +57,7 @@ def test_flies_towards_the_detected_gate() -> None:
     assert out.codes == ["init"]
 
 
-def test_fast_relative_matches_the_tracker_api() -> None:
+def test_relative_prediction_matches_the_batched_tracker() -> None:
     p = _pipeline()
     ref = BatchedTracker(2, p.tracker_cfg)
     t = 0.0
@@ -73,6 +72,7 @@ def test_fast_relative_matches_the_tracker_api() -> None:
         ref.predict(0.01)
     drone, vel = np.array([2.0, 0.1, -2.4]), np.array([1.0, 0.2, -0.1])
     fast_pos, fast_vel, _ = p._relative(drone.tolist(), vel.tolist())
+    assert isinstance(p.trackers[0], CVTracker)
     rp, rv = ref.relative_prediction(np.tile(drone, (2, 1)), np.tile(vel, (2, 1)), 3.0)
     np.testing.assert_allclose(fast_pos, rp[0], atol=1e-12)
     np.testing.assert_allclose(fast_vel, rv[0], atol=1e-12)
@@ -135,14 +135,16 @@ def _same(a, b) -> bool:
 @pytest.mark.parametrize("scenario", ["3d-RSP_DG-continuous", "3d-FSP_SG-continuous",
                                       "2d-RSP_DG-continuous", "2d-RSP_DG-discrete"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_pipeline_is_bit_identical_to_the_numpy_reference(scenario: str, seed: int) -> None:
-    """The plain-float pipeline against the numpy formulation it replaced: every output of
-    every tick equal (velocities bit for bit), so old flight logs still replay exactly."""
+def test_random_flights_repeat_exactly_and_cover_the_branches(scenario: str, seed: int) -> None:
+    """Two pipelines fed the same inputs give the same outputs, bit for bit (what replay
+    relies on), through every branch that matters: dropouts, outliers, NaN poses, late and
+    duplicated measurements, a second flight."""
     sc = contract.Scenario.from_name(scenario)
     lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
-    pipes = [cls(COURSE, sc, RandomPolicy(sc.act_dim, sc.actions == "discrete"),
-                 Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), None, 3.0, 0.3)
-             for cls in (Pipeline, ReferencePipeline)]
+    kind = "pendulum_ekf" if sc.dims == "3d" and sc.gates == "dynamic" and seed else "cv"
+    pipes = [Pipeline(COURSE, sc, RandomPolicy(sc.act_dim, sc.actions == "discrete"),
+                      Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), None, 3.0, 0.3,
+                      tracker_kind=kind) for _ in range(2)]
     rng = np.random.default_rng(seed)
     t, last_t = 10.0, 10.0
     reasons: set[str] = set()
@@ -159,19 +161,16 @@ def test_pipeline_is_bit_identical_to_the_numpy_reference(scenario: str, seed: i
         if k == 600:
             for p in pipes:  # a second flight on the same pipelines
                 p.begin_flight()
-        fast, ref = (p.tick(t, pos, vel, ms) for p in pipes)
-        assert fast.velocity_m_s == ref.velocity_m_s, k
-        assert (fast.hold, fast.reason, fast.coasting, fast.target, fast.done, fast.passed,
-                fast.codes) == (ref.hold, ref.reason, ref.coasting, ref.target, ref.done,
-                                ref.passed, ref.codes), k
-        assert _same(fast.detection_age_s, ref.detection_age_s)
-        assert fast.obs == ref.obs
-        assert (fast.action is None) == (ref.action is None)
-        assert fast.action is None or _same(fast.action, ref.action)
-        assert _same(fast.gate_est_m, ref.gate_est_m)
-        reasons.add(fast.reason)
-        codes.update(fast.codes)
-    # the flights went through the branches that matter
+        a, b = (p.tick(t, pos, vel, ms) for p in pipes)
+        assert a.velocity_m_s == b.velocity_m_s, k
+        assert (a.hold, a.reason, a.coasting, a.target, a.done, a.passed, a.codes) == (
+            b.hold, b.reason, b.coasting, b.target, b.done, b.passed, b.codes), k
+        assert _same(a.detection_age_s, b.detection_age_s) and a.obs == b.obs
+        assert (a.action is None) == (b.action is None)
+        assert a.action is None or _same(a.action, b.action)
+        assert _same(a.gate_est_m, b.gate_est_m)
+        reasons.add(a.reason)
+        codes.update(a.codes)
     assert {"coasting", "done", "fly_through", "state_nonfinite"} <= reasons
     assert {"init", "ok", "gated", "nonfinite", "bad_index"} <= codes
 
@@ -230,7 +229,7 @@ def test_unseen_target_uses_the_nominal_centre_and_ages() -> None:
     p = _pipeline()
     out = p.tick(1.0, np.array([0.0, 0.0, -2.5]), np.zeros(3), [])
     assert out.detection_age_s == 0.0
-    want = nominal_centre(COURSE, 0) - np.array([0.0, 0.0, -2.5])
+    want = np.array(COURSE.nominal_centre_m(0)) - np.array([0.0, 0.0, -2.5])
     v = np.array(out.velocity_m_s)
     assert v / np.linalg.norm(v) == pytest.approx(want / np.linalg.norm(want))
     out = p.tick(3.0, np.array([0.0, 0.0, -2.5]), np.zeros(3), [])
@@ -282,19 +281,19 @@ def test_pose_history_interpolates_and_clamps() -> None:
     assert len(h) == 4
 
 
-def test_pendulum_ekf_pipeline_observes_what_the_training_env_observes() -> None:
-    """With the policy's tracker kind "pendulum_ekf" the pipeline's observation is the one the
-    env's batched EKF gives: the pendulum's prediction at t + tau, not a straight line."""
-    from onboard.estimator import ScalarCVTracker, ScalarPendulumEKF, TrackerConfig
-    from onboard.pendulum_batched import BatchedPendulumEKF
+@pytest.mark.parametrize("tracker_kind", ["cv", "pendulum_ekf"])
+def test_pipeline_observes_what_the_training_env_observes(tracker_kind: str) -> None:
+    """With the policy's tracker kind the pipeline's observation is the one the env's batched
+    tracker gives (for the pendulum EKF: the pendulum's prediction at t + tau, not a straight
+    line)."""
     from sitl.world import sample_gates
 
     lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
     cfg = TrackerConfig(meas_noise_m=0.03, meas_noise_per_m=0.01, max_coast_s=1e4)
-    pol = Pursuit()
-    p = Pipeline(COURSE, SC, pol, Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), cfg,
-                 tracker_kind="pendulum_ekf")
-    batched = BatchedPendulumEKF(np.array([COURSE.gates[0].pivot_m]), cfg)
+    p = Pipeline(COURSE, SC, Pursuit(), Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), cfg,
+                 tracker_kind=tracker_kind)
+    batched = (BatchedPendulumEKF(np.array([COURSE.gates[0].pivot_m]), cfg)
+               if tracker_kind == "pendulum_ekf" else BatchedTracker(1, cfg))
     gates = sample_gates(COURSE, np.random.default_rng(5), n=1, dynamic=True)
     rng = np.random.default_rng(6)
     drone = np.array([-1.0, 0.5, -2.5])
@@ -313,10 +312,12 @@ def test_pendulum_ekf_pipeline_observes_what_the_training_env_observes() -> None
         want = contract.observation(SC, rp[0], rv[0])
         np.testing.assert_allclose(out.obs, want, atol=1e-6)
         drone = drone + vel * contract.DT_S
-    # and it is not the CV tracker's straight-line extrapolation
-    cv = _pipeline()
-    assert cv.tracker_kind == "cv" and isinstance(p.trackers[0], ScalarPendulumEKF)
-    assert isinstance(cv.trackers[0], ScalarCVTracker)
+    want_type = PendulumEKF if tracker_kind == "pendulum_ekf" else CVTracker
+    assert p.tracker_kind == tracker_kind and isinstance(p.trackers[0], want_type)
+
+
+def test_pendulum_ekf_needs_a_3d_dynamic_scenario() -> None:
+    lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
     with pytest.raises(ValueError, match="pendulum_ekf needs a 3D dynamic-gate scenario"):
         Pipeline(COURSE, contract.Scenario("3d", "static", "random"), Pursuit(),
                  Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), tracker_kind="pendulum_ekf")

@@ -256,7 +256,7 @@ def test_demo_saves_the_oracle_trajectory(tmp_path, capsys) -> None:
 
 
 def test_tracker_option_is_used_and_checked() -> None:
-    from onboard.estimator import TrackerConfig
+    from onboard.estimation import TrackerConfig
 
     slow = TrackerConfig(dims=3, accel_noise_m_s2=0.2)
     env = GatesEnv(tracker=slow)
@@ -272,8 +272,7 @@ def test_gymnasium_render_check_passes() -> None:
 
 
 def test_tracker_kind_selects_the_pendulum_ekf_only_for_3d_swinging_gates() -> None:
-    from onboard.estimator import BatchedTracker
-    from onboard.pendulum_batched import BatchedPendulumEKF
+    from onboard.estimation import BatchedPendulumEKF, BatchedTracker
 
     env = GatesEnv(tracker_kind="pendulum_ekf")
     tracker = env.core.tracker

@@ -233,7 +233,7 @@ def test_checkpoint_inside_run_dir_needs_its_own_vecnormalize(tmp_path, capsys):
 
 def test_tracker_kind_and_settings_follow_the_run() -> None:
     from onboard.contract import Scenario
-    from onboard.estimator import TrackerConfig
+    from onboard.estimation import TrackerConfig
     from training.export import tracker_settings
 
     sc = Scenario("3d", "dynamic", "random")

@@ -45,8 +45,7 @@ from onboard.contract import (
     time_to_reach_s,
 )
 from onboard.course import Course, load_course
-from onboard.estimator import BatchedTracker, TrackerConfig
-from onboard.pendulum_batched import BatchedPendulumEKF
+from onboard.estimation import BatchedPendulumEKF, BatchedTracker, TrackerConfig
 from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates, sample_starts
 
 logger = logging.getLogger(__name__)

@@ -10,7 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from onboard.course import Course
-from onboard.estimator import TrackerConfig
+from onboard.estimation import TrackerConfig
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore, make_config
 from training.envs.render import render_world
 

@@ -1,53 +1,185 @@
-"""N independent pendulum EKFs in numpy: :class:`onboard.estimator.PendulumEKF` batched.
+"""The pendulum gate filter (the thesis' EKF chapter), in its two forms: on board (filterpy) and
+batched (numpy).
 
-Same model as the single filter (state [th, th_dot, w, L] per gate, known pivot, centre
-c = pivot + L (0, sin th, -cos th), exact harmonic-oscillator transition, (y, z) measurement
-linearised to first order, Joseph-form update, w and L clamped after the update) and exactly the
-interface the env core uses from :class:`onboard.estimator.BatchedTracker` (``reset``,
-``predict``, ``update`` -> ``CODE_*``, ``predict_ahead``, ``relative_prediction``,
-``initialized``, ``time_since_update_s``), so a vector env can swap one for the other.
+Model. With the pivot known, the gate centre is c = pivot + L (0, sin th, -cos th) with
+th'' = -w^2 th; the state [th, th_dot, w, L] is propagated with the exact harmonic-oscillator
+transition (F = its Jacobian), the (y, z) measurement h(x) = pivot_yz + L (sin th, -cos th) is
+linearised to first order (H = dh/dx), R = (s0 + k range)^2 I, and after each accepted update P is
+symmetrised and w and L are clamped. It predicts far better than CV over a long horizon once w has
+converged. The gate is chi-square with 2 degrees of freedom (only y, z are measured).
 
-Why it is cheap. The measurement Jacobian H only has entries in columns th and L, so H P, S and
-K are a handful of elementwise products on (n, 4) slices; S is 2x2 and inverted in closed form
-(no ``np.linalg.solve`` per row). Only the predict (J P J') and the Joseph form need (n, 4, 4)
-matmuls. Every row is computed unmasked and the result selected with ``np.where`` (no fancy
-indexing on the hot path); rows that did not take a step keep their state bit for bit.
+:class:`PendulumEKF` is that filter on ``filterpy.kalman.ExtendedKalmanFilter`` (one per gate, on
+board) with the track management of :class:`onboard.estimation.tracker.FilterpyTrack`. filterpy's
+EKF propagates the state linearly (F x + B u); as its documentation says, ``predict_x`` is
+overridden for a transition that is not: here it is the exact oscillator over dt, passed as ``u``.
 
-It agrees with :class:`PendulumEKF` per copy to round-off (tested to 1e-9 over 1000 steps with
-dropouts, outliers and NaNs). The only differences are the order of floating-point operations.
+:class:`BatchedPendulumEKF` is n copies for the vector envs, with :class:`BatchedTracker`'s
+interface (``reset``, ``predict``, ``update`` -> ``CODE_*``, ``predict_ahead``,
+``relative_prediction``, ``initialized``, ``time_since_update_s``). Why it is cheap: the measurement
+Jacobian H only has entries in columns th and L, so H P, S and K are a handful of elementwise
+products on (n, 4) slices; S is 2x2 and inverted in closed form. Only the predict (J P J') and the
+Joseph form need (n, 4, 4) matmuls. Every row is computed unmasked and the result selected with
+``np.where``; rows that did not take a step keep their state bit for bit. It equals
+:class:`PendulumEKF` to round-off (tests/onboard/test_estimator_equivalence.py).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+from typing import Any
 
 import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter
 
 from onboard.contract import time_to_reach_s
-from onboard.estimator import (
-    BatchedTrackStatus,
-    CHI2_999,
+from onboard.estimation.config import (
     CODE_GATED,
     CODE_INIT,
     CODE_NONE,
     CODE_NONFINITE,
     CODE_OK,
     CODE_REINIT,
+    MIN_LENGTH_M,
     PendulumEKFConfig,
     TrackerConfig,
+    TrackerError,
+    check_dt,
 )
+from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
-logger = logging.getLogger(__name__)
-
-_MIN_LENGTH_M = 1e-3  # as PendulumEKF: keeps th = atan2(...) and r / L^2 defined
+logger = logging.getLogger("onboard.estimation")
 
 
-def _check_dt(dt_s: float) -> float:
-    dt = float(dt_s)
-    if not math.isfinite(dt) or dt < 0.0:
-        raise ValueError(f"dt_s: must be finite and >= 0, got {dt_s!r}")
-    return dt
+def _oscillator(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact transition of th'' = -w^2 th over dt for state [th, th_dot, w, L], and its
+    Jacobian at x."""
+    th, thd, w, length = x.tolist()
+    c = math.cos(w * dt)
+    s = math.sin(w * dt)
+    out = np.array([th * c + thd * s / w, -th * w * s + thd * c, w, length])
+    jac = np.array([
+        [c, s / w, -th * s * dt + thd * (c * dt / w - s / (w * w)), 0.0],
+        [-w * s, c, -th * (s + w * c * dt) - thd * s * dt, 0.0],
+        [0.0, 0.0, 1.0, 0.0],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    return out, jac
+
+
+class _SwingFilter(ExtendedKalmanFilter):
+    """filterpy's EKF with the pendulum's transition (see the module docstring)."""
+
+    def predict_x(self, u: Any = 0.0) -> None:
+        """The exact oscillator over dt = ``u``; also sets ``F``, its Jacobian at the prior
+        state, which ``predict`` then uses for P = F P F' + Q."""
+        self.x, self.F = _oscillator(self.x, float(u))
+
+
+class PendulumEKF(FilterpyTrack):
+    """One swinging gate with a known pivot, on filterpy's ``ExtendedKalmanFilter``. State
+    x = [th (rad), th_dot (rad/s), w (rad/s), L (m)]; measures the world (y, z) of the centre
+    (``update`` reads 3 values, x is ignored: the gate swings in y-z). Positions and velocities
+    are 3D; a centre's x is its pivot's x."""
+
+    def __init__(
+        self,
+        pivot_m: Any,
+        cfg: TrackerConfig | None = None,
+        ekf_cfg: PendulumEKFConfig | None = None,
+    ) -> None:
+        self.pivot_m = np.array(pivot_m, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(self.pivot_m)):
+            raise ValueError(f"pivot_m: must be finite, got {pivot_m!r}")
+        self.cfg = cfg or TrackerConfig()
+        if self.cfg.dims != 3:
+            raise ValueError(f"dims: the pendulum EKF tracks 3D (y-z swing), got {self.cfg.dims}")
+        self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
+        self.gate = self.cfg.gate_2dof
+        self.z_len = 3
+        self._kf = _SwingFilter(dim_x=4, dim_z=2)
+        self._pivot = self.pivot_m.tolist()
+        self._eye2 = np.eye(2)
+        self._h: tuple[np.ndarray, np.ndarray] | None = None  # h(x), H of the last innovation
+        self.reset()
+
+    def reset(self) -> None:
+        self._kf.x = np.array([0.0, 0.0, self.ekf_cfg.omega_init_rad_s, 1.0])
+        self._kf.P = np.eye(4)
+        self._reset_status()
+
+    def _start(self, z: list[float], r_var: float) -> None:
+        e = self.ekf_cfg
+        dy, dz = z[1] - self._pivot[1], z[2] - self._pivot[2]
+        length = max(math.hypot(dy, dz), MIN_LENGTH_M)
+        self._kf.x = np.array([math.atan2(dy, -dz), 0.0, e.omega_init_rad_s, length])
+        self._kf.P = np.diag([r_var / length**2, e.rate_std_rad_s**2, e.omega_std_rad_s**2, r_var])
+        self._started()
+
+    def _propagate(self, dt: float) -> None:
+        e = self.ekf_cfg
+        qa = e.angle_accel_noise
+        q01 = qa * dt**2 / 2.0
+        self._kf.Q = np.array([
+            [qa * dt**3 / 3.0, q01, 0.0, 0.0],
+            [q01, qa * dt, 0.0, 0.0],
+            [0.0, 0.0, e.omega_noise * dt, 0.0],
+            [0.0, 0.0, 0.0, e.length_noise * dt],
+        ])
+        self._kf.predict(u=dt)
+
+    def _mahalanobis2(self, z: list[float], r_var: float) -> float:
+        """With H = [[L c, 0, 0, s], [L s, 0, 0, -c]] (columns th and L only), S = H P H' + R
+        is four products of P's (th, L) block; the 2x2 is inverted in closed form. Keeps h(x)
+        and H for the update that follows."""
+        th, _, _, length = self._kf.x.tolist()
+        sn, cs = math.sin(th), math.cos(th)
+        h = (self._pivot[1] + length * sn, self._pivot[2] - length * cs)
+        a0, a3, b0, b3 = length * cs, sn, length * sn, -cs  # H's non-zero entries
+        p = self._kf.P
+        p00, p03, p33 = float(p[0, 0]), float(p[0, 3]), float(p[3, 3])
+        s00 = a0 * (a0 * p00 + a3 * p03) + a3 * (a0 * p03 + a3 * p33) + r_var
+        s01 = b0 * (a0 * p00 + a3 * p03) + b3 * (a0 * p03 + a3 * p33)
+        s11 = b0 * (b0 * p00 + b3 * p03) + b3 * (b0 * p03 + b3 * p33) + r_var
+        y0, y1 = z[1] - h[0], z[2] - h[1]
+        m2 = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / (s00 * s11 - s01 * s01)
+        self._h = (np.array(h), np.array([[a0, 0.0, 0.0, a3], [b0, 0.0, 0.0, b3]]))
+        return m2
+
+    def _fuse(self, z: list[float], r_var: float) -> None:
+        assert self._h is not None
+        h, jac = self._h
+        kf = self._kf
+        kf.update(np.array(z[1:]), HJacobian=lambda _x: jac, Hx=lambda _x: h,
+                  R=self._eye2 * r_var)
+        e = self.ekf_cfg
+        x = kf.x.copy()  # a new array: copies of this filter share the old one
+        x[2] = min(max(x[2], e.omega_min_rad_s), e.omega_max_rad_s)
+        x[3] = max(x[3], MIN_LENGTH_M)
+        kf.x = x
+        kf.P = 0.5 * (kf.P + kf.P.T)  # keep P exactly symmetric over long runs
+
+    def _centre(self, th: float, thd: float, length: float) -> tuple[np.ndarray, np.ndarray]:
+        s, c = math.sin(th), math.cos(th)
+        px, py, pz = self._pivot
+        return (np.array([px + length * 0.0, py + length * s, pz + length * -c]),
+                np.array([0.0, length * c * thd, length * s * thd]))
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """The current centre estimate (3,)."""
+        th, thd, _, length = self._kf.x.tolist()
+        return self._centre(th, thd, length)[0]
+
+    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos (3,), vel (3,)) of the centre at t + tau; the state is not touched."""
+        if not self.initialized:
+            raise TrackerError("predict_ahead: no detection yet")
+        th, thd, w, length = self._kf.x.tolist()
+        tau = float(tau_s)
+        c = math.cos(w * tau)
+        s = math.sin(w * tau)
+        return self._centre(th * c + thd * s / w, -th * w * s + thd * c, length)
 
 
 def _check_pivots(pivots_m: np.ndarray, n: int) -> np.ndarray:
@@ -61,7 +193,7 @@ def _check_pivots(pivots_m: np.ndarray, n: int) -> np.ndarray:
     return piv
 
 
-def _oscillator(
+def _oscillator_batched(
     x: np.ndarray, dt: np.ndarray | float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact transition of th'' = -w^2 th over dt for states x (n, 4): the new (th, th_dot) and
@@ -98,8 +230,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         if self.cfg.dims != 3:
             raise ValueError(f"dims: the pendulum EKF tracks 3D (y-z swing), got {self.cfg.dims}")
         self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
-        # 2 degrees of freedom: only (y, z) is measured.
-        self.gate = CHI2_999[2] if self.cfg.gate_chi2 is None else float(self.cfg.gate_chi2)
+        self.gate = self.cfg.gate_2dof
         self.pivot_m = _check_pivots(piv, n).copy()
         self.x = np.zeros((n, 4))
         self.P = np.zeros((n, 4, 4))
@@ -139,13 +270,13 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         self.last_accepted[m] = False
 
     def predict(self, dt_s: float) -> None:
-        dt = _check_dt(dt_s)
+        dt = check_dt(dt_s)
         self.time_since_update_s += dt
         live = self.initialized
         if dt == 0.0 or not live.any():
             return
         e = self.ekf_cfg
-        new, j0, j1 = _oscillator(self.x, dt)
+        new, j0, j1 = _oscillator_batched(self.x, dt)
         jac = np.broadcast_to(np.eye(4), (self.n, 4, 4)).copy()
         jac[:, 0, :3] = j0
         jac[:, 1, :3] = j1
@@ -167,7 +298,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
     def _start(self, rows: np.ndarray, zyz: np.ndarray, r_var: np.ndarray) -> None:
         e = self.ekf_cfg
         d = zyz[rows] - self.pivot_m[rows, 1:]
-        length = np.maximum(np.hypot(d[:, 0], d[:, 1]), _MIN_LENGTH_M)
+        length = np.maximum(np.hypot(d[:, 0], d[:, 1]), MIN_LENGTH_M)
         r = r_var[rows]
         k = int(rows.sum())
         self.x[rows] = np.stack(
@@ -271,7 +402,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         p_new = 0.5 * (p_new + p_new.transpose(0, 2, 1))
         e = self.ekf_cfg
         x_new[:, 2] = np.clip(x_new[:, 2], e.omega_min_rad_s, e.omega_max_rad_s)
-        x_new[:, 3] = np.maximum(x_new[:, 3], _MIN_LENGTH_M)
+        x_new[:, 3] = np.maximum(x_new[:, 3], MIN_LENGTH_M)
         if ok.all():
             self.x, self.P = x_new, p_new
         else:
@@ -294,7 +425,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         """(pos, vel), (n, 3) each, of the centres at t + tau (scalar or (n,)); the state is not
         touched. A centre's x is its pivot's x. Rows never initialised are NaN."""
         tau = np.broadcast_to(np.asarray(tau_s, dtype=np.float64), (self.n,))
-        new, _, _ = _oscillator(self.x, tau)
+        new, _, _ = _oscillator_batched(self.x, tau)
         xa = self.x.copy()
         xa[:, :2] = new
         pos, vel = self._centre(xa)

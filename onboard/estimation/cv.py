@@ -1,0 +1,322 @@
+"""The constant-velocity (CV) gate filter, in its two forms: on board (filterpy) and batched (numpy).
+
+Frame. Everything here lives in the world frame, the NED course frame of :mod:`onboard.course`
+(x north along the course, y east, z down). The 2D envs track (x, y) only (``dims=2``).
+
+Model, the thesis' Kalman filter. A CV model per axis: state x = [p (dims), v (dims)],
+
+    F = [[1, dt], [0, 1]],   Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]   (continuous white-noise
+    acceleration of spectral density q = ``accel_noise_m_s2``, per axis),
+    H picks the positions,   R = (s0 + k range)^2 I   (the detector gets worse with distance).
+
+:class:`CVTracker` is that filter on ``filterpy.kalman.KalmanFilter`` (one per gate, on board),
+with the track management of :class:`onboard.estimation.tracker.FilterpyTrack`.
+
+Why the batched form is exact. F and Q are block-diagonal per axis (the same 2x2 blocks on
+every axis), H selects the positions and R is isotropic, and the track starts with a
+block-diagonal P (position variance R, velocity variance ``init_vel_std_m_s^2``, no cross-axis
+terms). Predict (F P F' + Q) and update (S = H P H' + R, K = P H' S^-1, Joseph-form P) then
+never create a cross-axis term: every product involves a zero block, and S is diagonal, so S^-1
+is the per-axis reciprocal. The 6x6 (or 4x4) filter is therefore exactly ``dims`` independent
+2-state filters, and each of those needs only three numbers of P (pp, pv, vv).
+:class:`BatchedTracker` stores those as (n, dims) arrays and does the 2x2 algebra elementwise: no
+matmul, no inverse, one pass over contiguous arrays for all N filters. It equals
+:class:`CVTracker` to round-off (tests/onboard/test_estimator_equivalence.py); its Mahalanobis
+distance is the sum over axes of y_i^2 / S_i.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from onboard.contract import time_to_reach_s
+from onboard.estimation.config import (
+    CODE_GATED,
+    CODE_INIT,
+    CODE_NONE,
+    CODE_NONFINITE,
+    CODE_OK,
+    CODE_REINIT,
+    TrackerConfig,
+    TrackerError,
+    check_dt,
+)
+from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
+
+
+def _cv_blocks(dims: int, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the CV model over dt, (2 dims, 2 dims) each (new arrays: filters share them)."""
+    i = np.arange(dims)
+    f = np.eye(2 * dims)
+    f[i, i + dims] = dt
+    qq = np.zeros((2 * dims, 2 * dims))
+    qq[i, i] = q * dt**3 / 3.0  # grouped as the batched form groups them
+    qq[i, i + dims] = qq[i + dims, i] = q * dt**2 / 2.0
+    qq[i + dims, i + dims] = q * dt
+    return f, qq
+
+
+def _diagonal_inverse(s: np.ndarray) -> np.ndarray:
+    return np.diag(1.0 / s.diagonal())
+
+
+class CVTracker(FilterpyTrack):
+    """One gate, CV model, on ``filterpy.kalman.KalmanFilter``. State x = [p (dims), v (dims)]."""
+
+    def __init__(self, cfg: TrackerConfig | None = None) -> None:
+        self.cfg = cfg or TrackerConfig()
+        d = self.z_len = self.cfg.dims
+        self.gate = self.cfg.gate
+        self._kf = KalmanFilter(dim_x=2 * d, dim_z=d)
+        self._kf.H = np.hstack([np.eye(d), np.zeros((d, d))])
+        # filterpy's documented hook for the inverse of S, which is diagonal here: its
+        # reciprocals, what LAPACK's inverse gives for a diagonal matrix, at a third of the cost.
+        self._kf.inv = _diagonal_inverse
+        self._eye_z = np.eye(d)
+        self._f_cache: tuple[float, np.ndarray, np.ndarray] | None = None
+        self.reset()
+
+    def reset(self) -> None:
+        d = self.cfg.dims
+        self._kf.x = np.zeros(2 * d)
+        self._kf.P = np.eye(2 * d)
+        self._reset_status()
+
+    def _start(self, z: list[float], r_var: float) -> None:
+        d = self.cfg.dims
+        self._kf.x = np.array(z + [0.0] * d)
+        self._kf.P = np.diag([r_var] * d + [self.cfg.init_vel_std_m_s**2] * d)
+        self._started()
+
+    def _propagate(self, dt: float) -> None:
+        if self._f_cache is None or self._f_cache[0] != dt:
+            self._f_cache = (dt, *_cv_blocks(self.cfg.dims, dt, self.cfg.accel_noise_m_s2))
+        _, f, q = self._f_cache
+        self._kf.predict(F=f, Q=q)
+
+    def _mahalanobis2(self, z: list[float], r_var: float) -> float:
+        # S = P[:d, :d] + R is diagonal (module docstring), so y' S^-1 y is a sum over axes.
+        x = self._kf.x.tolist()
+        p = self._kf.P.diagonal().tolist()
+        m2 = 0.0
+        for i in range(self.cfg.dims):
+            y = z[i] - x[i]
+            m2 += y * y / (p[i] + r_var)
+        return m2
+
+    def _fuse(self, z: list[float], r_var: float) -> None:
+        self._kf.update(np.array(z), R=self._eye_z * r_var)
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """The current position estimate (dims,)."""
+        return self._kf.x[: self.cfg.dims].copy()
+
+    @property
+    def velocity_m_s(self) -> np.ndarray:
+        return self._kf.x[self.cfg.dims :].copy()
+
+    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos, vel), (dims,) each, of the gate at t + tau; the state is not touched."""
+        if not self.initialized:
+            raise TrackerError("predict_ahead: no detection yet")
+        d = self.cfg.dims
+        x = self._kf.x
+        return x[:d] + float(tau_s) * x[d:], x[d:].copy()
+
+
+class BatchedTracker(BatchedTrackStatus):
+    """N independent GateTrackers in numpy (the thesis' "SIMD" Kalman filter), for vector envs
+    (N = envs x gates). Per axis only pp, pv, vv of P are stored (see the module docstring).
+    Treat the state arrays as read-only; restart filters with :meth:`reset` (it keeps the
+    count of live filters that selects the fast update path)."""
+
+    def __init__(self, n: int, cfg: TrackerConfig | None = None) -> None:
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"n: must be an int >= 1, got {n!r}")
+        self.cfg = cfg or TrackerConfig()
+        self.n = int(n)
+        d = self.cfg.dims
+        self.p = np.zeros((self.n, d))
+        self.v = np.zeros((self.n, d))
+        self.ppp = np.ones((self.n, d))
+        self.ppv = np.zeros((self.n, d))
+        self.pvv = np.ones((self.n, d))
+        self.initialized = np.zeros(self.n, dtype=bool)
+        self.time_since_update_s = np.full(self.n, math.inf)
+        self.rejects = np.zeros(self.n, dtype=np.int64)
+        self.mahalanobis2 = np.full(self.n, math.nan)
+        self.last_accepted = np.zeros(self.n, dtype=bool)
+        self.reset()
+
+    @property
+    def x(self) -> np.ndarray:
+        return np.concatenate([self.p, self.v], axis=1)
+
+    @property
+    def P(self) -> np.ndarray:
+        d = self.cfg.dims
+        out = np.zeros((self.n, 2 * d, 2 * d))
+        idx = np.arange(d)
+        out[:, idx, idx] = self.ppp
+        out[:, idx, idx + d] = self.ppv
+        out[:, idx + d, idx] = self.ppv
+        out[:, idx + d, idx + d] = self.pvv
+        # Uninitialised rows are propagated unmasked (cheaper); report them as the single
+        # tracker does, the identity placeholder that initialisation overwrites.
+        out[~self.initialized] = np.eye(2 * d)
+        return out
+
+    def reset(self, mask: np.ndarray | None = None) -> None:
+        m = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+        self.p[m] = 0.0
+        self.v[m] = 0.0
+        self.ppp[m] = 1.0
+        self.ppv[m] = 0.0
+        self.pvv[m] = 1.0
+        self.initialized[m] = False
+        self.time_since_update_s[m] = math.inf
+        self.rejects[m] = 0
+        self.mahalanobis2[m] = math.nan
+        self.last_accepted[m] = False
+        self._n_live = int(self.initialized.sum())
+
+    def predict(self, dt_s: float) -> None:
+        dt = check_dt(dt_s)
+        q = self.cfg.accel_noise_m_s2
+        self.time_since_update_s += dt
+        # Uninitialised rows evolve too (cheaper than masking); init overwrites them anyway.
+        self.p += dt * self.v
+        self.ppp += 2.0 * dt * self.ppv + dt * dt * self.pvv + q * dt**3 / 3.0
+        self.ppv += dt * self.pvv + q * dt**2 / 2.0
+        self.pvv += q * dt
+
+    def _start(self, rows: np.ndarray, z: np.ndarray, r_var: np.ndarray) -> None:
+        self.p[rows] = z[rows]
+        self.v[rows] = 0.0
+        self.ppp[rows] = r_var[rows, None]
+        self.ppv[rows] = 0.0
+        self.pvv[rows] = self.cfg.init_vel_std_m_s**2
+        self.initialized[rows] = True
+        self.time_since_update_s[rows] = 0.0
+        self.rejects[rows] = 0
+        self.last_accepted[rows] = True
+        self._n_live = int(self.initialized.sum())
+
+    def update(self, z_m: np.ndarray, range_m: np.ndarray) -> np.ndarray:
+        """Fuse one frame: ``z_m`` (n, dims) world frame (extra columns ignored), an all-NaN row
+        = no detection; ``range_m`` (n,). Returns the (n,) int8 ``CODE_*`` of every filter."""
+        d = self.cfg.dims
+        z = np.asarray(z_m, dtype=np.float64).reshape(self.n, -1)[:, :d]
+        rng = np.asarray(range_m, dtype=np.float64)
+        if rng.shape != (self.n,):
+            rng = np.broadcast_to(rng, (self.n,))
+        # Fast path, the usual frame: every filter live with a finite detection inside its gate.
+        # Same arithmetic as the general path, without masks. One finite sum stands in for the
+        # elementwise checks (NaN and inf propagate; a sum that overflows merely takes the
+        # general path, which checks element by element).
+        if self._n_live == self.n and math.isfinite(z.sum() + rng.sum()) and rng.min() >= 0.0:
+            r_col = self.cfg.meas_var_m2(rng)[:, None]
+            y = z - self.p
+            s = self.ppp + r_col
+            m2 = np.sum(y * y / s, axis=1)
+            if m2.max() <= self.cfg.gate:
+                self.mahalanobis2[:] = m2
+                self._kalman_step(y, s, r_col, None)
+                self.rejects[:] = 0
+                self.time_since_update_s[:] = 0.0
+                self.last_accepted[:] = True
+                return np.ones(self.n, dtype=np.int8)  # CODE_OK
+        self.last_accepted[:] = False
+        return self._update_general(z, rng)
+
+    def _kalman_step(
+        self, y: np.ndarray, s: np.ndarray, r_col: np.ndarray, ok: np.ndarray | None
+    ) -> None:
+        """Per axis: K = (pp, pv) / S, x += K y, P -= K (pp, pv) (equal to the Joseph form for
+        the optimal gain). ``ok`` (n,) selects the rows that take the update; None = all."""
+        kp = self.ppp / s
+        kv = self.ppv / s
+        rs = r_col / s
+        if ok is None:
+            self.p += kp * y
+            self.v += kv * y
+            self.pvv -= kv * self.ppv
+            self.ppv *= rs
+            self.ppp *= rs
+            return
+        okc = ok[:, None]
+        self.p = np.where(okc, self.p + kp * y, self.p)
+        self.v = np.where(okc, self.v + kv * y, self.v)
+        self.pvv = np.where(okc, self.pvv - kv * self.ppv, self.pvv)
+        self.ppv = np.where(okc, self.ppv * rs, self.ppv)
+        self.ppp = np.where(okc, self.ppp * rs, self.ppp)
+
+    def _update_general(self, z: np.ndarray, rng: np.ndarray) -> np.ndarray:
+        none = np.isnan(z).all(axis=1)
+        finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
+        if np.any(rng[finite] < 0.0):
+            raise ValueError("range_m: must be >= 0 where a detection is given")
+        codes = np.full(self.n, CODE_NONFINITE, dtype=np.int8)
+        codes[none] = CODE_NONE
+        self.mahalanobis2[:] = math.nan
+        r_var = np.where(finite, self.cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
+        zs = np.where(finite[:, None], z, 0.0)
+
+        init = finite & ~self.initialized
+        live = finite & self.initialized
+        y = zs - self.p
+        s = self.ppp + r_var[:, None]
+        m2 = np.sum(y * y / s, axis=1)
+        self.mahalanobis2[live] = m2[live]
+        outside = live & (m2 > self.cfg.gate)
+        reinit = outside & (self.rejects >= self.cfg.max_consecutive_rejects)
+        gated = outside & ~reinit
+        ok = live & ~outside
+
+        self._kalman_step(y, s, r_var[:, None], ok)
+        self.rejects[ok] = 0
+        self.time_since_update_s[ok] = 0.0
+        self.last_accepted[ok] = True
+        self.rejects[gated] += 1
+
+        restart = init | reinit
+        if np.any(restart):
+            self._start(restart, zs, r_var)
+        codes[ok] = CODE_OK
+        codes[init] = CODE_INIT
+        codes[gated] = CODE_GATED
+        codes[reinit] = CODE_REINIT
+        return codes
+
+    def predict_ahead(self, tau_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos, vel), (n, dims) each, at t + tau (scalar or (n,)); the state is not touched.
+        Rows never initialised are NaN."""
+        tau = np.broadcast_to(np.asarray(tau_s, dtype=np.float64), (self.n,))
+        pos = self.p + tau[:, None] * self.v
+        vel = self.v.copy()
+        pos[~self.initialized] = math.nan
+        vel[~self.initialized] = math.nan
+        return pos, vel
+
+    def relative_prediction(
+        self, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray, v_max_m_s: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`GateTracker.relative_prediction`; rows of
+        filters that never had a detection are NaN (check ``initialized``, use a fallback)."""
+        d = self.cfg.dims
+        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)
+        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(self.n, 3)
+        tau = time_to_reach_s(np.linalg.norm(self.p - drone[:, :d], axis=1), v_max_m_s)
+        pos, vel = self.predict_ahead(tau)
+        rel_pos = np.zeros((self.n, 3))
+        rel_vel = np.zeros((self.n, 3))
+        rel_pos[:, :d] = pos - drone[:, :d]
+        rel_vel[:, :d] = vel - dvel[:, :d]
+        bad = ~self.initialized
+        rel_pos[bad] = math.nan
+        rel_vel[bad] = math.nan
+        return rel_pos, rel_vel
