@@ -47,16 +47,26 @@ from onboard.estimation.config import (
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
 
-def _cv_blocks(dims: int, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q of the CV model over dt, (2 dims, 2 dims) each (new arrays: filters share them)."""
-    i = np.arange(dims)
-    f = np.eye(2 * dims)
-    f[i, i + dims] = dt
-    qq = np.zeros((2 * dims, 2 * dims))
-    qq[i, i] = q * dt**3 / 3.0  # grouped as the batched form groups them
-    qq[i, i + dims] = qq[i + dims, i] = q * dt**2 / 2.0
-    qq[i + dims, i + dims] = q * dt
-    return f, qq
+class _CVBlocks:
+    """F and Q of the CV model over any dt from 0/1 patterns: a few scalar-times-array
+    operations, so a new dt every step (the capture times of real frames) stays cheap. The
+    entries are exactly the batched form's scalars (``q * dt**3 / 3.0`` etc.)."""
+
+    def __init__(self, dims: int, q: float) -> None:
+        eye, zero = np.eye(dims), np.zeros((dims, dims))
+        self.q = q
+        self.eye = np.eye(2 * dims)
+        self.pv = np.block([[zero, eye], [zero, zero]])  # where F has dt
+        self.pp = np.block([[eye, zero], [zero, zero]])
+        self.cross = np.block([[zero, eye], [eye, zero]])
+        self.vv = np.block([[zero, zero], [zero, eye]])
+
+    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """New arrays every call: filters (and their copies) keep references to them."""
+        q = self.q
+        f = self.eye + dt * self.pv
+        qq = (q * dt**3 / 3.0) * self.pp + (q * dt**2 / 2.0) * self.cross + (q * dt) * self.vv
+        return f, qq
 
 
 def _diagonal_inverse(s: np.ndarray) -> np.ndarray:
@@ -76,7 +86,7 @@ class CVTracker(FilterpyTrack):
         # reciprocals, what LAPACK's inverse gives for a diagonal matrix, at a third of the cost.
         self._kf.inv = _diagonal_inverse
         self._eye_z = np.eye(d)
-        self._f_cache: tuple[float, np.ndarray, np.ndarray] | None = None
+        self._blocks = _CVBlocks(d, self.cfg.accel_noise_m_s2)
         self.reset()
 
     def reset(self) -> None:
@@ -92,9 +102,7 @@ class CVTracker(FilterpyTrack):
         self._started()
 
     def _propagate(self, dt: float) -> None:
-        if self._f_cache is None or self._f_cache[0] != dt:
-            self._f_cache = (dt, *_cv_blocks(self.cfg.dims, dt, self.cfg.accel_noise_m_s2))
-        _, f, q = self._f_cache
+        f, q = self._blocks(dt)
         self._kf.predict(F=f, Q=q)
 
     def _mahalanobis2(self, z: list[float], r_var: float) -> float:

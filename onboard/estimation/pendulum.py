@@ -8,10 +8,13 @@ linearised to first order (H = dh/dx), R = (s0 + k range)^2 I, and after each ac
 symmetrised and w and L are clamped. It predicts far better than CV over a long horizon once w has
 converged. The gate is chi-square with 2 degrees of freedom (only y, z are measured).
 
-:class:`PendulumEKF` is that filter on ``filterpy.kalman.ExtendedKalmanFilter`` (one per gate, on
-board) with the track management of :class:`onboard.estimation.tracker.FilterpyTrack`. filterpy's
-EKF propagates the state linearly (F x + B u); as its documentation says, ``predict_x`` is
-overridden for a transition that is not: here it is the exact oscillator over dt, passed as ``u``.
+:class:`PendulumEKF` is that filter on ``filterpy.kalman.KalmanFilter`` given the linearised F,
+Q, H and R each step (one per gate, on board), with the track management of
+:class:`onboard.estimation.tracker.FilterpyTrack`. Two filterpy quirks: its predict sets
+x = F x, the linearisation, so the exact transition is assigned after it (P = F P F' + Q is the
+EKF's); its update takes y = z - H x, so it is given the pseudo-measurement z - h(x) + H x. Not
+``ExtendedKalmanFilter``: its update inverts S with ``scipy.linalg.inv`` (no hook), which cost
+more than the rest of the update; ``KalmanFilter`` has the ``inv`` hook (closed-form 2x2 here).
 
 :class:`BatchedPendulumEKF` is n copies for the vector envs, with :class:`BatchedTracker`'s
 interface (``reset``, ``predict``, ``update`` -> ``CODE_*``, ``predict_ahead``,
@@ -30,7 +33,7 @@ import math
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
+from filterpy.kalman import KalmanFilter
 
 from onboard.contract import time_to_reach_s
 from onboard.estimation.config import (
@@ -67,13 +70,11 @@ def _oscillator(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return out, jac
 
 
-class _SwingFilter(ExtendedKalmanFilter):
-    """filterpy's EKF with the pendulum's transition (see the module docstring)."""
-
-    def predict_x(self, u: Any = 0.0) -> None:
-        """The exact oscillator over dt = ``u``; also sets ``F``, its Jacobian at the prior
-        state, which ``predict`` then uses for P = F P F' + Q."""
-        self.x, self.F = _oscillator(self.x, float(u))
+def _inverse_2x2(s: np.ndarray) -> np.ndarray:
+    """S^-1 in closed form, for filterpy's ``inv`` hook (numpy's LAPACK call costs ~5x more)."""
+    (a, b), (c, d) = s.tolist()
+    det = a * d - b * c
+    return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 class PendulumEKF(FilterpyTrack):
@@ -97,10 +98,11 @@ class PendulumEKF(FilterpyTrack):
         self.ekf_cfg = ekf_cfg or PendulumEKFConfig()
         self.gate = self.cfg.gate_2dof
         self.z_len = 3
-        self._kf = _SwingFilter(dim_x=4, dim_z=2)
+        self._kf = KalmanFilter(dim_x=4, dim_z=2)
+        self._kf.inv = _inverse_2x2
         self._pivot = self.pivot_m.tolist()
         self._eye2 = np.eye(2)
-        self._h: tuple[np.ndarray, np.ndarray] | None = None  # h(x), H of the last innovation
+        self._h: tuple[tuple[float, float], np.ndarray] | None = None  # h(x), H of the last gate
         self.reset()
 
     def reset(self) -> None:
@@ -120,13 +122,16 @@ class PendulumEKF(FilterpyTrack):
         e = self.ekf_cfg
         qa = e.angle_accel_noise
         q01 = qa * dt**2 / 2.0
-        self._kf.Q = np.array([
+        q = np.array([
             [qa * dt**3 / 3.0, q01, 0.0, 0.0],
             [q01, qa * dt, 0.0, 0.0],
             [0.0, 0.0, e.omega_noise * dt, 0.0],
             [0.0, 0.0, 0.0, e.length_noise * dt],
         ])
-        self._kf.predict(u=dt)
+        kf = self._kf
+        x_new, jac = _oscillator(kf.x, dt)
+        kf.predict(F=jac, Q=q)  # P = J P J' + Q; filterpy's x = J x is only the linearisation,
+        kf.x = x_new  # so the state takes the exact transition
 
     def _mahalanobis2(self, z: list[float], r_var: float) -> float:
         """With H = [[L c, 0, 0, s], [L s, 0, 0, -c]] (columns th and L only), S = H P H' + R
@@ -143,15 +148,18 @@ class PendulumEKF(FilterpyTrack):
         s11 = b0 * (b0 * p00 + b3 * p03) + b3 * (b0 * p03 + b3 * p33) + r_var
         y0, y1 = z[1] - h[0], z[2] - h[1]
         m2 = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / (s00 * s11 - s01 * s01)
-        self._h = (np.array(h), np.array([[a0, 0.0, 0.0, a3], [b0, 0.0, 0.0, b3]]))
+        self._h = (h, np.array([[a0, 0.0, 0.0, a3], [b0, 0.0, 0.0, b3]]))
         return m2
 
     def _fuse(self, z: list[float], r_var: float) -> None:
         assert self._h is not None
         h, jac = self._h
         kf = self._kf
-        kf.update(np.array(z[1:]), HJacobian=lambda _x: jac, Hx=lambda _x: h,
-                  R=self._eye2 * r_var)
+        # filterpy's linear update takes y = z - H x; the EKF's innovation is z - h(x), so it
+        # is given the pseudo-measurement z - h(x) + H x (y equal to round-off).
+        hx = (jac @ kf.x).tolist()
+        z_lin = np.array([z[1] - h[0] + hx[0], z[2] - h[1] + hx[1]])
+        kf.update(z_lin, R=self._eye2 * r_var, H=jac)
         e = self.ekf_cfg
         x = kf.x.copy()  # a new array: copies of this filter share the old one
         x[2] = min(max(x[2], e.omega_min_rad_s), e.omega_max_rad_s)
