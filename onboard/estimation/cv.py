@@ -27,6 +27,7 @@ distance is the sum over axes of y_i^2 / S_i.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -47,26 +48,19 @@ from onboard.estimation.config import (
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
 
-class _CVBlocks:
-    """F and Q of the CV model over any dt from 0/1 patterns: a few scalar-times-array
-    operations, so a new dt every step (the capture times of real frames) stays cheap. The
-    entries are exactly the batched form's scalars (``q * dt**3 / 3.0`` etc.)."""
-
-    def __init__(self, dims: int, q: float) -> None:
-        eye, zero = np.eye(dims), np.zeros((dims, dims))
-        self.q = q
-        self.eye = np.eye(2 * dims)
-        self.pv = np.block([[zero, eye], [zero, zero]])  # where F has dt
-        self.pp = np.block([[eye, zero], [zero, zero]])
-        self.cross = np.block([[zero, eye], [eye, zero]])
-        self.vv = np.block([[zero, zero], [zero, eye]])
-
-    def __call__(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
-        """New arrays every call: filters (and their copies) keep references to them."""
-        q = self.q
-        f = self.eye + dt * self.pv
-        qq = (q * dt**3 / 3.0) * self.pp + (q * dt**2 / 2.0) * self.cross + (q * dt) * self.vv
-        return f, qq
+@functools.lru_cache(maxsize=16)
+def _cv_blocks(dims: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """F and Q of the CV model over dt. Cached: the pipeline predicts every gate by the same dt,
+    and filterpy only reads F and Q (callers must not write into them either). The entries are
+    exactly the batched form's scalars (``q * dt**3 / 3.0`` etc.)."""
+    i = np.arange(dims)
+    f = np.eye(2 * dims)
+    f[i, i + dims] = dt
+    qq = np.zeros((2 * dims, 2 * dims))
+    qq[i, i] = q * dt**3 / 3.0
+    qq[i, i + dims] = qq[i + dims, i] = q * dt**2 / 2.0
+    qq[i + dims, i + dims] = q * dt
+    return f, qq
 
 
 def _diagonal_inverse(s: np.ndarray) -> np.ndarray:
@@ -86,7 +80,6 @@ class CVTracker(FilterpyTrack):
         # reciprocals, what LAPACK's inverse gives for a diagonal matrix, at a third of the cost.
         self._kf.inv = _diagonal_inverse
         self._eye_z = np.eye(d)
-        self._blocks = _CVBlocks(d, self.cfg.accel_noise_m_s2)
         self.reset()
 
     def reset(self) -> None:
@@ -102,7 +95,7 @@ class CVTracker(FilterpyTrack):
         self._started()
 
     def _propagate(self, dt: float) -> None:
-        f, q = self._blocks(dt)
+        f, q = _cv_blocks(self.cfg.dims, self.cfg.accel_noise_m_s2, dt)
         self._kf.predict(F=f, Q=q)
 
     def _mahalanobis2(self, z: list[float], r_var: float) -> float:
@@ -137,7 +130,7 @@ class CVTracker(FilterpyTrack):
 
 
 class BatchedTracker(BatchedTrackStatus):
-    """N independent GateTrackers in numpy (the thesis' "SIMD" Kalman filter), for vector envs
+    """N independent CVTrackers in numpy (the thesis' "SIMD" Kalman filter), for vector envs
     (N = envs x gates). Per axis only pp, pv, vv of P are stored (see the module docstring).
     Treat the state arrays as read-only; restart filters with :meth:`reset` (it keeps the
     count of live filters that selects the fast update path)."""
@@ -313,7 +306,7 @@ class BatchedTracker(BatchedTrackStatus):
     def relative_prediction(
         self, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray, v_max_m_s: float
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`GateTracker.relative_prediction`; rows of
+        """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`CVTracker.relative_prediction`; rows of
         filters that never had a detection are NaN (check ``initialized``, use a fallback)."""
         d = self.cfg.dims
         drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)

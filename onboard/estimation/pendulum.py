@@ -28,6 +28,7 @@ Joseph form need (n, 4, 4) matmuls. Every row is computed unmasked and the resul
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from typing import Any
@@ -70,6 +71,20 @@ def _oscillator(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return out, jac
 
 
+@functools.lru_cache(maxsize=16)
+def _process_noise(e: PendulumEKFConfig, dt: float) -> np.ndarray:
+    """Q over dt. Cached: the pipeline predicts every gate by the same dt, and filterpy only
+    reads Q (callers must not write into it either)."""
+    qa = e.angle_accel_noise
+    q01 = qa * dt**2 / 2.0
+    return np.array([
+        [qa * dt**3 / 3.0, q01, 0.0, 0.0],
+        [q01, qa * dt, 0.0, 0.0],
+        [0.0, 0.0, e.omega_noise * dt, 0.0],
+        [0.0, 0.0, 0.0, e.length_noise * dt],
+    ])
+
+
 def _inverse_2x2(s: np.ndarray) -> np.ndarray:
     """S^-1 in closed form, for filterpy's ``inv`` hook (numpy's LAPACK call costs ~5x more)."""
     (a, b), (c, d) = s.tolist()
@@ -102,7 +117,8 @@ class PendulumEKF(FilterpyTrack):
         self._kf.inv = _inverse_2x2
         self._pivot = self.pivot_m.tolist()
         self._eye2 = np.eye(2)
-        self._h: tuple[tuple[float, float], np.ndarray] | None = None  # h(x), H of the last gate
+        # the pseudo-measurement and H of the last gating, for the update that follows it
+        self._lin: tuple[tuple[float, float], np.ndarray] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -119,15 +135,7 @@ class PendulumEKF(FilterpyTrack):
         self._started()
 
     def _propagate(self, dt: float) -> None:
-        e = self.ekf_cfg
-        qa = e.angle_accel_noise
-        q01 = qa * dt**2 / 2.0
-        q = np.array([
-            [qa * dt**3 / 3.0, q01, 0.0, 0.0],
-            [q01, qa * dt, 0.0, 0.0],
-            [0.0, 0.0, e.omega_noise * dt, 0.0],
-            [0.0, 0.0, 0.0, e.length_noise * dt],
-        ])
+        q = _process_noise(self.ekf_cfg, dt)
         kf = self._kf
         x_new, jac = _oscillator(kf.x, dt)
         kf.predict(F=jac, Q=q)  # P = J P J' + Q; filterpy's x = J x is only the linearisation,
@@ -135,8 +143,7 @@ class PendulumEKF(FilterpyTrack):
 
     def _mahalanobis2(self, z: list[float], r_var: float) -> float:
         """With H = [[L c, 0, 0, s], [L s, 0, 0, -c]] (columns th and L only), S = H P H' + R
-        is four products of P's (th, L) block; the 2x2 is inverted in closed form. Keeps h(x)
-        and H for the update that follows."""
+        is four products of P's (th, L) block; the 2x2 is inverted in closed form."""
         th, _, _, length = self._kf.x.tolist()
         sn, cs = math.sin(th), math.cos(th)
         h = (self._pivot[1] + length * sn, self._pivot[2] - length * cs)
@@ -148,23 +155,23 @@ class PendulumEKF(FilterpyTrack):
         s11 = b0 * (b0 * p00 + b3 * p03) + b3 * (b0 * p03 + b3 * p33) + r_var
         y0, y1 = z[1] - h[0], z[2] - h[1]
         m2 = (s11 * y0 * y0 - 2.0 * s01 * y0 * y1 + s00 * y1 * y1) / (s00 * s11 - s01 * s01)
-        self._h = (h, np.array([[a0, 0.0, 0.0, a3], [b0, 0.0, 0.0, b3]]))
+        # filterpy's linear update takes y = z - H x; the EKF's innovation is z - h(x), so the
+        # update is given the pseudo-measurement z - h(x) + H x (y equal to round-off).
+        z_lin = (y0 + (a0 * th + a3 * length), y1 + (b0 * th + b3 * length))
+        self._lin = (z_lin, np.array([[a0, 0.0, 0.0, a3], [b0, 0.0, 0.0, b3]]))
         return m2
 
     def _fuse(self, z: list[float], r_var: float) -> None:
-        assert self._h is not None
-        h, jac = self._h
+        assert self._lin is not None
+        z_lin, jac = self._lin
         kf = self._kf
-        # filterpy's linear update takes y = z - H x; the EKF's innovation is z - h(x), so it
-        # is given the pseudo-measurement z - h(x) + H x (y equal to round-off).
-        hx = (jac @ kf.x).tolist()
-        z_lin = np.array([z[1] - h[0] + hx[0], z[2] - h[1] + hx[1]])
-        kf.update(z_lin, R=self._eye2 * r_var, H=jac)
+        kf.update(np.array(z_lin), R=self._eye2 * r_var, H=jac)
+        # kf.x is the new array filterpy's update just made, referenced by no copy of this
+        # filter: clamping it in place is safe.
         e = self.ekf_cfg
-        x = kf.x.copy()  # a new array: copies of this filter share the old one
+        x = kf.x
         x[2] = min(max(x[2], e.omega_min_rad_s), e.omega_max_rad_s)
         x[3] = max(x[3], MIN_LENGTH_M)
-        kf.x = x
         kf.P = 0.5 * (kf.P + kf.P.T)  # keep P exactly symmetric over long runs
 
     def _centre(self, th: float, thd: float, length: float) -> tuple[np.ndarray, np.ndarray]:

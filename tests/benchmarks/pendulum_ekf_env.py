@@ -21,8 +21,7 @@ import time
 import numpy as np
 
 from onboard.contract import V_MAX_M_S
-from onboard.estimator import BatchedTracker, TrackerConfig
-from onboard.pendulum_batched import BatchedPendulumEKF
+from onboard.estimation import BatchedPendulumEKF, BatchedTracker, TrackerConfig
 from training.envs.vec_env import GatesVecEnv
 
 
