@@ -42,7 +42,6 @@ from onboard.estimation.config import (
     CODE_OK,
     CODE_REINIT,
     TrackerConfig,
-    TrackerError,
     check_dt,
 )
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
@@ -111,22 +110,17 @@ class CVTracker(FilterpyTrack):
     def _fuse(self, z: list[float], r_var: float) -> None:
         self._kf.update(np.array(z), R=self._eye_z * r_var)
 
-    @property
-    def position_m(self) -> np.ndarray:
-        """The current position estimate (dims,)."""
-        return self._kf.x[: self.cfg.dims].copy()
+    def _now(self) -> list[float]:
+        return self._kf.x.tolist()[: self.cfg.dims]
+
+    def _ahead(self, tau_s: float) -> tuple[list[float], list[float]]:
+        d = self.cfg.dims
+        x = self._kf.x.tolist()
+        return [x[i] + tau_s * x[d + i] for i in range(d)], x[d:]
 
     @property
     def velocity_m_s(self) -> np.ndarray:
         return self._kf.x[self.cfg.dims :].copy()
-
-    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(pos, vel), (dims,) each, of the gate at t + tau; the state is not touched."""
-        if not self.initialized:
-            raise TrackerError("predict_ahead: no detection yet")
-        d = self.cfg.dims
-        x = self._kf.x
-        return x[:d] + float(tau_s) * x[d:], x[d:].copy()
 
 
 class BatchedTracker(BatchedTrackStatus):

@@ -47,7 +47,6 @@ from onboard.estimation.config import (
     MIN_LENGTH_M,
     PendulumEKFConfig,
     TrackerConfig,
-    TrackerError,
     check_dt,
 )
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
@@ -174,26 +173,21 @@ class PendulumEKF(FilterpyTrack):
         x[3] = max(x[3], MIN_LENGTH_M)
         kf.P = 0.5 * (kf.P + kf.P.T)  # keep P exactly symmetric over long runs
 
-    def _centre(self, th: float, thd: float, length: float) -> tuple[np.ndarray, np.ndarray]:
+    def _centre(self, th: float, thd: float, length: float
+                ) -> tuple[list[float], list[float]]:
         s, c = math.sin(th), math.cos(th)
         px, py, pz = self._pivot
-        return (np.array([px + length * 0.0, py + length * s, pz + length * -c]),
-                np.array([0.0, length * c * thd, length * s * thd]))
+        return ([px + length * 0.0, py + length * s, pz + length * -c],
+                [0.0, length * c * thd, length * s * thd])
 
-    @property
-    def position_m(self) -> np.ndarray:
-        """The current centre estimate (3,)."""
+    def _now(self) -> list[float]:
         th, thd, _, length = self._kf.x.tolist()
         return self._centre(th, thd, length)[0]
 
-    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
-        """(pos (3,), vel (3,)) of the centre at t + tau; the state is not touched."""
-        if not self.initialized:
-            raise TrackerError("predict_ahead: no detection yet")
+    def _ahead(self, tau_s: float) -> tuple[list[float], list[float]]:
         th, thd, w, length = self._kf.x.tolist()
-        tau = float(tau_s)
-        c = math.cos(w * tau)
-        s = math.sin(w * tau)
+        c = math.cos(w * tau_s)
+        s = math.sin(w * tau_s)
         return self._centre(th * c + thd * s / w, -th * w * s + thd * c, length)
 
 

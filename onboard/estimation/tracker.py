@@ -84,7 +84,7 @@ class FilterpyTrack:
 
     Subclasses set ``cfg``, ``gate`` (the Mahalanobis^2 threshold), ``z_len`` (how many
     measurement values are read) and implement ``_start``, ``_propagate``, ``_mahalanobis2``,
-    ``_fuse``, ``position_m`` and ``predict_ahead``."""
+    ``_fuse``, ``_now`` and ``_ahead``."""
 
     cfg: TrackerConfig
     gate: float
@@ -188,10 +188,10 @@ class FilterpyTrack:
             raise TrackerError("relative_prediction: no detection yet")
         drone = [float(v) for v in drone_pos_m]
         dvel = [float(v) for v in drone_vel_m_s]
-        now = self.position_m.tolist()
+        now = self._now()
         d = len(now)
         tau = math.sqrt(sum((now[i] - drone[i]) ** 2 for i in range(d))) / v_max_m_s
-        pos, vel = (a.tolist() for a in self.predict_ahead(tau))
+        pos, vel = self._ahead(tau)
         rel_pos = [0.0, 0.0, 0.0]
         rel_vel = [0.0, 0.0, 0.0]
         for i in range(d):
@@ -213,12 +213,25 @@ class FilterpyTrack:
     def _fuse(self, z: list[float], r_var: float) -> None:
         raise NotImplementedError
 
-    @property
-    def position_m(self) -> np.ndarray:
+    def _now(self) -> list[float]:
+        """The centre now, as floats."""
         raise NotImplementedError
 
-    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+    def _ahead(self, tau_s: float) -> tuple[list[float], list[float]]:
+        """(pos, vel) at t + tau, as floats."""
         raise NotImplementedError
+
+    @property
+    def position_m(self) -> np.ndarray:
+        """The current centre estimate (``dims`` values)."""
+        return np.array(self._now())
+
+    def predict_ahead(self, tau_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """(pos, vel) of the centre at t + tau; the state is not touched."""
+        if not self.initialized:
+            raise TrackerError("predict_ahead: no detection yet")
+        pos, vel = self._ahead(float(tau_s))
+        return np.array(pos), np.array(vel)
 
 
 class BatchedTrackStatus:
