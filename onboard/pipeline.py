@@ -179,6 +179,7 @@ class Pipeline:
         self.tracker_time_s: float | None = None
         self._nan_est = [math.nan] * self.tracker_cfg.dims
         self._last_pose: tuple[list[float], list[float]] | None = None  # for warm()
+        self._last_meas: list[Measurement] = []  # for warm()
 
     # -- trackers -----------------------------------------------------------------------------
     def _advance(self, t_s: float) -> None:
@@ -268,9 +269,10 @@ class Pipeline:
         """A shadow tick at ``t_s`` (the coming deadline) on copies of the state: nothing of this
         pipeline changes (trackers, target, safety counters, last command), but the tick's code,
         the policy's weights and ONNX Runtime's working set are back in the caches that 50 ms of
-        sleep and the other core's work evicted. Call it ~1-2 ms before the tick; it costs about
-        one hot tick of CPU. Needs a policy whose ``act`` has no side effects (``OnnxPolicy``).
-        Does nothing before the first tick."""
+        sleep and the other core's work evicted. The shadow fuses the last tick's measurements
+        again, so the filters' update path is warmed too, not only their predict. Call it ~1-2 ms
+        before the tick; it costs about one hot tick of CPU. Needs a policy whose ``act`` has no
+        side effects (``OnnxPolicy``). Does nothing before the first tick."""
         if self._last_pose is None:
             return
         shadow = copy.copy(self)
@@ -278,7 +280,7 @@ class Pipeline:
         shadow.safety = copy.copy(self.safety)
         shadow._last_pose = None
         pos, vel = self._last_pose
-        shadow.tick(t_s, pos, vel, [])
+        shadow.tick(t_s, pos, vel, self._last_meas)
 
     # -- the tick -----------------------------------------------------------------------------
     def begin_flight(self) -> None:
@@ -296,6 +298,7 @@ class Pipeline:
         pos = _floats3(drone_pos_m, "drone_pos_m")
         vel = _floats3(drone_vel_m_s, "drone_vel_m_s")
         self._last_pose = (pos, vel)
+        self._last_meas = list(measurements)
         codes = self._fuse(measurements) if measurements else []
         self._advance(t_s)
         t1 = time.perf_counter_ns()

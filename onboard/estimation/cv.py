@@ -108,7 +108,10 @@ class CVTracker(FilterpyTrack):
         return m2
 
     def _fuse(self, z: list[float], r_var: float) -> None:
-        self._kf.update(np.array(z), R=self._eye_z * r_var)
+        kf = self._kf
+        # H given explicitly: filterpy then takes z as it is (already (dims,), like x) instead
+        # of passing it through reshape_z.
+        kf.update(np.array(z), R=self._eye_z * r_var, H=kf.H)
 
     def _now(self) -> list[float]:
         return self._kf.x.tolist()[: self.cfg.dims]

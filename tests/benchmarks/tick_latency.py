@@ -16,8 +16,9 @@ a temporary directory (the tick code here only uses interfaces both have: ``Pipe
 ``tracker_for_policy``, ``OnnxPolicy``, the detector). Blocks of ticks alternate between the
 sides, one side at a time and neither always first, so both see the same machine load.
 
-Variants (``--variants``): ``plain`` ticks on the deadline; ``warm`` is the daemon's way: it calls
-``Pipeline.warm`` 1.5 ms before the deadline and spins to it.
+Variants (``--variants``): ``plain`` ticks on the deadline; ``warm`` calls ``Pipeline.warm`` 1.5 ms
+before the deadline and spins to it; ``warm+cv1`` is the daemon's way: that, with OpenCV on one
+thread.
 
 Models (``--model``): ``pursuit`` (default; a pursuit law exported to ONNX, CV tracker),
 ``bundled`` (``onboard/data/policy.onnx``, the trained policy, flown with the tracker of its
@@ -32,7 +33,7 @@ Targets (issue 13): detections -> setpoint at 20 Hz at most 150 us (p50) above t
 plain-float pipeline (2b6ab16) and p99 <= 1.5 ms; with 640x480 ArUco p50 <= 3 ms, p99 <= 8 ms.
 
     .venv/bin/python tests/benchmarks/tick_latency.py --baseline-rev 2b6ab16 --no-mock \
-        [--seconds 6] [--variants plain,warm] [--loads idle,loaded] [--model pursuit|bundled|PATH]
+        [--seconds 6] [--variants plain,warm+cv1] [--loads idle,loaded] [--model pursuit|bundled|PATH]
 """
 
 from __future__ import annotations
@@ -168,13 +169,17 @@ def worker() -> int:
     one JSON line of per-stage samples back."""
     sys.path.insert(0, str(Path.cwd()))
     jpegs = _prerender(120)
+    import cv2
+
+    default_threads = cv2.getNumThreads()
     sides: dict[tuple[str, str, bool], _Side] = {}
     print(json.dumps({"ready": True}), flush=True)
     for line in sys.stdin:
         req = json.loads(line)
         key = (req["model"], req["variant"], req["image"])
         if key not in sides:
-            sides[key] = _Side(Path(req["model"]), req["variant"] == "warm", 240)
+            sides[key] = _Side(Path(req["model"]), req["variant"].startswith("warm"), 240)
+        cv2.setNumThreads(1 if req["variant"].endswith("+cv1") else default_threads)
         stats = asyncio.run(_block(sides[key], req["ticks"], jpegs if req["image"] else None))
         print(json.dumps(stats), flush=True)
     return 0
@@ -311,7 +316,7 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=6.0, help="per configuration and side")
     p.add_argument("--baseline-rev", help="git revision of the old pipeline, e.g. 2b6ab16")
     p.add_argument("--no-mock", action="store_true")
-    p.add_argument("--variants", default="plain,warm")
+    p.add_argument("--variants", default="plain,warm+cv1", help="plain, warm, warm+cv1")
     p.add_argument("--loads", default="idle,loaded")
     p.add_argument("--model", default="pursuit",
                    help="pursuit (built here, CV), bundled (onboard/data/policy.onnx), or a path")
