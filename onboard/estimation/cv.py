@@ -52,14 +52,16 @@ def _cv_blocks(dims: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """F and Q of the CV model over dt. Cached: the pipeline predicts every gate by the same dt,
     and filterpy only reads F and Q (callers must not write into them either). The entries are
     exactly the batched form's scalars (``q * dt**3 / 3.0`` etc.)."""
-    i = np.arange(dims)
-    f = np.eye(2 * dims)
-    f[i, i + dims] = dt
-    qq = np.zeros((2 * dims, 2 * dims))
-    qq[i, i] = q * dt**3 / 3.0
-    qq[i, i + dims] = qq[i + dims, i] = q * dt**2 / 2.0
-    qq[i + dims, i + dims] = q * dt
-    return f, qq
+    c_pp, c_pv, c_vv = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+    n = 2 * dims
+    f = [[0.0] * n for _ in range(n)]
+    qq = [[0.0] * n for _ in range(n)]
+    for i in range(dims):  # built as lists: one numpy call per matrix
+        v = i + dims
+        f[i][i] = f[v][v] = 1.0
+        f[i][v] = dt
+        qq[i][i], qq[i][v], qq[v][i], qq[v][v] = c_pp, c_pv, c_pv, c_vv
+    return np.array(f), np.array(qq)
 
 
 def _diagonal_inverse(s: np.ndarray) -> np.ndarray:
