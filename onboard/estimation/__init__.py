@@ -1,7 +1,7 @@
 """Gate estimation: one :class:`Tracker` interface, two forms per filter.
 
 On board (one filter per gate, what :class:`onboard.pipeline.Pipeline` flies with): filterpy,
-:class:`CVTracker` (``KalmanFilter``) and :class:`PendulumEKF` (``ExtendedKalmanFilter``).
+:class:`CVTracker` and :class:`PendulumEKF` (``KalmanFilter``, given the linearised model).
 Training (N filters in numpy, for the vector envs): :class:`BatchedTracker` and
 :class:`BatchedPendulumEKF`. Each batched form equals its filterpy form to round-off
 (tests/onboard/test_estimator_equivalence.py), so a policy flies on the estimator it was

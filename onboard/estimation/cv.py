@@ -77,8 +77,8 @@ class CVTracker(FilterpyTrack):
         self.gate = self.cfg.gate
         self._kf = KalmanFilter(dim_x=2 * d, dim_z=d)
         self._kf.H = np.hstack([np.eye(d), np.zeros((d, d))])
-        # filterpy's documented hook for the inverse of S, which is diagonal here: its
-        # reciprocals, what LAPACK's inverse gives for a diagonal matrix, at a third of the cost.
+        # filterpy's documented hook for the inverse of S, which is exactly diagonal here (module
+        # docstring): its reciprocals, what LAPACK's inverse gives for it, at less cost.
         self._kf.inv = _diagonal_inverse
         self._eye_z = np.eye(d)
         self.reset()

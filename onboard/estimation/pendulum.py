@@ -85,14 +85,14 @@ def _process_noise(e: PendulumEKFConfig, dt: float) -> np.ndarray:
 
 
 def _inverse_2x2(s: np.ndarray) -> np.ndarray:
-    """S^-1 in closed form, for filterpy's ``inv`` hook (numpy's LAPACK call costs ~5x more)."""
+    """S^-1 in closed form, for filterpy's ``inv`` hook (cheaper than LAPACK on a 2x2)."""
     (a, b), (c, d) = s.tolist()
     det = a * d - b * c
     return np.array([[d / det, -b / det], [-c / det, a / det]])
 
 
 class PendulumEKF(FilterpyTrack):
-    """One swinging gate with a known pivot, on filterpy's ``ExtendedKalmanFilter``. State
+    """One swinging gate with a known pivot, on filterpy's ``KalmanFilter`` (module docstring). State
     x = [th (rad), th_dot (rad/s), w (rad/s), L (m)]; measures the world (y, z) of the centre
     (``update`` reads 3 values, x is ignored: the gate swings in y-z). Positions and velocities
     are 3D; a centre's x is its pivot's x."""

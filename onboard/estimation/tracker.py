@@ -15,10 +15,10 @@ inside -> the filterpy update (``ok``); outside -> ``gated``, and the
 (``reinit``: the gate really did jump: a new lock, a mis-ordered gate or a long dropout).
 Refused detections leave the state untouched.
 
-filterpy quirk the copy relies on: ``KalmanFilter`` and ``ExtendedKalmanFilter`` rebind ``x``,
-``P`` and their other arrays on every predict and update, they never write into them; so a
-shallow copy of the filter object is independent of the original. The subclasses here keep that
-rule (they assign new arrays, never ``x[i] = ...``).
+filterpy quirk the copy relies on: ``KalmanFilter`` rebinds ``x``, ``P`` and its other arrays on
+every predict and update and never writes into them, so a shallow copy of the filter object is
+independent of the original. The filters here keep that rule: they assign new arrays, and write
+only into an array filterpy created in the same step (which no copy can hold yet).
 """
 
 from __future__ import annotations
