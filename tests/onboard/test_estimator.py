@@ -356,3 +356,22 @@ def test_predict_rejects_bad_dt() -> None:
             tracker.predict(-0.1)
         with pytest.raises(ValueError, match="dt_s"):
             tracker.predict(math.nan)
+
+
+def test_copy_is_independent_of_the_original() -> None:
+    """The pipeline's shadow tick steps copies; the originals must not move (filterpy rebinds
+    its arrays, the copy is shallow: this pins that behaviour of filterpy 2.0.0)."""
+    for make in (_started, _ekf_started):
+        tr = make()
+        x0, p0, t0 = tr.x, tr.P, tr.time_since_update_s
+        twin = tr.copy()
+        for _ in range(3):
+            twin.predict(DT)
+            assert code_name(twin.update(twin.position_m + 0.01, 8.0)) == "ok"
+        twin.update(twin.position_m + 50.0, 8.0)  # gated
+        assert not np.array_equal(twin.x, x0) and not np.array_equal(twin.P, p0)
+        assert np.array_equal(tr.x, x0) and np.array_equal(tr.P, p0)
+        assert tr.time_since_update_s == t0 and tr.rejects == 0
+        tr.predict(DT)  # and the other way round
+        assert code_name(tr.update(tr.position_m, 8.0)) == "ok"
+        assert twin.rejects == 1
