@@ -47,21 +47,31 @@ from onboard.estimation.config import (
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
 
+@functools.lru_cache(maxsize=4)
+def _cv_basis(dims: int) -> np.ndarray:
+    """(5, 2 * (2 dims)^2): F and Q of the CV model are [1, dt, c_pp, c_pv, c_vv] times this
+    (0/1 patterns; a product with 0 or 1 and a sum with 0 are exact)."""
+    eye, zero = np.eye(dims), np.zeros((dims, dims))
+    big = np.zeros((2 * dims, 2 * dims))
+    rows = [
+        (np.block([[eye, zero], [zero, eye]]), big),  # 1: F's identity
+        (np.block([[zero, eye], [zero, zero]]), big),  # dt: F's position-velocity block
+        (big, np.block([[eye, zero], [zero, zero]])),  # c_pp: Q's position block
+        (big, np.block([[zero, eye], [eye, zero]])),  # c_pv: Q's cross blocks
+        (big, np.block([[zero, zero], [zero, eye]])),  # c_vv: Q's velocity block
+    ]
+    return np.array([np.stack(r).reshape(-1) for r in rows])
+
+
 @functools.lru_cache(maxsize=16)
 def _cv_blocks(dims: int, q: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """F and Q of the CV model over dt. Cached: the pipeline predicts every gate by the same dt,
-    and filterpy only reads F and Q (callers must not write into them either). The entries are
+    """F and Q of the CV model over dt, in one small matrix product (a new dt every step: real
+    frames' capture times). Cached too: the pipeline predicts every gate by the same dt, and
+    filterpy only reads F and Q (callers must not write into them either). The entries are
     exactly the batched form's scalars (``q * dt**3 / 3.0`` etc.)."""
-    c_pp, c_pv, c_vv = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
-    n = 2 * dims
-    f = [[0.0] * n for _ in range(n)]
-    qq = [[0.0] * n for _ in range(n)]
-    for i in range(dims):  # built as lists: one numpy call per matrix
-        v = i + dims
-        f[i][i] = f[v][v] = 1.0
-        f[i][v] = dt
-        qq[i][i], qq[i][v], qq[v][i], qq[v][v] = c_pp, c_pv, c_pv, c_vv
-    return np.array(f), np.array(qq)
+    coeffs = np.array([1.0, dt, q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt])
+    f, qq = (coeffs @ _cv_basis(dims)).reshape(2, 2 * dims, 2 * dims)
+    return f, qq
 
 
 def _diagonal_inverse(s: np.ndarray) -> np.ndarray:

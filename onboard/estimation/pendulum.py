@@ -61,12 +61,12 @@ def _oscillator(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     c = math.cos(w * dt)
     s = math.sin(w * dt)
     out = np.array([th * c + thd * s / w, -th * w * s + thd * c, w, length])
-    jac = np.array([
-        [c, s / w, -th * s * dt + thd * (c * dt / w - s / (w * w)), 0.0],
-        [-w * s, c, -th * (s + w * c * dt) - thd * s * dt, 0.0],
-        [0.0, 0.0, 1.0, 0.0],
-        [0.0, 0.0, 0.0, 1.0],
-    ])
+    jac = np.array([  # a flat list: numpy builds it faster than nested rows
+        c, s / w, -th * s * dt + thd * (c * dt / w - s / (w * w)), 0.0,
+        -w * s, c, -th * (s + w * c * dt) - thd * s * dt, 0.0,
+        0.0, 0.0, 1.0, 0.0,
+        0.0, 0.0, 0.0, 1.0,
+    ]).reshape(4, 4)
     return out, jac
 
 
