@@ -92,8 +92,8 @@ class TickOutput:
 
 
 def _floats3(x: Any, name: str) -> list[float]:
-    """A 3-vector as plain floats (``np.asarray(x, float64).reshape(3)``'s values, ~10x faster
-    for the daemon's (3,) arrays)."""
+    """A 3-vector as plain floats (``np.asarray(x, float64).reshape(3)``'s values, without
+    numpy's per-call overhead for the daemon's (3,) arrays)."""
     if isinstance(x, np.ndarray) and x.shape == (3,):
         return [float(v) for v in x.tolist()]
     a = np.asarray(x, dtype=np.float64)
