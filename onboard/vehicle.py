@@ -31,10 +31,12 @@ import mavsdk
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
-from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 from mavsdk.plugins.action import Action as SyncAction
 from mavsdk.plugins.offboard import Offboard as SyncOffboard
+
+from onboard.params import PARAM_TYPE_INT32
 
 log = logging.getLogger(__name__)
 
@@ -167,6 +169,29 @@ class Vehicle:
         out: dict[str, float | int] = {p.name: int(p.value) for p in ap.int_params}
         out.update({p.name: float(p.value) for p in ap.float_params})
         return out
+
+    async def get_param(self, name: str, param_type: int) -> float | int:
+        """One parameter read from the vehicle (not MAVSDK's cache of the last list)."""
+        assert self.param is not None
+        try:
+            if param_type == PARAM_TYPE_INT32:
+                return int(await self.param.get_param_int(name))
+            return float(await self.param.get_param_float(name))
+        except ParamError as e:
+            raise VehicleError(f"get_param {name}", e.result) from None
+
+    async def set_param(self, name: str, value: float | int, param_type: int) -> None:
+        """PARAM_SET with the file's type. MAVSDK waits for the vehicle's PARAM_VALUE echo and
+        fails with TIMEOUT when none comes (PX4 stays silent for an unknown name or a type
+        that differs from the stored one) or WRONG_TYPE when its cached list knows the type."""
+        assert self.param is not None
+        try:
+            if param_type == PARAM_TYPE_INT32:
+                await self.param.set_param_int(name, int(value))
+            else:
+                await self.param.set_param_float(name, float(value))
+        except ParamError as e:
+            raise VehicleError(f"set_param {name}", e.result) from None
 
     async def arm(self) -> None:
         assert self.action is not None
