@@ -2,8 +2,11 @@
 
 Sections (see ``onboard/data/flight.toml`` for the documented default): ``[link]``, ``[course]``,
 ``[camera]``, ``[model]``, ``[limits]``, ``[failsafe]``, ``[timeouts]``, ``[plan]``, ``[log]``.
-Relative paths are resolved against the config file's directory; an empty course or model path
-means the bundled one (``onboard/data``). Errors name the dotted field and the allowed values:
+Relative input paths (course, model, params file) are resolved against the config file's
+directory; an empty course or model path means the bundled one (``onboard/data``). The log
+directory is an output: a relative ``[log] dir`` resolves against the working directory at load
+time, whichever config (bundled, or a file anywhere, the bundled one included) gave it, so a log
+never lands inside the installed package. Errors name the dotted field and the allowed values:
 ``ConfigError: link.url: 'udp://...' is the deprecated udpout syntax; use 'udpin://127.0.0.1:PORT'``.
 
 Link URL quirks of MAVSDK 4 (measured, see the shared MAVSDK notes): ``udpin://:14540`` is
@@ -262,7 +265,7 @@ def parse_config(data: dict[str, Any], base_dir: Path, source: str = "<memory>")
     kw["course_file"] = _path("course", course, "file", base_dir)
     kw["model_path"] = _path("model", model, "path", base_dir)
     kw["params_file"] = _path("model", model, "params_file", base_dir)
-    log_dir = _path("log", log, "dir", base_dir)
+    log_dir = _path("log", log, "dir", Path.cwd())
     if log_dir is not None:
         kw["log_dir"] = log_dir
     return FlightConfig(**kw, source=source)

@@ -71,7 +71,8 @@ def test_bad_fields_are_named(tmp_path: Path, toml: str, field: str) -> None:
 def test_relative_paths_resolve_against_the_config_file(tmp_path: Path) -> None:
     cfg = load_config(_write(tmp_path, "[model]\npath = 'm/policy.onnx'\n[log]\ndir = 'logs'\n"))
     assert cfg.model_path == tmp_path / "m" / "policy.onnx"
-    assert cfg.log_dir == tmp_path / "logs"
+    # The log is an output: against the working directory (issue 15; tests/onboard/test_logpaths.py)
+    assert cfg.log_dir == Path.cwd() / "logs"
     assert cfg.course_file is None  # empty: bundled
 
 
