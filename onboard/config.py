@@ -86,10 +86,16 @@ class CameraConfig:
     # True: the camera is held level (a gimbal, or the mock, which renders level frames), so
     # camera -> NED uses the vehicle's yaw only; False: the full roll/pitch/yaw attitude.
     stabilised: bool = True
+    # cv2.FileStorage YAML/JSON from a calibration (onboard/calibration.py); None: the course's
+    # intrinsics. A relative path resolves against the config file's directory.
+    calibration: Path | None = None
 
     def __post_init__(self) -> None:
         if self.source not in CAMERA_SOURCES:
             raise ConfigError(f"camera.source: {self.source!r} not one of {CAMERA_SOURCES}")
+        if self.calibration is not None and self.source == "udp-detections":
+            raise ConfigError("camera.calibration: only for the image sources (udp-frames, "
+                              "opencv); udp-detections carries no image to undistort")
         _num("camera.port", self.port, 1, 65535, integer=True)
         if not self.bind:
             raise ConfigError("camera.bind: must be an address, e.g. '127.0.0.1'")
@@ -251,7 +257,12 @@ def parse_config(data: dict[str, Any], base_dir: Path, source: str = "<memory>")
     unknown = set(data) - allowed
     if unknown:
         raise ConfigError(f"unknown section(s) {sorted(unknown)}; known: {sorted(allowed)}")
+    calibration = None
+    if isinstance(data.get("camera"), dict) and "calibration" in data["camera"]:
+        calibration = _path("camera", data["camera"], "calibration", base_dir)
     kw: dict[str, Any] = {name: _section(name, data[name]) for name in _SECTIONS if name in data}
+    if calibration is not None:
+        kw["camera"] = _section("camera", {**data["camera"], "calibration": calibration})
     course = data.get("course", {})
     model = data.get("model", {})
     log = data.get("log", {})

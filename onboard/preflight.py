@@ -27,10 +27,11 @@ Exit codes (``kfrl-onboard``):
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from onboard import contract, flightlog, params
+from onboard.calibration import CalibrationError, calibrated, load_calibration
 from onboard.config import FlightConfig
 from onboard.course import Course, CourseError, load_course
 from onboard.detection import GateDetector
@@ -114,8 +115,20 @@ def load_setup(cfg: FlightConfig) -> Setup:
         # One OpenCV thread: its worker threads competed with the control loop's pre-deadline
         # spin for the two cores (docs/onboard.md has the image-path numbers).
         cv2.setNumThreads(1)
-        detector = GateDetector(course)
+        detector = GateDetector(_detector_course(course, cfg))
     return Setup(course, expected, policy, safety_cfg, tracker, pipeline, detector)
+
+
+def _detector_course(course: Course, cfg: FlightConfig) -> Course:
+    """The course as the detector sees it: with ``[camera] calibration``'s intrinsics and
+    distortion in place of the course's (only the detector uses them)."""
+    if cfg.camera.calibration is None:
+        return course
+    try:
+        cam = calibrated(course.camera, load_calibration(cfg.camera.calibration))
+    except CalibrationError as e:
+        raise FlightAbort(EXIT_CONFIG, f"camera.calibration: {e}") from None
+    return replace(course, camera=cam)
 
 
 def log_header(cfg: FlightConfig, s: Setup) -> dict[str, Any]:
