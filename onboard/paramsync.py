@@ -170,9 +170,13 @@ async def _apply(v: Vehicle, expected: Mapping[str, params.ExpectedParam],
     if await _armed(v, params_s):
         out("refused: the vehicle is armed (or did not say it is not); nothing set")
         return EXIT_ARMED
-    if not yes and not confirmed(stdin, lambda s: print(s, end="", flush=True, file=sys.stderr)):
-        out("not confirmed (answer y, or pass --yes); nothing set")
-        return EXIT_DECLINED
+    if not yes:
+        if not confirmed(stdin, lambda s: print(s, end="", flush=True, file=sys.stderr)):
+            out("not confirmed (answer y, or pass --yes); nothing set")
+            return EXIT_DECLINED
+        if await _armed(v, params_s):  # armed while the question was open
+            out("refused: the vehicle armed while asking; nothing set")
+            return EXIT_ARMED
     outcomes = await apply_differences(v, expected, found, params_s)
     for o in outcomes:
         if o.status != UNCHANGED:  # the unchanged are counted, not listed
