@@ -2,8 +2,11 @@
 
 Sections (see ``onboard/data/flight.toml`` for the documented default): ``[link]``, ``[course]``,
 ``[camera]``, ``[model]``, ``[limits]``, ``[failsafe]``, ``[timeouts]``, ``[plan]``, ``[log]``.
-Relative paths are resolved against the config file's directory; an empty course or model path
-means the bundled one (``onboard/data``). Errors name the dotted field and the allowed values:
+Relative input paths (course, model, params file) are resolved against the config file's
+directory; an empty course or model path means the bundled one (``onboard/data``). The log
+directory is an output: a relative ``[log] dir`` resolves against the working directory at load
+time, whichever config (bundled, or a file anywhere, the bundled one included) gave it, so a log
+never lands inside the installed package. Errors name the dotted field and the allowed values:
 ``ConfigError: link.url: 'udp://...' is the deprecated udpout syntax; use 'udpin://127.0.0.1:PORT'``.
 
 Link URL quirks of MAVSDK 4 (measured, see the shared MAVSDK notes): ``udpin://:14540`` is
@@ -83,10 +86,16 @@ class CameraConfig:
     # True: the camera is held level (a gimbal, or the mock, which renders level frames), so
     # camera -> NED uses the vehicle's yaw only; False: the full roll/pitch/yaw attitude.
     stabilised: bool = True
+    # cv2.FileStorage YAML/JSON from a calibration (onboard/calibration.py); None: the course's
+    # intrinsics. A relative path resolves against the config file's directory.
+    calibration: Path | None = None
 
     def __post_init__(self) -> None:
         if self.source not in CAMERA_SOURCES:
             raise ConfigError(f"camera.source: {self.source!r} not one of {CAMERA_SOURCES}")
+        if self.calibration is not None and self.source == "udp-detections":
+            raise ConfigError("camera.calibration: only for the image sources (udp-frames, "
+                              "opencv); udp-detections carries no image to undistort")
         _num("camera.port", self.port, 1, 65535, integer=True)
         if not self.bind:
             raise ConfigError("camera.bind: must be an address, e.g. '127.0.0.1'")
@@ -248,7 +257,12 @@ def parse_config(data: dict[str, Any], base_dir: Path, source: str = "<memory>")
     unknown = set(data) - allowed
     if unknown:
         raise ConfigError(f"unknown section(s) {sorted(unknown)}; known: {sorted(allowed)}")
+    calibration = None
+    if isinstance(data.get("camera"), dict) and "calibration" in data["camera"]:
+        calibration = _path("camera", data["camera"], "calibration", base_dir)
     kw: dict[str, Any] = {name: _section(name, data[name]) for name in _SECTIONS if name in data}
+    if calibration is not None:
+        kw["camera"] = _section("camera", {**data["camera"], "calibration": calibration})
     course = data.get("course", {})
     model = data.get("model", {})
     log = data.get("log", {})
@@ -262,7 +276,7 @@ def parse_config(data: dict[str, Any], base_dir: Path, source: str = "<memory>")
     kw["course_file"] = _path("course", course, "file", base_dir)
     kw["model_path"] = _path("model", model, "path", base_dir)
     kw["params_file"] = _path("model", model, "params_file", base_dir)
-    log_dir = _path("log", log, "dir", base_dir)
+    log_dir = _path("log", log, "dir", Path.cwd())
     if log_dir is not None:
         kw["log_dir"] = log_dir
     return FlightConfig(**kw, source=source)
