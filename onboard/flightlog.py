@@ -4,7 +4,8 @@ Layout of a log directory::
 
     LOG/flight.jsonl   one JSON object per line: a "header" first, then "tick" and "event" lines
     LOG/summary.json   written at the end (gates passed, counts, latency percentiles)
-    LOG/flight.png     ``kfrl-onboard plot LOG``
+    LOG/flight.ulg     written at the end from flight.jsonl (``onboard.ulog``), for PX4's tools
+    LOG/flight.png     ``kfrl-onboard plot LOG`` (``onboard.plot``)
 
 Why newline JSON: a crash loses at most the unflushed tail (flushed every ``flush_every``
 records, ~1 s at 20 Hz), a partial last line is skipped by the reader, and Python's float repr
@@ -55,8 +56,10 @@ def _clean(v: Any) -> Any:
 
 
 class FlightLog:
-    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20) -> None:
+    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20,
+                 write_ulog: bool = True) -> None:
         self.dir = Path(directory)
+        self.write_ulog = write_ulog
         self.flush_every = flush_every
         self._pending = 0
         self._f: TextIO | None = None
@@ -69,7 +72,9 @@ class FlightLog:
             self._f = (self.dir / LOG_NAME).open("w", encoding="utf-8", buffering=64 * 1024)
         except OSError as e:
             self._fail(e)
-        self.write({"kind": "header", "format": FORMAT, **header})
+        # Read together, so a log on the monotonic clock can be placed in UTC (ULog info too).
+        clock = {"monotonic_s": time.monotonic(), "unix_s": time.time()}
+        self.write({"kind": "header", "format": FORMAT, "clock": clock, **header})
 
     def _fail(self, e: OSError) -> None:
         if not self.failed:
@@ -128,6 +133,18 @@ class FlightLog:
                 (self.dir / SUMMARY_NAME).write_text(json.dumps(_clean(summary), indent=2) + "\n")
             except OSError as e:
                 self._fail(e)
+        if not self.failed and self.write_ulog:
+            self._ulog()
+
+    def _ulog(self) -> None:
+        """``flight.ulg`` from the closed JSON log: after the loop, so no tick waits on it."""
+        from onboard import ulog
+
+        try:
+            header, records = read_log(self.dir)
+            ulog.write(header, records, self.dir / ulog.ULOG_NAME)
+        except (OSError, ValueError) as e:
+            log.warning("flight log %s: no ULog written: %s", self.dir, e)
 
 
 def read_log(directory: Path | str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
