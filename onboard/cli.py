@@ -6,7 +6,7 @@
     kfrl-onboard --config flight.toml --force      fly although parameters differ (a human asks)
     kfrl-onboard replay LOG                        re-run the pipeline on a flight log; exit 0
                                                    only if every setpoint is reproduced exactly
-    kfrl-onboard plot LOG [--out PNG]              trajectory, gates and commands as a PNG
+    kfrl-onboard plot LOG [--out PNG]              views, velocity and latency as a PNG
     kfrl-onboard params diff [--config flight.toml]     vehicle vs params file; exit 1 if differ
     kfrl-onboard params apply [--config ...] [--yes]    set what differs, read back (onboard.paramsync)
 """
@@ -52,7 +52,7 @@ def _replay_main(argv: list[str]) -> int:
 
 
 def _plot_main(argv: list[str]) -> int:
-    from onboard.flightlog import plot
+    from onboard.plot import plot
 
     p = argparse.ArgumentParser(prog="kfrl-onboard plot")
     p.add_argument("log", type=Path)

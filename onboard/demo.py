@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard.config import CameraConfig, FlightConfig, LinkConfig, PlanConfig, load_config
-from onboard.flightlog import plot
+from onboard.plot import plot
 
 log = logging.getLogger(__name__)
 

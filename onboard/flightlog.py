@@ -23,7 +23,6 @@ latencies in microseconds (``lat``).
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 import math
@@ -179,56 +178,6 @@ def percentiles(values: list[float], qs: tuple[float, ...] = (50.0, 99.0)) -> di
 
 def _num(v: Any) -> float:
     return math.nan if v is None else float(v)
-
-
-def plot(directory: Path | str, out: Path | str | None = None) -> Path:
-    """Trajectory (top and side view) with the gates, and commands over time, as PNG (OpenCV)."""
-    import cv2  # onboard dependency; matplotlib is not
-
-    header, records = read_log(directory)
-    ticks = [r for r in records if r.get("kind") == "tick"]
-    w, h = 1200, 900
-    img = np.full((h, w, 3), 255, np.uint8)
-    x_lo, x_hi = -4.0, 20.0
-    pos = np.array([[_num(v) for v in r["pos"]] for r in ticks]) if ticks else np.zeros((0, 3))
-
-    def px(x: float, y: float, top: int, y_lo: float, y_hi: float, ph: int) -> tuple[int, int]:
-        u = int(40 + (x - x_lo) / (x_hi - x_lo) * (w - 80))
-        v = int(top + (y - y_lo) / (y_hi - y_lo) * ph)
-        return u, v
-
-    panels = [("top view: x north (right), y east (down)", 1, 20, -6.0, 6.0, 260),
-              ("side view: x north, z down (up is up)", 2, 320, -6.0, 0.5, 260)]
-    for title, axis, top, lo, hi, ph in panels:
-        cv2.putText(img, title, (40, top + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        cv2.rectangle(img, px(x_lo, lo, top, lo, hi, ph), px(x_hi, hi, top, lo, hi, ph),
-                      (180, 180, 180))
-        for gx in header.get("gate_x_m", []):
-            cv2.line(img, px(gx, lo, top, lo, hi, ph), px(gx, hi, top, lo, hi, ph), (0, 160, 0), 1)
-        pts = [px(p[0], p[axis], top, lo, hi, ph) for p in pos if np.all(np.isfinite(p))]
-        for a, b in itertools.pairwise(pts):
-            cv2.line(img, a, b, (200, 60, 0), 2)
-        for r in ticks:
-            for row in r.get("est") or []:
-                e = [_num(v) for v in row]
-                if all(math.isfinite(v) for v in e):
-                    cv2.circle(img, px(e[0], e[axis], top, lo, hi, ph), 1, (0, 140, 255), -1)
-    # Commands over time.
-    top, ph = 620, 250
-    if ticks:
-        t0 = ticks[0]["t"]
-        t_end = max(ticks[-1]["t"] - t0, 1e-3)
-        cv2.putText(img, "setpoint N (blue) E (red) D (green), m/s, -5..5", (40, top - 8),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        for i, colour in enumerate(((200, 0, 0), (0, 0, 200), (0, 150, 0))):
-            pts = [(int(40 + (r["t"] - t0) / t_end * (w - 80)),
-                    int(top + ph / 2 - _num(r["sp"][i]) / 5.0 * ph / 2)) for r in ticks]
-            for a, b in itertools.pairwise(pts):
-                cv2.line(img, a, b, colour, 1)
-    out_path = Path(out) if out is not None else Path(directory) / "flight.png"
-    if not cv2.imwrite(str(out_path), img):
-        raise OSError(f"{out_path}: could not write PNG")
-    return out_path
 
 
 def tick_record(t_s: float, phase: str, mode: str | None, pos: Any, vel: Any, meas: list[Any],

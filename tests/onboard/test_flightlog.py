@@ -107,11 +107,13 @@ def test_nan_is_written_as_null_and_read_back(tmp_path: Path) -> None:
     assert recs[0]["v"] == [None, 1.0, None]
 
 
-def test_plot_writes_a_png(tmp_path: Path) -> None:
+def test_opencv_plot_writes_a_png(tmp_path: Path) -> None:
     import cv2
 
+    from onboard.plot import plot_opencv
+
     log_dir = _fly_synthetic(tmp_path, n_ticks=60)
-    out = flightlog.plot(log_dir)
+    out = plot_opencv(log_dir)
     img = cv2.imread(str(out))
     assert img is not None and img.shape[0] > 100
     assert (img < 250).any()  # something was drawn
