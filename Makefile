@@ -10,9 +10,10 @@ $(PY):
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 
-# Only what flying needs: the base package plus the mock autopilot. No torch.
+# Only what flying needs: the base package plus the mock autopilot, and matplotlib for the
+# demo's plot (the plot extra). No torch.
 install-fly: $(PY)
-	$(PIP) install --quiet -e '.[sitl]'
+	$(PIP) install --quiet -e '.[sitl,plot]'
 
 install-dev: $(PY)
 	$(PIP) install --quiet -e '.[sitl,train,dev]'

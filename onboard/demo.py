@@ -4,7 +4,8 @@ Starts ``python -m sitl.cli`` as a subprocess (free loopback ports, camera frame
 run), flies ``onboard/data/policy.onnx`` (its manifest beside it) with the daemon in this process,
 prints progress (connected, armed, offboard, gate k passed at t, hold/landed) and a summary:
 gates passed, flight time, miss distances from the mock's ground truth, latency p50/p99. The
-flight log, the mock's ground truth and the plot land in ``--out`` (default ``runs/demo``).
+flight log (JSON lines and ``flight.ulg``), the mock's ground truth and the plot (matplotlib with
+the ``plot`` extra, else OpenCV) land in ``--out`` (default ``runs/demo``).
 
 No trained policy bundled yet? ``--pursuit`` (or the automatic fallback) flies
 ``onboard/data/pursuit.onnx``, a baseline whose action is obs[0:3] (fly at the predicted gate
@@ -28,6 +29,7 @@ from typing import Any
 
 from onboard.config import CameraConfig, FlightConfig, LinkConfig, PlanConfig, load_config
 from onboard.plot import plot
+from onboard.ulog import ULOG_NAME
 
 log = logging.getLogger(__name__)
 
@@ -176,6 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tick interval    p50 {lat['interval_ms']['p50']:.2f} ms, "
           f"p99 {lat['interval_ms']['p99']:.2f} ms")
     print(f"log              {d.log_dir}")
+    ulg = d.log_dir / ULOG_NAME
+    print(f"ulog             {ulg if ulg.exists() else '(not written: see the warning above)'}")
     try:
         print(f"plot             {plot(d.log_dir)}")
     except Exception as e:
