@@ -137,12 +137,15 @@ class FlightLog:
 
     def _ulog(self) -> None:
         """``flight.ulg`` from the closed JSON log: after the loop, so no tick waits on it."""
+        import struct
+
         from onboard import ulog
 
         try:
             header, records = read_log(self.dir)
             ulog.write(header, records, self.dir / ulog.ULOG_NAME)
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError, KeyError, TypeError, struct.error) as e:
+            # A record the writer cannot encode costs the ULog, never the flight's exit code.
             log.warning("flight log %s: no ULog written: %s", self.dir, e)
 
 

@@ -30,6 +30,9 @@ ALLOWED_OURS = {
 # Third-party packages the onboard daemon may use: exactly its base dependencies.
 ONBOARD_THIRD_PARTY = {"numpy", "filterpy", "onnxruntime", "cv2", "mavsdk"}
 SITL_THIRD_PARTY = {"numpy", "pymavlink", "cv2"}
+# Optional extras, each in the one module that imports it inside a function (the import test
+# below proves the daemon never loads them): the plot extra's matplotlib.
+ONBOARD_OPTIONAL = {"matplotlib": "onboard/plot.py"}
 
 
 def _imports(path: Path) -> list[tuple[int, str]]:
@@ -64,7 +67,9 @@ def _violations(package: str) -> list[str]:
                     out.append(where)
             elif package in ("onboard", "sitl") and top not in sys.stdlib_module_names:
                 allowed = ONBOARD_THIRD_PARTY if package == "onboard" else SITL_THIRD_PARTY
-                if top not in allowed:
+                optional = package == "onboard" and ONBOARD_OPTIONAL.get(top) == str(
+                    path.relative_to(ROOT))
+                if top not in allowed and not optional:
                     out.append(where)
     return out
 
