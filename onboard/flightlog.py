@@ -4,7 +4,8 @@ Layout of a log directory::
 
     LOG/flight.jsonl   one JSON object per line: a "header" first, then "tick" and "event" lines
     LOG/summary.json   written at the end (gates passed, counts, latency percentiles)
-    LOG/flight.png     ``kfrl-onboard plot LOG``
+    LOG/flight.ulg     written at the end from flight.jsonl (``onboard.ulog``), for PX4's tools
+    LOG/flight.png     ``kfrl-onboard plot LOG`` (``onboard.plot``)
 
 Why newline JSON: a crash loses at most the unflushed tail (flushed every ``flush_every``
 records, ~1 s at 20 Hz), a partial last line is skipped by the reader, and Python's float repr
@@ -22,7 +23,6 @@ latencies in microseconds (``lat``).
 
 from __future__ import annotations
 
-import itertools
 import json
 import logging
 import math
@@ -55,8 +55,10 @@ def _clean(v: Any) -> Any:
 
 
 class FlightLog:
-    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20) -> None:
+    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20,
+                 write_ulog: bool = True) -> None:
         self.dir = Path(directory)
+        self.write_ulog = write_ulog
         self.flush_every = flush_every
         self._pending = 0
         self._f: TextIO | None = None
@@ -69,7 +71,9 @@ class FlightLog:
             self._f = (self.dir / LOG_NAME).open("w", encoding="utf-8", buffering=64 * 1024)
         except OSError as e:
             self._fail(e)
-        self.write({"kind": "header", "format": FORMAT, **header})
+        # Read together, so a log on the monotonic clock can be placed in UTC (ULog info too).
+        clock = {"monotonic_s": time.monotonic(), "unix_s": time.time()}
+        self.write({"kind": "header", "format": FORMAT, "clock": clock, **header})
 
     def _fail(self, e: OSError) -> None:
         if not self.failed:
@@ -128,6 +132,21 @@ class FlightLog:
                 (self.dir / SUMMARY_NAME).write_text(json.dumps(_clean(summary), indent=2) + "\n")
             except OSError as e:
                 self._fail(e)
+        if not self.failed and self.write_ulog:
+            self._ulog()
+
+    def _ulog(self) -> None:
+        """``flight.ulg`` from the closed JSON log: after the loop, so no tick waits on it."""
+        import struct
+
+        from onboard import ulog
+
+        try:
+            header, records = read_log(self.dir)
+            ulog.write(header, records, self.dir / ulog.ULOG_NAME)
+        except (OSError, ValueError, KeyError, TypeError, struct.error) as e:
+            # A record the writer cannot encode costs the ULog, never the flight's exit code.
+            log.warning("flight log %s: no ULog written: %s", self.dir, e)
 
 
 def read_log(directory: Path | str) -> tuple[dict[str, Any], list[dict[str, Any]]]:
@@ -162,56 +181,6 @@ def percentiles(values: list[float], qs: tuple[float, ...] = (50.0, 99.0)) -> di
 
 def _num(v: Any) -> float:
     return math.nan if v is None else float(v)
-
-
-def plot(directory: Path | str, out: Path | str | None = None) -> Path:
-    """Trajectory (top and side view) with the gates, and commands over time, as PNG (OpenCV)."""
-    import cv2  # onboard dependency; matplotlib is not
-
-    header, records = read_log(directory)
-    ticks = [r for r in records if r.get("kind") == "tick"]
-    w, h = 1200, 900
-    img = np.full((h, w, 3), 255, np.uint8)
-    x_lo, x_hi = -4.0, 20.0
-    pos = np.array([[_num(v) for v in r["pos"]] for r in ticks]) if ticks else np.zeros((0, 3))
-
-    def px(x: float, y: float, top: int, y_lo: float, y_hi: float, ph: int) -> tuple[int, int]:
-        u = int(40 + (x - x_lo) / (x_hi - x_lo) * (w - 80))
-        v = int(top + (y - y_lo) / (y_hi - y_lo) * ph)
-        return u, v
-
-    panels = [("top view: x north (right), y east (down)", 1, 20, -6.0, 6.0, 260),
-              ("side view: x north, z down (up is up)", 2, 320, -6.0, 0.5, 260)]
-    for title, axis, top, lo, hi, ph in panels:
-        cv2.putText(img, title, (40, top + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        cv2.rectangle(img, px(x_lo, lo, top, lo, hi, ph), px(x_hi, hi, top, lo, hi, ph),
-                      (180, 180, 180))
-        for gx in header.get("gate_x_m", []):
-            cv2.line(img, px(gx, lo, top, lo, hi, ph), px(gx, hi, top, lo, hi, ph), (0, 160, 0), 1)
-        pts = [px(p[0], p[axis], top, lo, hi, ph) for p in pos if np.all(np.isfinite(p))]
-        for a, b in itertools.pairwise(pts):
-            cv2.line(img, a, b, (200, 60, 0), 2)
-        for r in ticks:
-            for row in r.get("est") or []:
-                e = [_num(v) for v in row]
-                if all(math.isfinite(v) for v in e):
-                    cv2.circle(img, px(e[0], e[axis], top, lo, hi, ph), 1, (0, 140, 255), -1)
-    # Commands over time.
-    top, ph = 620, 250
-    if ticks:
-        t0 = ticks[0]["t"]
-        t_end = max(ticks[-1]["t"] - t0, 1e-3)
-        cv2.putText(img, "setpoint N (blue) E (red) D (green), m/s, -5..5", (40, top - 8),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1)
-        for i, colour in enumerate(((200, 0, 0), (0, 0, 200), (0, 150, 0))):
-            pts = [(int(40 + (r["t"] - t0) / t_end * (w - 80)),
-                    int(top + ph / 2 - _num(r["sp"][i]) / 5.0 * ph / 2)) for r in ticks]
-            for a, b in itertools.pairwise(pts):
-                cv2.line(img, a, b, colour, 1)
-    out_path = Path(out) if out is not None else Path(directory) / "flight.png"
-    if not cv2.imwrite(str(out_path), img):
-        raise OSError(f"{out_path}: could not write PNG")
-    return out_path
 
 
 def tick_record(t_s: float, phase: str, mode: str | None, pos: Any, vel: Any, meas: list[Any],
