@@ -135,7 +135,8 @@ class ControlLoop:
         t0 = time.perf_counter_ns()
         meas = self.intake.take()
         pipeline = self.setup.pipeline
-        out = pipeline.tick(now, pos, vel, meas)
+        # Only the target's tracker before the setpoint; the other gates' after the send.
+        out = pipeline.tick(now, pos, vel, meas, defer=True)
         self.counters.ticks += 1
         if out.coasting:
             self.counters.coasting_ticks += 1
@@ -150,6 +151,7 @@ class ControlLoop:
             if self.commanding:
                 sent = self._check_and_send(now, out)
         t_end = time.perf_counter_ns()
+        pipeline.settle()  # completes out.codes and out.gate_est_m for the log
         bounded_append(self.counters.tick_us, (t_end - t0) / 1e3)
         assert self.flightlog is not None
         self.flightlog.write(flightlog.tick_record(now, self.phase, self.telemetry.mode, pos, vel,

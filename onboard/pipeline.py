@@ -102,6 +102,19 @@ def _floats3(x: Any, name: str) -> list[float]:
     return [float(v) for v in a.reshape(3).tolist()]
 
 
+@dataclass
+class _TrackerWork:
+    """One tick's tracker work (``Pipeline._plan``): per step, the time to predict by and the
+    detections to fuse after it (gate -> (z, range, indices of its measurements' codes)); the
+    gates whose trackers have not had it yet; the output lists it fills in."""
+
+    codes: list[str]
+    todo: set[int]
+    steps: list[tuple[float, dict[int, tuple[list[float], float, list[int]]]]] = field(
+        default_factory=list)
+    gate_est: list[list[float]] = field(default_factory=list)
+
+
 @dataclass(frozen=True)
 class TrackerChoice:
     """The estimator a policy flies with: what it was trained with (the model's metadata)."""
@@ -180,50 +193,87 @@ class Pipeline:
         self._nan_est = [math.nan] * self.tracker_cfg.dims
         self._last_pose: tuple[list[float], list[float]] | None = None  # for warm()
         self._last_meas: list[Measurement] = []  # for warm()
+        self._work: _TrackerWork | None = None  # a deferred tick's tracker work (settle())
 
     # -- trackers -----------------------------------------------------------------------------
-    def _advance(self, t_s: float) -> None:
+    def _advance(self, t_s: float) -> float:
+        """Move the trackers' clock to ``t_s`` (never back): the time step to predict by."""
         if self.tracker_time_s is None:
             self.tracker_time_s = t_s
-            return
+            return 0.0
         dt = t_s - self.tracker_time_s
-        if dt > 0.0:
-            for tr in self.trackers:
-                tr.predict(dt)
-            self.tracker_time_s = t_s
+        if dt <= 0.0:
+            return 0.0
+        self.tracker_time_s = t_s
+        return dt
 
-    def _fuse(self, measurements: list[Measurement]) -> list[str]:
-        """Fuse measurements in capture order, one frame (same capture time) at a time: each
-        gate takes the frame's last measurement of it, every measurement gets its gate's code."""
-        codes: list[str] = []
+    def _plan(self, measurements: list[Measurement], t_s: float) -> _TrackerWork:
+        """This tick's tracker work, planned but not done: measurements in capture order, one
+        frame (same capture time) at a time, each gate taking the frame's last measurement of it
+        and every measurement getting its gate's code; predict to each frame's capture time, then
+        to ``t_s``. A measurement older than the trackers' clock is fused at the current time."""
+        work = _TrackerWork(codes=[], todo=set(range(self.n_gates)))
         frames: dict[float, list[Measurement]] = {}
         for m in sorted(measurements, key=lambda m: m.capture_s):
             if not 0 <= m.gate_index < self.n_gates:
-                codes.append("bad_index")
+                work.codes.append("bad_index")
                 continue
             frames.setdefault(m.capture_s, []).append(m)
         d = self.tracker_cfg.dims
+        rows: list[tuple[float, dict[int, tuple[list[float], float, list[int]]]]] = []
         for capture_s, ms in frames.items():
-            self._advance(capture_s)
-            row: dict[int, tuple[list[float], float]] = {}
+            row: dict[int, tuple[list[float], float, list[int]]] = {}
             for m in ms:
                 rng = float(m.range_m)
+                slots = row[m.gate_index][2] if m.gate_index in row else []
+                slots.append(len(work.codes))
+                work.codes.append("")
                 row[m.gate_index] = ([float(x) for x in m.z_world_m],
-                                     rng if math.isfinite(rng) else math.inf)
-            # A negative range refuses the whole frame before any filter changes, as the
-            # batched update did.
-            for z, rng in row.values():
+                                     rng if math.isfinite(rng) else math.inf, slots)
+            # A negative range refuses the tick before any filter or clock changes, as the
+            # batched update refuses its frame.
+            for z, rng, _ in row.values():
                 if rng < 0.0 and all(math.isfinite(x) for x in z[:d]):
                     raise ValueError("range_m: must be >= 0 where a detection is given")
-            got = {k: self.trackers[k].update(z, rng) for k, (z, rng) in row.items()}
-            codes.extend(CODE_NAMES[got[m.gate_index]] for m in ms)
-        return codes
+            rows.append((capture_s, row))
+        work.steps = [(self._advance(capture_s), row) for capture_s, row in rows]
+        work.steps.append((self._advance(t_s), {}))
+        return work
+
+    def _bring(self, k: int) -> None:
+        """Do gate ``k``'s share of the planned work: every tracker gets the same predicts, and
+        its own gate's detections, so the order in which the trackers are brought up to date
+        changes no number."""
+        work = self._work
+        if work is None or k not in work.todo:
+            return
+        tr = self.trackers[k]
+        for dt, row in work.steps:
+            if dt > 0.0:
+                tr.predict(dt)
+            got = row.get(k)
+            if got is not None:
+                code = CODE_NAMES[tr.update(got[0], got[1])]
+                for i in got[2]:
+                    work.codes[i] = code
+        work.todo.discard(k)
+
+    def settle(self) -> None:
+        """Finish the tracker work a ``tick(defer=True)`` left: the gates that were not needed
+        for its setpoint. The daemon calls it after the send; the next tick calls it anyway."""
+        work = self._work
+        if work is None:
+            return
+        work.gate_est[:] = self.gate_estimates()  # in place: the tick's output holds the list
+        self._work = None
 
     def has_track(self, gate_index: int = 0) -> bool:
+        self._bring(gate_index)
         return self.trackers[gate_index].initialized
 
     # -- target -------------------------------------------------------------------------------
     def _near(self, k: int, pos: list[float]) -> bool:
+        self._bring(k)
         tr = self.trackers[k]
         if not tr.initialized:
             return False
@@ -250,6 +300,7 @@ class Pipeline:
         """The target's ``relative_prediction`` and detection age; a target never seen gives
         the course's nominal centre, zero velocity and an infinite age."""
         k = self.target
+        self._bring(k)
         tr = self.trackers[k]
         if tr.initialized:
             rel_pos, rel_vel = tr.relative_prediction(pos, vel, self.v_max_m_s)
@@ -262,6 +313,8 @@ class Pipeline:
 
     def gate_estimates(self) -> list[list[float]]:
         """Tracker position per gate (``dims`` values; NaN rows: never seen)."""
+        for k in range(self.n_gates):
+            self._bring(k)
         return [tr.position_m.tolist() if tr.initialized else list(self._nan_est)
                 for tr in self.trackers]
 
@@ -275,6 +328,7 @@ class Pipeline:
         side effects (``OnnxPolicy``). Does nothing before the first tick."""
         if self._last_pose is None:
             return
+        self.settle()
         shadow = copy.copy(self)
         shadow.trackers = [tr.copy() for tr in self.trackers]
         shadow.safety = copy.copy(self.safety)
@@ -293,17 +347,31 @@ class Pipeline:
         drone_pos_m: np.ndarray,
         drone_vel_m_s: np.ndarray,
         measurements: list[Measurement],
+        defer: bool = False,
     ) -> TickOutput:
+        """One tick. With ``defer`` only the trackers the setpoint needs (the target, and the
+        gates checked for a switch) are brought up to date before it is computed; the rest
+        waits for :meth:`settle`, and until then the output's ``codes`` and ``gate_est_m`` are
+        incomplete. The numbers are the same either way (a test holds them equal)."""
+        self.settle()
+        out = self._tick(t_s, drone_pos_m, drone_vel_m_s, measurements)
+        if not defer:
+            self.settle()
+        return out
+
+    def _tick(self, t_s: float, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray,
+              measurements: list[Measurement]) -> TickOutput:
         t0 = time.perf_counter_ns()
         pos = _floats3(drone_pos_m, "drone_pos_m")
         vel = _floats3(drone_vel_m_s, "drone_vel_m_s")
         self._last_pose = (pos, vel)
         self._last_meas = list(measurements)
-        codes = self._fuse(measurements) if measurements else []
-        self._advance(t_s)
+        self._work = work = self._plan(measurements, t_s)
+        codes, gate_est = work.codes, work.gate_est
+        if self.target < self.n_gates:
+            self._bring(self.target)
         t1 = time.perf_counter_ns()
         passed = self._select_target(t_s, pos) if all(map(math.isfinite, pos)) else []
-        gate_est = self.gate_estimates()
         if self.target >= self.n_gates:
             return self._after_last_gate(t_s, pos, vel, passed, codes, gate_est, (t1 - t0) / 1e3)
         rel_pos, rel_vel, age = self._relative(pos, vel)

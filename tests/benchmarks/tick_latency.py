@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import inspect
 import json
 import shutil
 import subprocess
@@ -96,6 +97,8 @@ class _Side:
         self.pipe = Pipeline(self.course, policy.scenario, policy, Safety(scfg), choice.cfg, 3.0,
                              1.0, tracker_kind=choice.kind, ekf_cfg=choice.ekf_cfg)
         self.warm = warm
+        # Trees since the deferred tracker work tick as the daemon does (defer, send, settle).
+        self.defer = "defer" in inspect.signature(Pipeline.tick).parameters
         self.det = GateDetector(self.course)
         self.rng = np.random.default_rng(1)
         self.k = 0
@@ -128,8 +131,14 @@ class _Side:
             meas = [Measurement(gi, capture_s, z, r)
                     for (gi, _), (z, r) in zip(found, world, strict=True)]
         t4 = time.perf_counter_ns()
-        out = self.pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
-        t5 = time.perf_counter_ns()
+        if self.defer:  # the daemon's way: the other gates' trackers after the setpoint
+            out = self.pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas,
+                                 defer=True)
+            t5 = time.perf_counter_ns()
+            self.pipe.settle()
+        else:
+            out = self.pipe.tick(time.monotonic(), pos[k], np.array([2.5, 0.0, 0.0]), meas)
+            t5 = time.perf_counter_ns()
         stats["to_world"].append((t4 - t3) / 1e3)
         for key in ("tracker", "policy", "safety"):
             if key in out.latency_us:

@@ -321,3 +321,77 @@ def test_pendulum_ekf_needs_a_3d_dynamic_scenario() -> None:
     with pytest.raises(ValueError, match="pendulum_ekf needs a 3D dynamic-gate scenario"):
         Pipeline(COURSE, contract.Scenario("3d", "static", "random"), Pursuit(),
                  Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), tracker_kind="pendulum_ekf")
+
+
+class _ReferenceTrackers:
+    """The tracker semantics stated independently of the pipeline: every tracker gets every
+    frame's predict (capture order, never back in time) and its own gate's last detection in
+    that frame, then the predict to the tick."""
+
+    def __init__(self, trackers: list) -> None:
+        self.trackers = [tr.copy() for tr in trackers]
+        self.t_s: float | None = None
+
+    def _advance(self, t_s: float) -> None:
+        if self.t_s is None or t_s > self.t_s:
+            dt = 0.0 if self.t_s is None else t_s - self.t_s
+            self.t_s = t_s
+            for tr in self.trackers:
+                if dt > 0.0:
+                    tr.predict(dt)
+
+    def tick(self, t_s: float, ms: list) -> None:
+        frames: dict[float, dict] = {}
+        for m in sorted(ms, key=lambda m: m.capture_s):
+            if 0 <= m.gate_index < len(self.trackers):
+                frames.setdefault(m.capture_s, {})[m.gate_index] = m
+        for capture_s, row in frames.items():
+            self._advance(capture_s)
+            for k, m in row.items():
+                rng = m.range_m if math.isfinite(m.range_m) else math.inf
+                self.trackers[k].update(list(m.z_world_m), rng)
+        self._advance(t_s)
+
+
+@pytest.mark.parametrize(("scenario", "tracker_kind"), [
+    ("3d-RSP_DG-continuous", "cv"), ("3d-RSP_DG-continuous", "pendulum_ekf"),
+    ("2d-RSP_DG-discrete", "cv")])
+def test_deferred_tracker_work_changes_no_number(scenario: str, tracker_kind: str) -> None:
+    """The daemon ticks with ``defer=True`` (only the target's tracker before the setpoint) and
+    settles after the send; sometimes the settle is left to the next tick. Once settled, every
+    tracker equals the reference semantics, and every output and code equal a pipeline that does
+    all the work in the tick, bit for bit, through target switches, dropouts and outliers."""
+    sc = contract.Scenario.from_name(scenario)
+    lim = VelocityLimits(5.0, 3.0, 1.5, 3.0)
+    pipes = [Pipeline(COURSE, sc, RandomPolicy(sc.act_dim, sc.actions == "discrete"),
+                      Safety(SafetyConfig.from_box(COURSE.world, lim, 3.0)), None, 3.0, 0.3,
+                      tracker_kind=tracker_kind) for _ in range(2)]
+    ref = _ReferenceTrackers(pipes[0].trackers)
+    rng = np.random.default_rng(7)
+    t = last_t = 10.0
+    pending = None
+    n_deferred = n_checked = 0
+    for k in range(600):
+        t += 0.05
+        pos = np.array([-1.0 + 0.03 * k, 0.4 * math.sin(0.02 * k), -2.5]) + 0.05 * rng.standard_normal(3)
+        vel = np.array([1.5, 0.0, 0.0])
+        ms = _random_measurements(rng, t, last_t, pos)
+        last_t = t
+        a = pipes[0].tick(t, pos, vel, ms, defer=True)
+        n_deferred += len(pipes[0]._work.todo) if pipes[0]._work is not None else 0
+        b = pipes[1].tick(t, pos, vel, ms)
+        ref.tick(t, ms)
+        assert a.velocity_m_s == b.velocity_m_s and a.target == b.target and a.obs == b.obs, k
+        if pending is not None:  # the previous tick's output, settled by this tick
+            pa, pb = pending
+            assert pa.codes == pb.codes and _same(pa.gate_est_m, pb.gate_est_m), k - 1
+        if rng.uniform() < 0.7:
+            pipes[0].settle()
+            assert a.codes == b.codes and "" not in a.codes and _same(a.gate_est_m, b.gate_est_m), k
+            for ta, tb, tr in zip(pipes[0].trackers, pipes[1].trackers, ref.trackers, strict=True):
+                assert _same(ta.x, tr.x) and _same(ta.P, tr.P) and _same(tb.x, tr.x), k
+            n_checked += 1
+            pending = None
+        else:
+            pending = (a, b)
+    assert pipes[0].target == pipes[1].target == 2 and n_deferred > 100 and n_checked > 300
