@@ -34,16 +34,8 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from onboard.contract import time_to_reach_s
-from onboard.estimation.config import (
-    CODE_GATED,
-    CODE_INIT,
-    CODE_NONE,
-    CODE_NONFINITE,
-    CODE_OK,
-    CODE_REINIT,
-    TrackerConfig,
-    check_dt,
-)
+from onboard.estimation import config as est
+from onboard.estimation.config import TrackerConfig, check_dt
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
 
@@ -155,11 +147,7 @@ class BatchedTracker(BatchedTrackStatus):
         self.ppp = np.ones((self.n, d))
         self.ppv = np.zeros((self.n, d))
         self.pvv = np.ones((self.n, d))
-        self.initialized = np.zeros(self.n, dtype=bool)
-        self.time_since_update_s = np.full(self.n, math.inf)
-        self.rejects = np.zeros(self.n, dtype=np.int64)
-        self.mahalanobis2 = np.full(self.n, math.nan)
-        self.last_accepted = np.zeros(self.n, dtype=bool)
+        self._new_status()
         self.reset()
 
     @property
@@ -187,11 +175,7 @@ class BatchedTracker(BatchedTrackStatus):
         self.ppp[m] = 1.0
         self.ppv[m] = 0.0
         self.pvv[m] = 1.0
-        self.initialized[m] = False
-        self.time_since_update_s[m] = math.inf
-        self.rejects[m] = 0
-        self.mahalanobis2[m] = math.nan
-        self.last_accepted[m] = False
+        self._reset_status(m)
         self._n_live = int(self.initialized.sum())
 
     def predict(self, dt_s: float) -> None:
@@ -210,10 +194,7 @@ class BatchedTracker(BatchedTrackStatus):
         self.ppp[rows] = r_var[rows, None]
         self.ppv[rows] = 0.0
         self.pvv[rows] = self.cfg.init_vel_std_m_s**2
-        self.initialized[rows] = True
-        self.time_since_update_s[rows] = 0.0
-        self.rejects[rows] = 0
-        self.last_accepted[rows] = True
+        self._started(rows)
         self._n_live = int(self.initialized.sum())
 
     def update(self, z_m: np.ndarray, range_m: np.ndarray) -> np.ndarray:
@@ -221,9 +202,7 @@ class BatchedTracker(BatchedTrackStatus):
         = no detection; ``range_m`` (n,). Returns the (n,) int8 ``CODE_*`` of every filter."""
         d = self.cfg.dims
         z = np.asarray(z_m, dtype=np.float64).reshape(self.n, -1)[:, :d]
-        rng = np.asarray(range_m, dtype=np.float64)
-        if rng.shape != (self.n,):
-            rng = np.broadcast_to(rng, (self.n,))
+        rng = self._per_row(range_m)
         # Fast path, the usual frame: every filter live with a finite detection inside its gate.
         # Same arithmetic as the general path, without masks. One finite sum stands in for the
         # elementwise checks (NaN and inf propagate; a sum that overflows merely takes the
@@ -236,10 +215,8 @@ class BatchedTracker(BatchedTrackStatus):
             if m2.max() <= self.cfg.gate:
                 self.mahalanobis2[:] = m2
                 self._kalman_step(y, s, r_col, None)
-                self.rejects[:] = 0
-                self.time_since_update_s[:] = 0.0
-                self.last_accepted[:] = True
-                return np.ones(self.n, dtype=np.int8)  # CODE_OK
+                self._accepted(slice(None))
+                return np.full(self.n, est.CODE_OK, dtype=np.int8)
         self.last_accepted[:] = False
         return self._update_general(z, rng)
 
@@ -266,50 +243,21 @@ class BatchedTracker(BatchedTrackStatus):
         self.ppp = np.where(okc, self.ppp * rs, self.ppp)
 
     def _update_general(self, z: np.ndarray, rng: np.ndarray) -> np.ndarray:
-        none = np.isnan(z).all(axis=1)
-        finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
-        if np.any(rng[finite] < 0.0):
-            raise ValueError("range_m: must be >= 0 where a detection is given")
-        codes = np.full(self.n, CODE_NONFINITE, dtype=np.int8)
-        codes[none] = CODE_NONE
-        self.mahalanobis2[:] = math.nan
-        r_var = np.where(finite, self.cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
+        codes, finite, r_var = self._screen(z, rng)
         zs = np.where(finite[:, None], z, 0.0)
-
         init = finite & ~self.initialized
         live = finite & self.initialized
         y = zs - self.p
         s = self.ppp + r_var[:, None]
-        m2 = np.sum(y * y / s, axis=1)
-        self.mahalanobis2[live] = m2[live]
-        outside = live & (m2 > self.cfg.gate)
-        reinit = outside & (self.rejects >= self.cfg.max_consecutive_rejects)
-        gated = outside & ~reinit
-        ok = live & ~outside
-
-        self._kalman_step(y, s, r_var[:, None], ok)
-        self.rejects[ok] = 0
-        self.time_since_update_s[ok] = 0.0
-        self.last_accepted[ok] = True
-        self.rejects[gated] += 1
-
-        restart = init | reinit
-        if np.any(restart):
-            self._start(restart, zs, r_var)
-        codes[ok] = CODE_OK
-        codes[init] = CODE_INIT
-        codes[gated] = CODE_GATED
-        codes[reinit] = CODE_REINIT
-        return codes
+        masks = self._gate(live, np.sum(y * y / s, axis=1), self.cfg.gate)
+        self._kalman_step(y, s, r_var[:, None], masks[0])
+        return self._conclude(codes, init, masks, zs, r_var)
 
     def predict_ahead(self, tau_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(pos, vel), (n, dims) each, at t + tau (scalar or (n,)); the state is not touched.
         Rows never initialised are NaN."""
-        tau = np.broadcast_to(np.asarray(tau_s, dtype=np.float64), (self.n,))
-        pos = self.p + tau[:, None] * self.v
-        vel = self.v.copy()
-        pos[~self.initialized] = math.nan
-        vel[~self.initialized] = math.nan
+        tau = self._per_row(tau_s)
+        pos, vel = self._blank_uninitialised(self.p + tau[:, None] * self.v, self.v.copy())
         return pos, vel
 
     def relative_prediction(
@@ -318,15 +266,12 @@ class BatchedTracker(BatchedTrackStatus):
         """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`CVTracker.relative_prediction`; rows of
         filters that never had a detection are NaN (check ``initialized``, use a fallback)."""
         d = self.cfg.dims
-        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)
-        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(self.n, 3)
+        drone, dvel = self._drone_rows(drone_pos_m, drone_vel_m_s)
         tau = time_to_reach_s(np.linalg.norm(self.p - drone[:, :d], axis=1), v_max_m_s)
         pos, vel = self.predict_ahead(tau)
         rel_pos = np.zeros((self.n, 3))
         rel_vel = np.zeros((self.n, 3))
         rel_pos[:, :d] = pos - drone[:, :d]
         rel_vel[:, :d] = vel - dvel[:, :d]
-        bad = ~self.initialized
-        rel_pos[bad] = math.nan
-        rel_vel[bad] = math.nan
+        rel_pos, rel_vel = self._blank_uninitialised(rel_pos, rel_vel)
         return rel_pos, rel_vel

@@ -37,18 +37,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from onboard.contract import time_to_reach_s
-from onboard.estimation.config import (
-    CODE_GATED,
-    CODE_INIT,
-    CODE_NONE,
-    CODE_NONFINITE,
-    CODE_OK,
-    CODE_REINIT,
-    MIN_LENGTH_M,
-    PendulumEKFConfig,
-    TrackerConfig,
-    check_dt,
-)
+from onboard.estimation.config import MIN_LENGTH_M, PendulumEKFConfig, TrackerConfig, check_dt
 from onboard.estimation.tracker import BatchedTrackStatus, FilterpyTrack
 
 logger = logging.getLogger("onboard.estimation")
@@ -243,11 +232,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         self.pivot_m = _check_pivots(piv, n).copy()
         self.x = np.zeros((n, 4))
         self.P = np.zeros((n, 4, 4))
-        self.initialized = np.zeros(n, dtype=bool)
-        self.time_since_update_s = np.full(n, math.inf)
-        self.rejects = np.zeros(n, dtype=np.int64)
-        self.mahalanobis2 = np.full(n, math.nan)
-        self.last_accepted = np.zeros(n, dtype=bool)
+        self._new_status()
         e = self.ekf_cfg
         self._q_diag = np.array([e.omega_noise, e.length_noise])
         self.reset()
@@ -258,8 +243,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
     def position_m(self) -> np.ndarray:
         """Current centre estimates (n, 3); rows never initialised are NaN."""
         pos, _ = self._centre(self.x)
-        pos[~self.initialized] = math.nan
-        return pos
+        return self._blank_uninitialised(pos)[0]
 
     # -- lifecycle ------------------------------------------------------------------------------
     def reset(self, mask: np.ndarray | None = None, pivots_m: np.ndarray | None = None) -> None:
@@ -272,11 +256,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
             self.pivot_m[m] = _check_pivots(pivots_m, self.n)[m]
         self.x[m] = (0.0, 0.0, self.ekf_cfg.omega_init_rad_s, 1.0)
         self.P[m] = np.eye(4)
-        self.initialized[m] = False
-        self.time_since_update_s[m] = math.inf
-        self.rejects[m] = 0
-        self.mahalanobis2[m] = math.nan
-        self.last_accepted[m] = False
+        self._reset_status(m)
 
     def predict(self, dt_s: float) -> None:
         dt = check_dt(dt_s)
@@ -320,27 +300,15 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         p[:, 2, 2] = e.omega_std_rad_s**2
         p[:, 3, 3] = r
         self.P[rows] = p
-        self.initialized[rows] = True
-        self.time_since_update_s[rows] = 0.0
-        self.rejects[rows] = 0
-        self.last_accepted[rows] = True
+        self._started(rows)
 
     def update(self, z_m: np.ndarray, range_m: np.ndarray) -> np.ndarray:
         """Fuse one frame: ``z_m`` (n, 3) world frame (x is ignored: the gate swings in y-z), an
         all-NaN row = no detection; ``range_m`` (n,). Returns the (n,) int8 ``CODE_*``."""
         n = self.n
         z = np.asarray(z_m, dtype=np.float64).reshape(n, 3)
-        rng = np.broadcast_to(np.asarray(range_m, dtype=np.float64), (n,))
-        none = np.isnan(z).all(axis=1)
-        finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
-        if np.any(rng[finite] < 0.0):
-            raise ValueError("range_m: must be >= 0 where a detection is given")
-        codes = np.full(n, CODE_NONFINITE, dtype=np.int8)
-        codes[none] = CODE_NONE
-        self.mahalanobis2[:] = math.nan
+        codes, finite, r_var = self._screen(z, self._per_row(range_m))
         self.last_accepted[:] = False
-        cfg = self.cfg
-        r_var = np.where(finite, cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
         zyz = np.where(finite[:, None], z[:, 1:], 0.0)
         init = finite & ~self.initialized
         live = finite & self.initialized
@@ -362,28 +330,12 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         inv_det = 1.0 / (s00 * s11 - s01 * s01)
         i00, i01, i11 = s11 * inv_det, -s01 * inv_det, s00 * inv_det
         m2 = i00 * y0 * y0 + 2.0 * i01 * y0 * y1 + i11 * y1 * y1
-        self.mahalanobis2[live] = m2[live]
-        outside = live & (m2 > self.gate)
-        reinit = outside & (self.rejects >= cfg.max_consecutive_rejects)
-        gated = outside & ~reinit
-        ok = live & ~outside
-
+        masks = ok, _, reinit = self._gate(live, m2, self.gate)
         if ok.any():
             self._kalman_step(ok, (hp0, hp1), (i00, i01, i11), (y0, y1), (sn, cs, lc, ls), r_var)
-        self.rejects[ok] = 0
-        self.time_since_update_s[ok] = 0.0
-        self.last_accepted[ok] = True
-        self.rejects[gated] += 1
         if reinit.any():
             logger.info("%d pendulum track(s) re-initialised after gated detections", reinit.sum())
-        restart = init | reinit
-        if restart.any():
-            self._start(restart, zyz, r_var)
-        codes[ok] = CODE_OK
-        codes[init] = CODE_INIT
-        codes[gated] = CODE_GATED
-        codes[reinit] = CODE_REINIT
-        return codes
+        return self._conclude(codes, init, masks, zyz, r_var)
 
     def _kalman_step(
         self,
@@ -433,13 +385,10 @@ class BatchedPendulumEKF(BatchedTrackStatus):
     def predict_ahead(self, tau_s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
         """(pos, vel), (n, 3) each, of the centres at t + tau (scalar or (n,)); the state is not
         touched. A centre's x is its pivot's x. Rows never initialised are NaN."""
-        tau = np.broadcast_to(np.asarray(tau_s, dtype=np.float64), (self.n,))
-        new, _, _ = _oscillator_batched(self.x, tau)
+        new, _, _ = _oscillator_batched(self.x, self._per_row(tau_s))
         xa = self.x.copy()
         xa[:, :2] = new
-        pos, vel = self._centre(xa)
-        pos[~self.initialized] = math.nan
-        vel[~self.initialized] = math.nan
+        pos, vel = self._blank_uninitialised(*self._centre(xa))
         return pos, vel
 
     def relative_prediction(
@@ -447,8 +396,7 @@ class BatchedPendulumEKF(BatchedTrackStatus):
     ) -> tuple[np.ndarray, np.ndarray]:
         """(rel_pos (n, 3), rel_vel (n, 3)) as :meth:`PendulumEKF.relative_prediction`, with
         tau = |centre now - drone| / v_max; rows never initialised are NaN."""
-        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)
-        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(self.n, 3)
+        drone, dvel = self._drone_rows(drone_pos_m, drone_vel_m_s)
         now, _ = self._centre(self.x)
         tau = time_to_reach_s(np.linalg.norm(now - drone, axis=1), v_max_m_s)
         pos, vel = self.predict_ahead(tau)

@@ -29,17 +29,8 @@ from typing import Any, Protocol, Self
 
 import numpy as np
 
-from onboard.estimation.config import (
-    CODE_GATED,
-    CODE_INIT,
-    CODE_NONE,
-    CODE_NONFINITE,
-    CODE_OK,
-    CODE_REINIT,
-    TrackerConfig,
-    TrackerError,
-    check_dt,
-)
+from onboard.estimation import config as est
+from onboard.estimation.config import TrackerConfig, TrackerError, check_dt
 
 logger = logging.getLogger("onboard.estimation")
 
@@ -141,36 +132,36 @@ class FilterpyTrack:
         self.last_accepted = False
         self.mahalanobis2 = math.nan
         if z_m is None:
-            return CODE_NONE
+            return est.CODE_NONE
         if len(z_m) < self.z_len:
             raise ValueError(f"z_m: expected at least {self.z_len} values, got {len(z_m)}")
         z = [float(z_m[i]) for i in range(self.z_len)]
         if all(map(math.isnan, z)):
-            return CODE_NONE
+            return est.CODE_NONE
         rng = 0.0 if range_m is None else float(range_m)
         if not (math.isfinite(rng) and all(map(math.isfinite, z))):
-            return CODE_NONFINITE
+            return est.CODE_NONFINITE
         if rng < 0.0:
             raise ValueError("range_m: must be >= 0 where a detection is given")
         sigma = self.cfg.meas_noise_m + self.cfg.meas_noise_per_m * rng
         r_var = sigma * sigma
         if not self.initialized:
             self._start(z, r_var)
-            return CODE_INIT
+            return est.CODE_INIT
         m2 = self._mahalanobis2(z, r_var)
         self.mahalanobis2 = m2
         if m2 > self.gate:
             if self.rejects >= self.cfg.max_consecutive_rejects:
                 logger.info("track re-initialised after %d gated detections", self.rejects)
                 self._start(z, r_var)
-                return CODE_REINIT
+                return est.CODE_REINIT
             self.rejects += 1
-            return CODE_GATED
+            return est.CODE_GATED
         self._fuse(z, r_var)
         self.rejects = 0
         self.time_since_update_s = 0.0
         self.last_accepted = True
-        return CODE_OK
+        return est.CODE_OK
 
     def update_relative(self, rel_m: Any, drone_pos_m: Any) -> int:
         """A detection as gate minus drone (world axes): z = drone + rel, range = |rel|."""
@@ -235,13 +226,45 @@ class FilterpyTrack:
 
 
 class BatchedTrackStatus:
-    """Track status of N filters, shared by the batched CV tracker and the batched EKF (they
-    keep ``initialized``, ``last_accepted``, ``time_since_update_s`` and ``cfg`` alike)."""
+    """Track status and track management of N filters, shared by the batched CV tracker and the
+    batched EKF (the same order of decisions as :class:`FilterpyTrack`, row by row).
 
+    Subclasses set ``n``, ``cfg`` and implement ``_start(rows, z, r_var)``."""
+
+    n: int
     cfg: TrackerConfig
     initialized: np.ndarray
     last_accepted: np.ndarray
     time_since_update_s: np.ndarray
+    rejects: np.ndarray
+    mahalanobis2: np.ndarray
+
+    def _start(self, rows: np.ndarray, z: np.ndarray, r_var: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _new_status(self) -> None:
+        n = self.n
+        self.initialized = np.zeros(n, dtype=bool)
+        self.time_since_update_s = np.full(n, math.inf)
+        self.rejects = np.zeros(n, dtype=np.int64)
+        self.mahalanobis2 = np.full(n, math.nan)
+        self.last_accepted = np.zeros(n, dtype=bool)
+
+    def _reset_status(self, m: Any) -> None:
+        self.initialized[m] = False
+        self.time_since_update_s[m] = math.inf
+        self.rejects[m] = 0
+        self.mahalanobis2[m] = math.nan
+        self.last_accepted[m] = False
+
+    def _started(self, rows: Any) -> None:
+        self.initialized[rows] = True
+        self._accepted(rows)
+
+    def _accepted(self, rows: Any) -> None:
+        self.time_since_update_s[rows] = 0.0
+        self.rejects[rows] = 0
+        self.last_accepted[rows] = True
 
     @property
     def lost(self) -> np.ndarray:
@@ -250,3 +273,58 @@ class BatchedTrackStatus:
     @property
     def coasting(self) -> np.ndarray:
         return self.initialized & ~self.last_accepted & ~self.lost
+
+    def _per_row(self, values: Any) -> np.ndarray:
+        """A scalar or (n,) as a read-only (n,) float64 array."""
+        return np.broadcast_to(np.asarray(values, dtype=np.float64), (self.n,))
+
+    def _blank_uninitialised(self, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+        """The (n, k) arrays with the rows of filters that never had a detection set to NaN."""
+        for a in arrays:
+            a[~self.initialized] = math.nan
+        return arrays
+
+    def _drone_rows(self, drone_pos_m: Any, drone_vel_m_s: Any) -> tuple[np.ndarray, np.ndarray]:
+        """The drone's position and velocity as (n, 3) each (one row per filter)."""
+        drone = np.asarray(drone_pos_m, dtype=np.float64).reshape(self.n, 3)
+        dvel = np.asarray(drone_vel_m_s, dtype=np.float64).reshape(self.n, 3)
+        return drone, dvel
+
+    def _screen(self, z: np.ndarray, rng: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(codes, finite, r_var) of a frame before the gate: ``none`` for an all-NaN row,
+        ``nonfinite`` for every row not finite (the finite rows' codes are set by
+        :meth:`_conclude`), the measurement variance (1.0 on rows not finite). A negative range
+        with a finite detection raises. Clears ``mahalanobis2``."""
+        none = np.isnan(z).all(axis=1)
+        finite = np.isfinite(z).all(axis=1) & np.isfinite(rng)
+        if np.any(rng[finite] < 0.0):
+            raise ValueError("range_m: must be >= 0 where a detection is given")
+        codes = np.full(self.n, est.CODE_NONFINITE, dtype=np.int8)
+        codes[none] = est.CODE_NONE
+        self.mahalanobis2[:] = math.nan
+        r_var = np.where(finite, self.cfg.meas_var_m2(np.where(finite, rng, 0.0)), 1.0)
+        return codes, finite, r_var
+
+    def _gate(self, live: np.ndarray, m2: np.ndarray, gate: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(ok, gated, reinit) of the live rows, given their Mahalanobis^2 ``m2``."""
+        self.mahalanobis2[live] = m2[live]
+        outside = live & (m2 > gate)
+        reinit = outside & (self.rejects >= self.cfg.max_consecutive_rejects)
+        return live & ~outside, outside & ~reinit, reinit
+
+    def _conclude(self, codes: np.ndarray, init: np.ndarray, masks: tuple, z: np.ndarray,
+                  r_var: np.ndarray) -> np.ndarray:
+        """After the Kalman step of the ``ok`` rows: the status of each row, the (re)started
+        tracks from ``z``, and the codes. ``masks`` is :meth:`_gate`'s (ok, gated, reinit)."""
+        ok, gated, reinit = masks
+        self._accepted(ok)
+        self.rejects[gated] += 1
+        restart = init | reinit
+        if restart.any():
+            self._start(restart, z, r_var)
+        codes[ok] = est.CODE_OK
+        codes[init] = est.CODE_INIT
+        codes[gated] = est.CODE_GATED
+        codes[reinit] = est.CODE_REINIT
+        return codes

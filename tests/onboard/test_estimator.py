@@ -8,14 +8,9 @@ import numpy as np
 import pytest
 
 from onboard.course import load_course
+from onboard.estimation import config as est
 from onboard.estimation import (
     CHI2_999,
-    CODE_GATED,
-    CODE_INIT,
-    CODE_NONE,
-    CODE_NONFINITE,
-    CODE_OK,
-    CODE_REINIT,
     SWINGING_GATE_CV,
     BatchedTracker,
     CVTracker,
@@ -49,7 +44,7 @@ def test_batched_uninitialised_rows_are_nan_and_reset_mask() -> None:
     bt = BatchedTracker(3)
     z = np.array([[1.0, 2.0, 3.0], [np.nan] * 3, [4.0, 5.0, 6.0]])
     codes = bt.update(z, np.array([1.0, np.nan, 2.0]))
-    assert list(codes) == [CODE_INIT, CODE_NONE, CODE_INIT]
+    assert list(codes) == [est.CODE_INIT, est.CODE_NONE, est.CODE_INIT]
     rp, _ = bt.relative_prediction(np.zeros((3, 3)), np.zeros((3, 3)), 3.0)
     assert np.all(np.isfinite(rp[[0, 2]])) and np.all(np.isnan(rp[1]))
     bt.reset(np.array([True, False, False]))
@@ -68,10 +63,10 @@ def test_batched_codes() -> None:
     z[3, 2] = np.nan
     z[4] += 10.0  # with zero tolerated rejects this re-initialises at once
     codes = bt.update(z, np.full(5, 8.0))
-    assert list(codes) == [CODE_OK, CODE_NONE, CODE_NONFINITE, CODE_NONFINITE, CODE_REINIT]
+    assert [est.CODE_NAMES[c] for c in codes] == ["ok", "none", "nonfinite", "nonfinite", "reinit"]
     bt2 = BatchedTracker(1)
     bt2.update(base[:1], np.array([8.0]))
-    assert bt2.update(base[:1] + 10.0, np.array([8.0]))[0] == CODE_GATED
+    assert bt2.update(base[:1] + 10.0, np.array([8.0]))[0] == est.CODE_GATED
 
 
 # --------------------------------------------------------------------------------------------

@@ -8,16 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from onboard.estimation import (
-    CODE_GATED,
-    CODE_INIT,
-    CODE_NONE,
-    CODE_NONFINITE,
-    CODE_OK,
-    CODE_REINIT,
-    BatchedPendulumEKF,
-    TrackerConfig,
-)
+from onboard.estimation import config as est
+from onboard.estimation import BatchedPendulumEKF, TrackerConfig
 
 CFG = TrackerConfig(meas_noise_m=0.03, meas_noise_per_m=0.01)
 
@@ -56,7 +48,7 @@ def test_codes_and_uninitialised_rows():
     f = BatchedPendulumEKF(piv, CFG)
     z = np.array([[8.0, 0.3, -2.4], [np.nan] * 3, [8.0, np.nan, -2.4], [8.0, 0.0, -2.5]])
     codes = f.update(z, np.array([5.0, 5.0, 5.0, np.inf]))
-    assert list(codes) == [CODE_INIT, CODE_NONE, CODE_NONFINITE, CODE_NONFINITE]
+    assert list(codes) == [est.CODE_INIT, est.CODE_NONE, est.CODE_NONFINITE, est.CODE_NONFINITE]
     assert list(f.initialized) == [True, False, False, False]
     pos, vel = f.predict_ahead(1.0)
     assert np.all(np.isfinite(pos[0])) and np.all(np.isnan(pos[1:])) and np.all(np.isnan(vel[1:]))
@@ -67,9 +59,9 @@ def test_codes_and_uninitialised_rows():
     far = np.tile([8.0, 1.5, -3.0], (4, 1))
     far[1:] = math.nan
     for _ in range(CFG.max_consecutive_rejects):
-        assert f.update(far, np.full(4, 5.0))[0] == CODE_GATED
-    assert f.update(far, np.full(4, 5.0))[0] == CODE_REINIT
-    assert f.update(far, np.full(4, 5.0))[0] == CODE_OK
+        assert f.update(far, np.full(4, 5.0))[0] == est.CODE_GATED
+    assert f.update(far, np.full(4, 5.0))[0] == est.CODE_REINIT
+    assert f.update(far, np.full(4, 5.0))[0] == est.CODE_OK
     with pytest.raises(ValueError, match="range_m"):
         f.update(far, np.full(4, -1.0))
 
