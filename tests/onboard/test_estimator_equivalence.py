@@ -81,14 +81,11 @@ def _check_state(batched, singles, rng: np.random.Generator, k: int,
     _close([r[1] for r in rel], brv[live], "relative_prediction vel", k)
 
 
-@pytest.mark.parametrize("dims", [2, 3])
-def test_batched_cv_equals_filterpy_cv(dims: int) -> None:
-    rng = np.random.default_rng(11 + dims)
-    cfg = TrackerConfig(dims=dims, max_consecutive_rejects=2, accel_noise_m_s2=0.5)
-    batched = BatchedTracker(N, cfg)
-    singles = [CVTracker(cfg) for _ in range(N)]
-    centre = rng.normal(size=(N, 3)) * 4.0
-    vel = rng.normal(size=(N, 3)) * 0.5
+def _run_side_by_side(batched, singles, rng: np.random.Generator, truth, drone: np.ndarray,
+                      fixed_drone: bool, tweak=None) -> set[int]:
+    """1000 randomised steps of the batched form and its filterpy filters, fed the same frames
+    (``truth(t)`` the centres, ``tweak(z)`` may edit a frame), compared after every update;
+    now and then one filter restarts, as the env does at an episode's end. -> the codes seen."""
     seen: set[int] = set()
     t = 0.0
     for k in range(1000):
@@ -97,20 +94,39 @@ def test_batched_cv_equals_filterpy_cv(dims: int) -> None:
         batched.predict(dt)
         for s in singles:
             s.predict(dt)
-        jump = rng.uniform(size=N) < 0.01  # the gate really moved: gated, then re-initialised
-        centre[jump] += rng.normal(0.0, 5.0, (int(jump.sum()), 3))
-        z, r = _frame(rng, centre + t * vel, np.zeros(3))
-        if dims == 2:
-            z[:, 2] = 0.0 if rng.uniform() < 0.5 else z[:, 2]  # extra columns are ignored
+        z, r = _frame(rng, truth(t), drone)
+        if tweak is not None:
+            tweak(z)
         codes = batched.update(z, r)
         got = [s.update(z[i], r[i]) for i, s in enumerate(singles)]
         seen.update(got)
         _check_status(batched, singles, codes, got, k)
-        _check_state(batched, singles, rng, k)
-        if rng.uniform() < 0.01:  # restart one filter, as the env does at an episode's end
+        _check_state(batched, singles, rng, k, drone if fixed_drone else None)
+        if rng.uniform() < 0.01:
             i = int(rng.integers(N))
             batched.reset(np.arange(N) == i)
             singles[i].reset()
+    return seen
+
+
+@pytest.mark.parametrize("dims", [2, 3])
+def test_batched_cv_equals_filterpy_cv(dims: int) -> None:
+    rng = np.random.default_rng(11 + dims)
+    cfg = TrackerConfig(dims=dims, max_consecutive_rejects=2, accel_noise_m_s2=0.5)
+    centre = rng.normal(size=(N, 3)) * 4.0
+    vel = rng.normal(size=(N, 3)) * 0.5
+
+    def truth(t: float) -> np.ndarray:
+        jump = rng.uniform(size=N) < 0.01  # the gate really moved: gated, then re-initialised
+        centre[jump] += rng.normal(0.0, 5.0, (int(jump.sum()), 3))
+        return centre + t * vel
+
+    def tweak(z: np.ndarray) -> None:
+        if dims == 2:
+            z[:, 2] = 0.0 if rng.uniform() < 0.5 else z[:, 2]  # extra columns are ignored
+
+    seen = _run_side_by_side(BatchedTracker(N, cfg), [CVTracker(cfg) for _ in range(N)], rng,
+                             truth, np.zeros(3), fixed_drone=False, tweak=tweak)
     assert {CODE_NAMES[c] for c in seen} == set(CODE_NAMES)
 
 
@@ -131,28 +147,15 @@ def test_batched_pendulum_ekf_equals_filterpy_ekf() -> None:
     rods = rng.uniform(1.2, 1.8, N)
     amp = rng.uniform(0.1, 0.45, N)
     w = rng.uniform(0.5, 0.9, N)
-    batched = BatchedPendulumEKF(pivots, cfg, ekf_cfg)
-    singles = [PendulumEKF(pivots[i], cfg, ekf_cfg) for i in range(N)]
-    drone = np.array([0.0, 0.0, -2.5])
-    seen: set[int] = set()
-    t = 0.0
-    for k in range(1000):
-        dt = _step_dt(rng)
-        t += dt
-        batched.predict(dt)
-        for s in singles:
-            s.predict(dt)
+
+    def truth(t: float) -> np.ndarray:
         jump = rng.uniform(size=N) < 0.01  # the swing changed: gated, then re-initialised
         amp[jump] = rng.uniform(0.1, 0.45, int(jump.sum()))
         w[jump] = rng.uniform(0.5, 0.9, int(jump.sum()))
-        z, r = _frame(rng, _swing(pivots, rods, amp, w, t), drone)
-        codes = batched.update(z, r)
-        got = [s.update(z[i], r[i]) for i, s in enumerate(singles)]
-        seen.update(got)
-        _check_status(batched, singles, codes, got, k)
-        _check_state(batched, singles, rng, k, drone)
-        if rng.uniform() < 0.01:
-            i = int(rng.integers(N))
-            batched.reset(np.arange(N) == i)
-            singles[i].reset()
+        return _swing(pivots, rods, amp, w, t)
+
+    batched = BatchedPendulumEKF(pivots, cfg, ekf_cfg)
+    singles = [PendulumEKF(pivots[i], cfg, ekf_cfg) for i in range(N)]
+    seen = _run_side_by_side(batched, singles, rng, truth, np.array([0.0, 0.0, -2.5]),
+                             fixed_drone=True)
     assert {CODE_NAMES[c] for c in seen} == set(CODE_NAMES)
