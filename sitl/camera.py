@@ -265,14 +265,18 @@ class GateCamera:
             img, [np.round(px).astype(np.int32)], True, self.options.frame_grey, thick, cv2.LINE_AA
         )
 
-    def render_gray(
+    def render(
         self,
         vehicle_pos_m: np.ndarray,
         vehicle_yaw_rad: float,
         gate_centres_m: np.ndarray,
         gate_angles_rad: np.ndarray,
+        grey: bool = False,
     ) -> np.ndarray:
-        """The scene as an (H, W) uint8 grey image: see :meth:`render`."""
+        """The camera image (H, W, 3) uint8 BGR for a vehicle at ``vehicle_pos_m`` (NED) with
+        yaw ``vehicle_yaw_rad`` (roll = pitch = 0), gates at ``gate_centres_m`` (G, 3) NED swung
+        by ``gate_angles_rad`` (G,). ``grey=True``: the (H, W) uint8 grey image the BGR one is
+        made from (the scene is grey; the BGR copy is for callers that want colour images)."""
         centres = np.asarray(gate_centres_m, dtype=np.float64).reshape(-1, 3)
         angles = np.asarray(gate_angles_rad, dtype=np.float64).reshape(-1)
         if centres.shape[0] != len(self.course.gates) or angles.shape[0] != centres.shape[0]:
@@ -315,7 +319,8 @@ class GateCamera:
                 side_px = float(np.max(np.abs(px - np.roll(px, 1, axis=0))))
                 tex = self._texture(gate.markers.dictionary, mid, side_px)
                 self._warp_marker(img, tex, px)
-        return self._degrade(img)
+        img = self._degrade(img)
+        return img if grey else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
 
     def _degrade(self, img: np.ndarray) -> np.ndarray:
         o = self.options
@@ -337,19 +342,6 @@ class GateCamera:
             img = cv2.add(img, noise, dtype=cv2.CV_8U)
         return img
 
-    def render(
-        self,
-        vehicle_pos_m: np.ndarray,
-        vehicle_yaw_rad: float,
-        gate_centres_m: np.ndarray,
-        gate_angles_rad: np.ndarray,
-    ) -> np.ndarray:
-        """The camera image (H, W, 3) uint8 BGR for a vehicle at ``vehicle_pos_m`` (NED) with
-        yaw ``vehicle_yaw_rad`` (roll = pitch = 0), gates at ``gate_centres_m`` (G, 3) NED swung
-        by ``gate_angles_rad`` (G,)."""
-        gray = self.render_gray(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad)
-        return cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
-
     def render_jpeg(
         self,
         vehicle_pos_m: np.ndarray,
@@ -359,8 +351,8 @@ class GateCamera:
     ) -> bytes:
         """:meth:`render`, JPEG-encoded to at most ``MAX_JPEG_BYTES``."""
         # A grey scene encodes to the same picture with a third of the work.
-        gray = self.render_gray(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad)
-        return encode_jpeg(gray, self.options.jpeg_quality)
+        grey = self.render(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad, True)
+        return encode_jpeg(grey, self.options.jpeg_quality)
 
     # --- the pixel-free path --------------------------------------------------------------------
 

@@ -61,7 +61,7 @@ def bench(scale: float, n: int) -> list[tuple[str, np.ndarray]]:
     course = _scaled(load_course(), scale)
     cam = GateCamera(course, CameraOptions(noise_std=2.0))
     poses = _poses(n)
-    grays = [cam.render_gray(*p) for p in poses]
+    grays = [cam.render(*p, grey=True) for p in poses]
     jpegs = [encode_jpeg(g, 80) for g in grays]
     decoded = [decode_jpeg(j) for j in jpegs]
     default = GateDetector(course, DetectorOptions())
@@ -84,7 +84,7 @@ def bench(scale: float, n: int) -> list[tuple[str, np.ndarray]]:
             default._solve_gate(gi, mids, m)
 
     rows = [
-        ("render (grey)", _time(lambda i: cam.render_gray(*poses[i]), n)),
+        ("render (grey)", _time(lambda i: cam.render(*poses[i], grey=True), n)),
         ("render + BGR (render())", _time(lambda i: cam.render(*poses[i]), n)),
         ("JPEG encode q80", _time(lambda i: encode_jpeg(grays[i], 80), n)),
         ("JPEG decode (decode_jpeg)", _time(lambda i: decode_jpeg(jpegs[i]), n)),
