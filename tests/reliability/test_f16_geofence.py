@@ -4,10 +4,10 @@ the soft fence limits the speed towards each face to sqrt(2 a (d - margin)), and
 
 from __future__ import annotations
 
-import math
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from onboard import daemon
@@ -18,16 +18,11 @@ pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::Resou
 
 
 def _fence_ok(pos: list[float], sp: list[float], lo, hi, a: float, margin: float) -> bool:
-    for i in range(3):
-        if sp[i] > 0.0:
-            room = hi[i] - pos[i] - margin
-        elif sp[i] < 0.0:
-            room = pos[i] - lo[i] - margin
-        else:
-            continue
-        if abs(sp[i]) > math.sqrt(2.0 * a * max(room, 0.0)) + 1e-9:
-            return False
-    return True
+    """Every setpoint component at most sqrt(2 a (d - margin)), d the distance to the face it
+    heads for (a zero component heads for none and always passes)."""
+    p, v = np.asarray(pos), np.asarray(sp)
+    room_m = np.where(v > 0.0, np.asarray(hi) - p, p - np.asarray(lo)) - margin
+    return bool(np.all(np.abs(v) <= np.sqrt(2.0 * a * np.maximum(room_m, 0.0)) + 1e-9))
 
 
 def test_F16_geofence(tmp_path: Path, model_paths, caplog) -> None:
