@@ -71,11 +71,8 @@ EXPORTER_VERSION = "kfrl-export/1"
 OPSET = 17
 
 class ParityError(RuntimeError):
-    """torch and onnxruntime disagree; the CLI exits 1 with the numbers."""
-
-    def __init__(self, message: str, report: dict[str, Any]) -> None:
-        super().__init__(message)
-        self.report = report
+    """torch and onnxruntime disagree; the message carries the failed parity report (the CLI
+    prints it and exits 1)."""
 
 
 @dataclass(frozen=True)
@@ -422,7 +419,7 @@ def export(cfg: ExportConfig) -> dict[str, Any]:
     try:
         report = parity_check(module, cfg)
         if not report["ok"]:
-            raise ParityError(f"parity check failed: {json.dumps(report)}", report)
+            raise ParityError(f"parity check failed: {json.dumps(report)}")
     except (ParityError, ExportError):
         # No manifest is written, and no unchecked model is left where the daemon would look.
         with contextlib.suppress(FileNotFoundError):
