@@ -29,25 +29,34 @@ class ThesisRow:
         return "5.1" if self.run.startswith("FSP") else "5.2"
 
 
-def _row(run: str, goal: int, elapsed: float, rps: float, success: float) -> ThesisRow:
-    total = 984 if run.endswith("_PPO") else 1000
-    return ThesisRow(run, total, goal, elapsed, rps, success)
+# Tables 5.1 (FSP) and 5.2 (RSP) as the thesis prints them (episodes: 984 for PPO, else 1000).
+_TABLES = """
+run          goal_reached  avg_elapsed  avg_reward_per_step  success_rate
+FSP_SG_DDPG  432            6.768       0.778                0.432
+FSP_SG_SAC   990            9.223       0.709                0.990
+FSP_SG_PPO   886            0.640       0.795                0.900
+FSP_DG_DDPG  770           10.801       0.997                0.770
+FSP_DG_SAC   944           20.647       0.694                0.944
+FSP_DG_PPO   802            1.986       0.743                0.815
+RSP_SG_DDPG  941            5.475       1.038                0.941
+RSP_SG_SAC   994            9.688       0.752                0.994
+RSP_SG_PPO   822            0.721       0.805                0.835
+RSP_DG_DDPG  414           14.652       0.743                0.414
+RSP_DG_SAC   759           34.967       0.542                0.759
+RSP_DG_PPO   726            2.327       0.746                0.738
+"""
 
 
-THESIS_ROWS: tuple[ThesisRow, ...] = (
-    _row("FSP_SG_DDPG", 432, 6.768, 0.778, 0.432),
-    _row("FSP_SG_SAC", 990, 9.223, 0.709, 0.990),
-    _row("FSP_SG_PPO", 886, 0.640, 0.795, 0.900),
-    _row("FSP_DG_DDPG", 770, 10.801, 0.997, 0.770),
-    _row("FSP_DG_SAC", 944, 20.647, 0.694, 0.944),
-    _row("FSP_DG_PPO", 802, 1.986, 0.743, 0.815),
-    _row("RSP_SG_DDPG", 941, 5.475, 1.038, 0.941),
-    _row("RSP_SG_SAC", 994, 9.688, 0.752, 0.994),
-    _row("RSP_SG_PPO", 822, 0.721, 0.805, 0.835),
-    _row("RSP_DG_DDPG", 414, 14.652, 0.743, 0.414),
-    _row("RSP_DG_SAC", 759, 34.967, 0.542, 0.759),
-    _row("RSP_DG_PPO", 726, 2.327, 0.746, 0.738),
-)
+def _parse(text: str) -> tuple[ThesisRow, ...]:
+    lines = [ln.split() for ln in text.strip().splitlines()[1:]]
+    return tuple(
+        ThesisRow(run, 984 if run.endswith("_PPO") else 1000, int(goal), float(elapsed),
+                  float(rps), float(success))
+        for run, goal, elapsed, rps, success in lines
+    )
+
+
+THESIS_ROWS: tuple[ThesisRow, ...] = _parse(_TABLES)
 
 BY_RUN: dict[str, ThesisRow] = {r.run: r for r in THESIS_ROWS}
 
