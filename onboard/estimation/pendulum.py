@@ -330,7 +330,8 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         inv_det = 1.0 / (s00 * s11 - s01 * s01)
         i00, i01, i11 = s11 * inv_det, -s01 * inv_det, s00 * inv_det
         m2 = i00 * y0 * y0 + 2.0 * i01 * y0 * y1 + i11 * y1 * y1
-        masks = ok, _, reinit = self._gate(live, m2, self.gate)
+        masks = self._gate(live, m2, self.gate)
+        ok, _, reinit = masks
         if ok.any():
             self._kalman_step(ok, (hp0, hp1), (i00, i01, i11), (y0, y1), (sn, cs, lc, ls), r_var)
         if reinit.any():
