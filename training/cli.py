@@ -19,7 +19,7 @@ import sys
 import textwrap
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -118,18 +118,24 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def _guarded(prog: str, error: type[Exception], call: Callable[[], Any]) -> tuple[int, Any]:
+    """(0, result) or, on the command's own input error, its message and (2, None)."""
+    try:
+        return 0, call()
+    except error as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2, None
+
+
 def eval_main(argv: Sequence[str] | None = None) -> int:
     from training.evaluate import EvalConfig, EvalError, run_eval
 
     _setup_logging()
     cfg = parse_into(EvalConfig, argv, "kfrl-eval", positional=("source",))
-    try:
-        result = run_eval(cfg)
-    except EvalError as e:
-        print(f"kfrl-eval: {e}", file=sys.stderr)
-        return 2
-    print(result["markdown"])
-    return 0
+    code, result = _guarded("kfrl-eval", EvalError, lambda: run_eval(cfg))
+    if code == 0:
+        print(result["markdown"])
+    return code
 
 
 def report_main(argv: Sequence[str] | None = None) -> int:
@@ -137,14 +143,11 @@ def report_main(argv: Sequence[str] | None = None) -> int:
 
     _setup_logging()
     cfg = parse_into(ReportConfig, argv, "kfrl-report", positional=("run_dirs",))
-    try:
-        out = make_report(cfg)
-    except ReportError as e:
-        print(f"kfrl-report: {e}", file=sys.stderr)
-        return 2
-    print(out["markdown"])
-    print("wrote: " + ", ".join(str(Path(p)) for p in out["files"]))
-    return 0
+    code, out = _guarded("kfrl-report", ReportError, lambda: make_report(cfg))
+    if code == 0:
+        print(out["markdown"])
+        print("wrote: " + ", ".join(str(Path(p)) for p in out["files"]))
+    return code
 
 
 def sweep_main(argv: Sequence[str] | None = None) -> int:
@@ -152,11 +155,9 @@ def sweep_main(argv: Sequence[str] | None = None) -> int:
 
     _setup_logging(verbose=True)
     cfg = parse_into(SweepConfig, argv, "kfrl-sweep")
-    try:
-        summary = run_sweep(cfg)
-    except SweepError as e:
-        print(f"kfrl-sweep: {e}", file=sys.stderr)
-        return 2
+    code, summary = _guarded("kfrl-sweep", SweepError, lambda: run_sweep(cfg))
+    if code != 0:
+        return code
     print(json.dumps(summary, indent=2))
     return 0 if not summary["failed"] else 1
 
