@@ -1,0 +1,282 @@
+"""VecPPO: PPO over hundreds of ``GatesVecEnv`` copies with a lean, CleanRL-style training loop.
+
+``VecPPO`` *is* an SB3 ``PPO`` (same constructor, same ``ActorCriticPolicy``, same checkpoint):
+only ``learn`` is replaced. So ``model.save`` writes an ordinary PPO ``model.zip`` that
+``PPO.load``, ``kfrl-eval`` and ``kfrl-export`` read unchanged, and SB3's callbacks (episode
+logger, checkpoints, progress bar) and TensorBoard logger run as they do for SB3's PPO.
+
+Why a new loop: SB3's ``collect_rollouts`` and ``train`` pay per-step Python overhead (buffer
+dicts, numpy <-> torch per call, 64-sample minibatches) that dominates at 20 Hz control and a
+64x64 network. Here one rollout is ``n_steps`` batched steps of all copies into preallocated
+tensors, GAE is vectorised over copies, and the update uses few large minibatches.
+
+Training-side choices (the task itself is unchanged; see docs/training.md, "Why from-scratch RL
+learned nothing"):
+
+* ``reward_scale`` multiplies the rewards the learner sees (not the logged scores): with the
+  +-30 terminals next to ~0.15 m/step progress, unscaled returns make the value loss dominate
+  the shared gradient.
+* Time-limit truncations bootstrap with the value of ``terminal_observation`` (a truncated
+  episode did not end), as SB3 does.
+* ``DirectionFeatures`` (optional, via ``policy_kwargs``) feeds the network the observation's
+  position part as a unit vector and a log distance beside the raw observation. It is a fixed
+  function of the contract observation inside the network, so the exported actor still sees
+  only the contract observation.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+#: The fast trainer's defaults (SB3 PPO keyword names, plus ``reward_scale``). Chosen by the
+#: runs in docs/training.md; ``--hparam`` overrides win.
+DEFAULT_HPARAMS: dict[str, Any] = {
+    "n_steps": 32,
+    "batch_size": 2048,
+    "n_epochs": 4,
+    "learning_rate": 1e-3,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "reward_scale": 0.1,
+    "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0},
+}
+#: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower.
+DEFAULT_N_ENVS = 256
+
+
+class DirectionFeatures(BaseFeaturesExtractor):
+    """[obs, p / |p|, log(|p| * POS_SCALE_M)] with p the observation's position part (the first
+    ``n_pos`` components). Near a gate the raw position is ~0.01 of the clipping scale, where an
+    MLP's output barely changes; the unit vector keeps the aiming signal at full scale."""
+
+    def __init__(self, observation_space: spaces.Box, n_pos: int = 3) -> None:
+        n_obs = int(observation_space.shape[0])
+        super().__init__(observation_space, features_dim=n_obs + n_pos + 1)
+        self.n_pos = n_pos
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        from onboard.contract import POS_SCALE_M
+
+        p = obs[:, : self.n_pos]
+        dist = th.sqrt((p * p).sum(dim=1, keepdim=True) + 1e-8)
+        return th.cat([obs, p / dist, th.log(dist * POS_SCALE_M + 1e-3)], dim=1)
+
+
+class UnitDirection(nn.Module):
+    """Projects the actor's mean onto the unit sphere (continuous actions)."""
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return x / th.sqrt((x * x).sum(dim=-1, keepdim=True) + 1e-6)
+
+
+class DirectionPolicy(ActorCriticPolicy):
+    """``ActorCriticPolicy`` whose Gaussian mean is a unit vector. The contract commands only the
+    action's *direction*, so a mean of norm 0.1 (a fresh network) under noise of std 0.4 flies a
+    nearly random direction; on the unit sphere the same std is a +-20 deg cone. The projection
+    sits inside ``action_net``, so the exported actor emits the same unit vector."""
+
+    def _build(self, lr_schedule: Any) -> None:
+        super()._build(lr_schedule)
+        if isinstance(self.action_space, spaces.Box):
+            self.action_net = nn.Sequential(self.action_net, UnitDirection())
+            self.optimizer = self.optimizer_class(
+                self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+            )
+
+
+class VecPPO(PPO):
+    """SB3 PPO with a batched rollout/update loop (``learn``); everything else is PPO's."""
+
+    def __init__(self, *args: Any, reward_scale: float = 1.0, **kwargs: Any) -> None:
+        if not (np.isfinite(reward_scale) and reward_scale > 0.0):
+            raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
+        self.reward_scale = float(reward_scale)
+        super().__init__(*args, **kwargs)
+
+    def learn(  # type: ignore[override]
+        self,
+        total_timesteps: int,
+        callback: Any = None,
+        log_interval: int = 1,
+        tb_log_name: str = "VecPPO",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> VecPPO:
+        total, cb = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        cb.on_training_start(locals(), globals())
+        buf = _Buffers(self.n_steps, self.env.num_envs, self.observation_space, self.action_space)
+        t0, iteration = time.perf_counter(), 0
+        while self.num_timesteps < total:
+            if not self._rollout(buf, cb):
+                break
+            iteration += 1
+            self._update_current_progress_remaining(self.num_timesteps, total)
+            stats = self._update(buf)
+            if log_interval and iteration % log_interval == 0:
+                self._log(stats, t0)
+        cb.on_training_end()
+        return self
+
+    # ------------------------------------------------------------------------------------------
+
+    def _rollout(self, buf: _Buffers, cb: Any) -> bool:
+        """``n_steps`` steps of every copy into ``buf``; False when a callback stops training."""
+        env, policy = self.env, self.policy
+        policy.set_training_mode(False)
+        obs = self._last_obs
+        n_envs = env.num_envs
+        for t in range(self.n_steps):
+            obs_t = th.as_tensor(obs, dtype=th.float32)
+            with th.no_grad():
+                actions, values, logp = policy(obs_t)
+            new_obs, rewards, dones, infos = env.step(actions.numpy())
+            self.num_timesteps += n_envs
+            cb.update_locals({"rewards": rewards, "dones": dones, "infos": infos,
+                              "n_envs": n_envs})
+            if not cb.on_step():
+                return False
+            r = th.as_tensor(rewards, dtype=th.float32) * self.reward_scale
+            r += self._bootstrap_truncated(dones, infos)
+            buf.store(t, obs_t, actions, r, self._last_episode_starts, values.flatten(), logp)
+            obs = new_obs
+            self._last_episode_starts = dones
+        self._last_obs = obs
+        with th.no_grad():
+            last_v = policy.predict_values(th.as_tensor(obs, dtype=th.float32)).flatten()
+        buf.finish(last_v, th.as_tensor(dones, dtype=th.float32), self.gamma, self.gae_lambda)
+        return True
+
+    def _bootstrap_truncated(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> th.Tensor:
+        """gamma * V(terminal obs) for copies cut by the time limit (scaled reward units)."""
+        extra = th.zeros(len(dones))
+        rows = [i for i in np.flatnonzero(dones) if infos[i].get("TimeLimit.truncated", False)]
+        if rows:
+            term = np.stack([infos[i]["terminal_observation"] for i in rows])
+            with th.no_grad():
+                v = self.policy.predict_values(th.as_tensor(term, dtype=th.float32)).flatten()
+            extra[rows] = self.gamma * v
+        return extra
+
+    def _update(self, buf: _Buffers) -> dict[str, float]:
+        """PPO's clipped surrogate over ``n_epochs`` passes of shuffled ``batch_size`` batches."""
+        policy = self.policy
+        policy.set_training_mode(True)
+        self._update_learning_rate(policy.optimizer)
+        clip = float(self.clip_range(self._current_progress_remaining))
+        data = buf.flat()
+        n = data["obs"].shape[0]
+        stats: dict[str, list[float]] = {"pg": [], "vf": [], "ent": [], "kl": [], "clip": []}
+        for _ in range(self.n_epochs):
+            perm = th.randperm(n)
+            for start in range(0, n, self.batch_size):
+                idx = perm[start : start + self.batch_size]
+                s = self._minibatch_step({k: v[idx] for k, v in data.items()}, clip)
+                for k, v in s.items():
+                    stats[k].append(v)
+            if self.target_kl is not None and np.mean(stats["kl"][-1:]) > 1.5 * self.target_kl:
+                break
+        self._n_updates += self.n_epochs
+        return {k: float(np.mean(v)) for k, v in stats.items()}
+
+    def _minibatch_step(self, mb: dict[str, th.Tensor], clip: float) -> dict[str, float]:
+        values, logp, entropy = self.policy.evaluate_actions(mb["obs"], mb["actions"])
+        adv = mb["advantages"]
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        log_ratio = logp - mb["logp"]
+        ratio = log_ratio.exp()
+        pg_loss = -th.min(adv * ratio, adv * th.clamp(ratio, 1 - clip, 1 + clip)).mean()
+        vf_loss = ((values.flatten() - mb["returns"]) ** 2).mean()
+        ent = -logp.mean() if entropy is None else entropy.mean()
+        loss = pg_loss + self.vf_coef * vf_loss - self.ent_coef * ent
+        opt = self.policy.optimizer
+        opt.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        opt.step()
+        with th.no_grad():
+            kl = ((ratio - 1) - log_ratio).mean().item()
+            clipped = ((ratio - 1).abs() > clip).float().mean().item()
+        return {"pg": pg_loss.item(), "vf": vf_loss.item(), "ent": ent.item(), "kl": kl,
+                "clip": clipped}
+
+    def _log(self, stats: dict[str, float], t0: float) -> None:
+        elapsed = max(time.perf_counter() - t0, 1e-9)
+        rec = self.logger.record
+        rec("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))
+        rec("time/total_timesteps", self.num_timesteps)
+        rec("train/policy_loss", stats["pg"])
+        rec("train/value_loss", stats["vf"])
+        rec("train/entropy", stats["ent"])
+        rec("train/approx_kl", stats["kl"])
+        rec("train/clip_fraction", stats["clip"])
+        rec("train/learning_rate", self.policy.optimizer.param_groups[0]["lr"])
+        if hasattr(self.policy, "log_std"):
+            rec("train/std", float(self.policy.log_std.detach().exp().mean()))
+        self.logger.dump(step=self.num_timesteps)
+
+
+class _Buffers:
+    """One rollout as tensors (n_steps, n_envs, ...), and its GAE advantages and returns."""
+
+    def __init__(self, n_steps: int, n_envs: int, obs_space: spaces.Space,
+                 act_space: spaces.Space) -> None:
+        obs_shape = tuple(obs_space.shape or ())
+        act_shape = () if isinstance(act_space, spaces.Discrete) else tuple(act_space.shape or ())
+        act_dtype = th.int64 if isinstance(act_space, spaces.Discrete) else th.float32
+        self.obs = th.zeros((n_steps, n_envs, *obs_shape))
+        self.actions = th.zeros((n_steps, n_envs, *act_shape), dtype=act_dtype)
+        self.rewards = th.zeros((n_steps, n_envs))
+        self.starts = th.zeros((n_steps, n_envs))
+        self.values = th.zeros((n_steps, n_envs))
+        self.logp = th.zeros((n_steps, n_envs))
+        self.advantages = th.zeros((n_steps, n_envs))
+        self.returns = th.zeros((n_steps, n_envs))
+
+    def store(self, t: int, obs: th.Tensor, actions: th.Tensor, rewards: th.Tensor,
+              starts: np.ndarray, values: th.Tensor, logp: th.Tensor) -> None:
+        self.obs[t] = obs
+        self.actions[t] = actions.reshape(self.actions[t].shape)
+        self.rewards[t] = rewards
+        self.starts[t] = th.as_tensor(starts, dtype=th.float32)
+        self.values[t] = values
+        self.logp[t] = logp
+
+    def finish(self, last_values: th.Tensor, last_dones: th.Tensor, gamma: float,
+               lam: float) -> None:
+        """GAE(lambda): ``starts[t]`` marks that obs t began an episode, so step t-1 ended one."""
+        n_steps = self.rewards.shape[0]
+        gae = th.zeros_like(last_values)
+        for t in reversed(range(n_steps)):
+            if t == n_steps - 1:
+                next_v, next_live = last_values, 1.0 - last_dones
+            else:
+                next_v, next_live = self.values[t + 1], 1.0 - self.starts[t + 1]
+            delta = self.rewards[t] + gamma * next_v * next_live - self.values[t]
+            gae = delta + gamma * lam * next_live * gae
+            self.advantages[t] = gae
+        self.returns = self.advantages + self.values
+
+    def flat(self) -> dict[str, th.Tensor]:
+        n = self.rewards.numel()
+        return {
+            "obs": self.obs.reshape(n, *self.obs.shape[2:]),
+            "actions": self.actions.reshape(n, *self.actions.shape[2:]),
+            "logp": self.logp.reshape(n),
+            "advantages": self.advantages.reshape(n),
+            "returns": self.returns.reshape(n),
+        }
