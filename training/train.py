@@ -37,7 +37,7 @@ from onboard.contract import ContractError, Scenario
 
 log = logging.getLogger(__name__)
 
-ALGOS = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
+ALGOS = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per", "vecppo")
 CONTINUOUS_ALGOS = ("ddpg", "td3", "sac")
 DISCRETE_ALGOS = ("dqn", "d3qn", "per")
 OBSERVATIONS = ("kf", "truth", "raw")
@@ -247,6 +247,9 @@ def algo_class(algo: str) -> type:
         return builtin[algo]
     from training import algos
 
+    if algo == "vecppo":  # the fast trainer (issue 11): an SB3 PPO with its own learn()
+        return algos.VecPPO
+
     return {"d3qn": algos.D3QN, "per": algos.PERDQN}[algo]
 
 
@@ -255,6 +258,10 @@ def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int
     """(SB3 kwargs, where they came from). The thesis' kwargs hold live objects (schedules,
     action noise, torch classes): they go to the constructor as they are, and to config.json
     through :func:`_json_safe`."""
+    if algo == "vecppo":
+        from training.algos import vecppo
+
+        return copy.deepcopy(vecppo.DEFAULT_HPARAMS), "training.algos.vecppo.DEFAULT_HPARAMS"
     try:
         mod = importlib.import_module("training.algos.hparams")
         hp = mod.thesis_hparams(algo, dims, total_timesteps=total_timesteps, n_envs=n_envs)
@@ -286,7 +293,7 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
     """Shrink what would overrun a tiny budget (a PPO rollout larger than the whole run, a replay
     buffer larger than every transition the run will ever see)."""
     hp = dict(hp)
-    if algo == "ppo":
+    if algo in ("ppo", "vecppo"):
         n_steps = int(hp.get("n_steps", 2048))
         cap = max(8, budget_steps // n_envs)
         if n_steps > cap:
@@ -484,8 +491,13 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
+    policy: Any = "MlpPolicy"
+    if cfg.algo == "vecppo":  # the fast trainer's actor: a unit-vector mean (vecppo.py)
+        from training.algos.vecppo import DirectionPolicy
+
+        policy = DirectionPolicy
     model = algo_class(cfg.algo)(
-        "MlpPolicy", venv, seed=seed, device="cpu", verbose=cfg.verbose,
+        policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )

@@ -15,6 +15,7 @@ from training.algos.per import (
     importance_weights,
 )
 from training.algos.sum_tree import SumTree
+from training.algos.vecppo import VecPPO
 
 __all__ = [
     "D3QN",
@@ -25,6 +26,7 @@ __all__ = [
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferSamples",
     "SumTree",
+    "VecPPO",
     "algo_class",
     "double_dqn_targets",
     "dueling_aggregate",

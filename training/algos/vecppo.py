@@ -37,26 +37,6 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
-#: The fast trainer's defaults (SB3 PPO keyword names, plus ``reward_scale``). Chosen by the
-#: runs in docs/training.md; ``--hparam`` overrides win.
-DEFAULT_HPARAMS: dict[str, Any] = {
-    "n_steps": 32,
-    "batch_size": 2048,
-    "n_epochs": 4,
-    "learning_rate": 1e-3,
-    "gamma": 0.99,
-    "gae_lambda": 0.95,
-    "clip_range": 0.2,
-    "ent_coef": 0.0,
-    "vf_coef": 0.5,
-    "max_grad_norm": 0.5,
-    "reward_scale": 0.1,
-    "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0},
-}
-#: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower.
-DEFAULT_N_ENVS = 256
-
-
 class DirectionFeatures(BaseFeaturesExtractor):
     """[obs, p / |p|, log(|p| * POS_SCALE_M)] with p the observation's position part (the first
     ``n_pos`` components). Near a gate the raw position is ~0.01 of the clipping scale, where an
@@ -73,6 +53,27 @@ class DirectionFeatures(BaseFeaturesExtractor):
         p = obs[:, : self.n_pos]
         dist = th.sqrt((p * p).sum(dim=1, keepdim=True) + 1e-8)
         return th.cat([obs, p / dist, th.log(dist * POS_SCALE_M + 1e-3)], dim=1)
+
+
+#: The fast trainer's defaults (SB3 PPO keyword names, plus ``reward_scale``). Chosen by the
+#: runs in docs/training.md; ``--hparam`` overrides win.
+DEFAULT_HPARAMS: dict[str, Any] = {
+    "n_steps": 16,
+    "batch_size": 512,
+    "n_epochs": 4,
+    "learning_rate": 1e-3,
+    "gamma": 0.99,
+    "gae_lambda": 0.95,
+    "clip_range": 0.2,
+    "ent_coef": 0.0,
+    "vf_coef": 0.5,
+    "max_grad_norm": 0.5,
+    "reward_scale": 0.1,
+    "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0,
+                      "features_extractor_class": DirectionFeatures},
+}
+#: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower.
+DEFAULT_N_ENVS = 128
 
 
 class UnitDirection(nn.Module):
