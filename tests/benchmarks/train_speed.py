@@ -141,5 +141,62 @@ def main() -> None:
               f"{th.avg_elapsed if th else '-'} |")
 
 
+# --------------------------------------------------------------------------- --from-scratch
+# Issue 11: every algorithm from scratch (no DAgger, no oracle), the fast trainer beside SB3's.
+
+#: From-scratch settings per algorithm: the fast trainer with its defaults
+#: (training/algos/vecppo.py), SB3 PPO and SAC with the thesis' hyperparameters at 16 / 8 envs.
+FROM_SCRATCH_ARGS: dict[str, dict[str, Any]] = {
+    "vecppo": {"n_envs": 128},
+    "ppo": {"n_envs": 16, "net_arch": (64, 64)},
+    "sac": {"n_envs": 8, "net_arch": (64, 64)},
+}
+
+
+def from_scratch(args: argparse.Namespace) -> None:
+    """Env-steps/s, wall time to 95 % and 97 % held-out success and the final held-out success
+    of each algorithm, trained from scratch in this one process, one after the other."""
+    rows = []
+    with tempfile.TemporaryDirectory() as out:
+        for algo in args.algos:
+            print(f"{algo} (from scratch):", flush=True)
+            cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
+                              progress_bar=False, tensorboard=False, seed=(args.seed,),
+                              **FROM_SCRATCH_ARGS[algo])
+            env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
+                          "dynamics": "px4", "randomise": True}
+            t0 = time.perf_counter()
+            cb = StopAtSuccess(args.eval_every, args.eval_episodes, 0.97, env_kwargs, t0)
+            res = train_one(cfg, args.seed, extra_callbacks=[cb])
+            train_s = cb.history[-1][1] if cb.history else res.wall_time_s
+
+            def first(target: float, hist: list[tuple[int, float, float]] = cb.history) -> str:
+                hit = next((h for h in hist if h[2] >= target), None)
+                return f"{hit[1]:.0f} s ({hit[0]} steps)" if hit else "not reached"
+
+            final = cb.history[-1][2] if cb.history else float("nan")
+            rows.append((algo, res.total_timesteps / max(train_s, 1e-9), first(0.95),
+                         first(0.97), final, res.total_timesteps))
+    print()
+    print("| algo | env-steps/s (training only) | wall to 95 % | wall to 97 % | final held-out "
+          "| steps |")
+    print("|---|---|---|---|---|---|")
+    for algo, sps, t95, t97, final, steps in rows:
+        print(f"| {algo} | {sps:.0f} | {t95} | {t97} | {final:.3f} | {steps} |")
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if "--from-scratch" in sys.argv:
+        p = argparse.ArgumentParser(description="from-scratch training speed (issue 11)")
+        p.add_argument("--from-scratch", action="store_true")
+        p.add_argument("--algos", nargs="+", default=["vecppo", "ppo", "sac"],
+                       choices=sorted(FROM_SCRATCH_ARGS))
+        p.add_argument("--budget", type=float, default=3e6)
+        p.add_argument("--eval-every", type=int, default=200_000)
+        p.add_argument("--eval-episodes", type=int, default=200)
+        p.add_argument("--seed", type=int, default=0)
+        from_scratch(p.parse_args())
+    else:
+        main()

@@ -53,6 +53,21 @@ def test_gae_matches_the_textbook_recursion_across_episode_boundaries():
     np.testing.assert_allclose(buf.returns.numpy(), want + values, rtol=1e-5, atol=1e-5)
 
 
+def test_lean_log_prob_matches_sb3_evaluate_actions():
+    from training.algos.vecppo import DEFAULT_HPARAMS, DirectionPolicy, VecPPO
+    from training.envs import GatesVecEnv
+
+    env = GatesVecEnv(num_envs=4, gates="dynamic", start="random")
+    hp = {k: v for k, v in DEFAULT_HPARAMS.items() if k != "n_steps"}
+    model = VecPPO(DirectionPolicy, env, n_steps=8, seed=0, device="cpu", **hp)
+    obs = th.as_tensor(np.random.default_rng(1).uniform(-1, 1, (32, 5)), dtype=th.float32)
+    actions = th.as_tensor(np.random.default_rng(2).normal(size=(32, 3)), dtype=th.float32)
+    got = model._evaluate(obs, actions)
+    want = model.policy.evaluate_actions(obs, actions)
+    for g, w in zip(got, want, strict=True):
+        th.testing.assert_close(g, w, rtol=1e-5, atol=1e-5)
+
+
 def test_vecppo_run_directory_loads_as_ppo_and_evaluates_and_exports(tmp_path):
     argv = ["--algo", "vecppo", "--scenario", "3d-RSP_DG-continuous", "--steps", "8192",
             "--n-envs", "64", "--out", str(tmp_path), "--seed", "1", "--checkpoint-every",

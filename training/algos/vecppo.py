@@ -26,6 +26,7 @@ learned nothing"):
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -60,7 +61,7 @@ class DirectionFeatures(BaseFeaturesExtractor):
 DEFAULT_HPARAMS: dict[str, Any] = {
     "n_steps": 16,
     "batch_size": 512,
-    "n_epochs": 4,
+    "n_epochs": 10,
     "learning_rate": 1e-3,
     "gamma": 0.99,
     "gae_lambda": 0.95,
@@ -89,9 +90,16 @@ class DirectionPolicy(ActorCriticPolicy):
     nearly random direction; on the unit sphere the same std is a +-20 deg cone. The projection
     sits inside ``action_net``, so the exported actor emits the same unit vector."""
 
+    action_init_gain = 1.0
+
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)
         if isinstance(self.action_space, spaces.Box):
+            # SB3 initialises action_net with gain 0.01 (a mean near 0); through the projection
+            # that means gradients ~1/|mean| = 100 at first and a direction that rotates ever
+            # slower as |mean| grows. Gain 1 starts the pre-projection mean near unit norm.
+            if self.ortho_init and isinstance(self.action_net, nn.Linear):
+                nn.init.orthogonal_(self.action_net.weight, gain=self.action_init_gain)
             self.action_net = nn.Sequential(self.action_net, UnitDirection())
             self.optimizer = self.optimizer_class(
                 self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
@@ -101,10 +109,23 @@ class DirectionPolicy(ActorCriticPolicy):
 class VecPPO(PPO):
     """SB3 PPO with a batched rollout/update loop (``learn``); everything else is PPO's."""
 
-    def __init__(self, *args: Any, reward_scale: float = 1.0, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, reward_scale: float = 1.0, lateral_shaping: float = 0.0,
+                 reach_curriculum: tuple[float, float] | list[float] | None = None,
+                 **kwargs: Any) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
+        if not (np.isfinite(lateral_shaping) and lateral_shaping >= 0.0):
+            raise ValueError(f"lateral_shaping: must be a finite number >= 0, got "
+                             f"{lateral_shaping}")
         self.reward_scale = float(reward_scale)
+        self.lateral_shaping = float(lateral_shaping)
+        if reach_curriculum is not None:
+            r0, frac = (float(x) for x in reach_curriculum)
+            if not (r0 > 0.0 and 0.0 < frac <= 1.0):
+                raise ValueError(f"reach_curriculum: (start radius m > 0, fraction in (0, 1]), "
+                                 f"got {reach_curriculum}")
+            reach_curriculum = (r0, frac)
+        self.reach_curriculum = reach_curriculum
         super().__init__(*args, **kwargs)
 
     def learn(  # type: ignore[override]
@@ -127,6 +148,7 @@ class VecPPO(PPO):
                 break
             iteration += 1
             self._update_current_progress_remaining(self.num_timesteps, total)
+            self._set_reach_radius()
             stats = self._update(buf)
             if log_interval and iteration % log_interval == 0:
                 self._log(stats, t0)
@@ -142,6 +164,9 @@ class VecPPO(PPO):
         obs = self._last_obs
         n_envs = env.num_envs
         for t in range(self.n_steps):
+            if self.use_sde and (t == 0 or (self.sde_sample_freq > 0
+                                            and t % self.sde_sample_freq == 0)):
+                policy.reset_noise(n_envs)  # gSDE: a new exploration matrix (SB3's rule)
             obs_t = th.as_tensor(obs, dtype=th.float32)
             with th.no_grad():
                 actions, values, logp = policy(obs_t)
@@ -152,7 +177,7 @@ class VecPPO(PPO):
             if not cb.on_step():
                 return False
             r = th.as_tensor(rewards, dtype=th.float32) * self.reward_scale
-            r += self._bootstrap_truncated(dones, infos)
+            r += self._shaping(obs, new_obs, dones) + self._bootstrap_truncated(dones, infos)
             buf.store(t, obs_t, actions, r, self._last_episode_starts, values.flatten(), logp)
             obs = new_obs
             self._last_episode_starts = dones
@@ -161,6 +186,34 @@ class VecPPO(PPO):
             last_v = policy.predict_values(th.as_tensor(obs, dtype=th.float32)).flatten()
         buf.finish(last_v, th.as_tensor(dones, dtype=th.float32), self.gamma, self.gae_lambda)
         return True
+
+    def _set_reach_radius(self) -> None:
+        """Curriculum over the reach radius: from ``reach_curriculum[0]`` down to the course's
+        radius, linearly over the first ``reach_curriculum[1]`` of the budget, then the course's
+        for good. Training episodes only (held-out evaluation builds its own envs)."""
+        core = getattr(self.env, "core", None)
+        if self.reach_curriculum is None or core is None:
+            return
+        final_m = core.cfg.course.reach_radius_m
+        r0, frac = self.reach_curriculum
+        done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
+        core._reach_m = max(final_m, r0 + (final_m - r0) * done)
+
+    def _shaping(self, obs: np.ndarray, new_obs: np.ndarray, dones: np.ndarray) -> th.Tensor:
+        """Potential-based shaping gamma * phi(s') - phi(s) (Ng et al. 1999: the optimal policy
+        is unchanged), phi = -lateral_shaping x the target's lateral offset in metres, taken
+        from the observation; phi = 0 after an episode's last step."""
+        if self.lateral_shaping == 0.0:
+            return th.zeros(len(dones))
+        from onboard.contract import POS_SCALE_M
+
+        n_dims = self.action_space.shape[0] if isinstance(self.action_space, spaces.Box) else 2
+
+        def phi(o: np.ndarray) -> np.ndarray:
+            return -self.lateral_shaping * POS_SCALE_M * np.linalg.norm(o[:, 1:n_dims], axis=1)
+
+        f = self.gamma * np.where(dones, 0.0, phi(new_obs)) - phi(obs)
+        return th.as_tensor(f * self.reward_scale, dtype=th.float32)
 
     def _bootstrap_truncated(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> th.Tensor:
         """gamma * V(terminal obs) for copies cut by the time limit (scaled reward units)."""
@@ -195,7 +248,7 @@ class VecPPO(PPO):
         return {k: float(np.mean(v)) for k, v in stats.items()}
 
     def _minibatch_step(self, mb: dict[str, th.Tensor], clip: float) -> dict[str, float]:
-        values, logp, entropy = self.policy.evaluate_actions(mb["obs"], mb["actions"])
+        values, logp, entropy = self._evaluate(mb["obs"], mb["actions"])
         adv = mb["advantages"]
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
         log_ratio = logp - mb["logp"]
@@ -214,6 +267,23 @@ class VecPPO(PPO):
             clipped = ((ratio - 1).abs() > clip).float().mean().item()
         return {"pg": pg_loss.item(), "vf": vf_loss.item(), "ent": ent.item(), "kl": kl,
                 "clip": clipped}
+
+    def _evaluate(self, obs: th.Tensor, actions: th.Tensor
+                  ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
+        """``policy.evaluate_actions`` for a diagonal Gaussian, without SB3's distribution
+        objects (a third of the update's time at 512-sample batches); anything else goes
+        through SB3."""
+        p = self.policy
+        if (self.use_sde or not isinstance(self.action_space, spaces.Box)
+                or not p.share_features_extractor):
+            return p.evaluate_actions(obs, actions)
+        latent_pi, latent_vf = p.mlp_extractor(p.extract_features(obs))
+        mean = p.action_net(latent_pi)
+        log_std = p.log_std.expand_as(mean)
+        z = (actions - mean) * th.exp(-log_std)
+        logp = (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(dim=1)
+        return p.value_net(latent_vf), logp, entropy
 
     def _log(self, stats: dict[str, float], t0: float) -> None:
         elapsed = max(time.perf_counter() - t0, 1e-9)
