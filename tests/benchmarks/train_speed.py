@@ -145,11 +145,12 @@ def main() -> None:
 # Issue 11: every algorithm from scratch (no DAgger, no oracle), the fast trainer beside SB3's.
 
 #: From-scratch settings per algorithm: the fast trainer with its defaults
-#: (training/algos/vecppo.py), SB3 PPO and SAC with the thesis' hyperparameters at 16 / 8 envs.
+#: (training/algos/vecppo.py), SB3 PPO and SAC with the thesis' hyperparameters at 16 / 8 envs;
+#: all on the pendulum-EKF observation (the bundled policy's).
 FROM_SCRATCH_ARGS: dict[str, dict[str, Any]] = {
-    "vecppo": {"n_envs": 128},
-    "ppo": {"n_envs": 16, "net_arch": (64, 64)},
-    "sac": {"n_envs": 8, "net_arch": (64, 64)},
+    "vecppo": {"n_envs": 128, "tracker_kind": "pendulum_ekf"},
+    "ppo": {"n_envs": 16, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
+    "sac": {"n_envs": 8, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
 }
 
 
@@ -164,7 +165,7 @@ def from_scratch(args: argparse.Namespace) -> None:
                               progress_bar=False, tensorboard=False, seed=(args.seed,),
                               **FROM_SCRATCH_ARGS[algo])
             env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
-                          "dynamics": "px4", "randomise": True}
+                          "dynamics": "px4", "randomise": True, "tracker_kind": "pendulum_ekf"}
             t0 = time.perf_counter()
             cb = StopAtSuccess(args.eval_every, args.eval_episodes, 0.97, env_kwargs, t0)
             res = train_one(cfg, args.seed, extra_callbacks=[cb])

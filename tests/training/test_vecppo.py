@@ -100,7 +100,7 @@ def test_vecppo_learns_fsp_sg_from_scratch(tmp_path):
     """From scratch (no oracle, no warm start) on 3D FSP_SG with the default PX4-like,
     randomised vehicle: ~0 training success in the first episodes, >= 0.8 on held-out episodes
     after a fixed budget, through model.zip and kfrl-eval."""
-    argv = ["--algo", "vecppo", "--scenario", "3d-FSP_SG-continuous", "--steps", "800000",
+    argv = ["--algo", "vecppo", "--scenario", "3d-FSP_SG-continuous", "--steps", "600000",
             "--n-envs", "128", "--out", str(tmp_path), "--seed", "0", *TINY]
     assert train_main(argv) == 0
     (run_dir,) = list(tmp_path.iterdir())

@@ -70,6 +70,7 @@ DEFAULT_HPARAMS: dict[str, Any] = {
     "vf_coef": 0.5,
     "max_grad_norm": 0.5,
     "reward_scale": 0.1,
+    "progress_weight": 3.0,
     "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0,
                       "features_extractor_class": DirectionFeatures},
 }
@@ -109,16 +110,16 @@ class DirectionPolicy(ActorCriticPolicy):
 class VecPPO(PPO):
     """SB3 PPO with a batched rollout/update loop (``learn``); everything else is PPO's."""
 
-    def __init__(self, *args: Any, reward_scale: float = 1.0, lateral_shaping: float = 0.0,
+    def __init__(self, *args: Any, reward_scale: float = 1.0, progress_weight: float = 0.0,
                  reach_curriculum: tuple[float, float] | list[float] | None = None,
                  **kwargs: Any) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
-        if not (np.isfinite(lateral_shaping) and lateral_shaping >= 0.0):
-            raise ValueError(f"lateral_shaping: must be a finite number >= 0, got "
-                             f"{lateral_shaping}")
+        if not (np.isfinite(progress_weight) and progress_weight >= 0.0):
+            raise ValueError(f"progress_weight: must be a finite number >= 0, got "
+                             f"{progress_weight}")
         self.reward_scale = float(reward_scale)
-        self.lateral_shaping = float(lateral_shaping)
+        self.progress_weight = float(progress_weight)
         if reach_curriculum is not None:
             r0, frac = (float(x) for x in reach_curriculum)
             if not (r0 > 0.0 and 0.0 < frac <= 1.0):
@@ -177,7 +178,8 @@ class VecPPO(PPO):
             if not cb.on_step():
                 return False
             r = th.as_tensor(rewards, dtype=th.float32) * self.reward_scale
-            r += self._shaping(obs, new_obs, dones) + self._bootstrap_truncated(dones, infos)
+            r += self._progress_bonus(rewards, dones, infos)
+            r += self._bootstrap_truncated(dones, infos)
             buf.store(t, obs_t, actions, r, self._last_episode_starts, values.flatten(), logp)
             obs = new_obs
             self._last_episode_starts = dones
@@ -199,21 +201,17 @@ class VecPPO(PPO):
         done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
         core._reach_m = max(final_m, r0 + (final_m - r0) * done)
 
-    def _shaping(self, obs: np.ndarray, new_obs: np.ndarray, dones: np.ndarray) -> th.Tensor:
-        """Potential-based shaping gamma * phi(s') - phi(s) (Ng et al. 1999: the optimal policy
-        is unchanged), phi = -lateral_shaping x the target's lateral offset in metres, taken
-        from the observation; phi = 0 after an episode's last step."""
-        if self.lateral_shaping == 0.0:
-            return th.zeros(len(dones))
-        from onboard.contract import POS_SCALE_M
-
-        n_dims = self.action_space.shape[0] if isinstance(self.action_space, spaces.Box) else 2
-
-        def phi(o: np.ndarray) -> np.ndarray:
-            return -self.lateral_shaping * POS_SCALE_M * np.linalg.norm(o[:, 1:n_dims], axis=1)
-
-        f = self.gamma * np.where(dones, 0.0, phi(new_obs)) - phi(obs)
-        return th.as_tensor(f * self.reward_scale, dtype=th.float32)
+    def _progress_bonus(self, rewards: np.ndarray, dones: np.ndarray,
+                        infos: list[dict[str, Any]]) -> th.Tensor:
+        """``progress_weight`` x the env's progress reward on every step that did not end in a
+        collision or a success (the +-30 steps get nothing extra). The env's progress is
+        ``d_prev - d`` along the gates in order, so this is potential-based shaping with
+        phi = -progress_weight x the distance left along the course (gamma taken as 1)."""
+        bonus = self.progress_weight * rewards.astype(np.float32)
+        for i in np.flatnonzero(dones):
+            if not infos[i].get("TimeLimit.truncated", False):
+                bonus[i] = 0.0
+        return th.as_tensor(bonus) * self.reward_scale
 
     def _bootstrap_truncated(self, dones: np.ndarray, infos: list[dict[str, Any]]) -> th.Tensor:
         """gamma * V(terminal obs) for copies cut by the time limit (scaled reward units)."""
