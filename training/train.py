@@ -491,13 +491,8 @@ def train_one(cfg: TrainConfig, seed: int, extra_callbacks: Sequence[Any] = ()) 
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    policy: Any = "MlpPolicy"
-    if cfg.algo == "vecppo":  # the fast trainer's actor: a unit-vector mean (vecppo.py)
-        from training.algos.vecppo import DirectionPolicy
-
-        policy = DirectionPolicy
     model = algo_class(cfg.algo)(
-        policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
+        "MlpPolicy", venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )

@@ -28,13 +28,13 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import PPO
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
@@ -108,7 +108,10 @@ class DirectionPolicy(ActorCriticPolicy):
 
 
 class VecPPO(PPO):
-    """SB3 PPO with a batched rollout/update loop (``learn``); everything else is PPO's."""
+    """SB3 PPO with a batched rollout/update loop (``learn``); everything else is PPO's.
+    ``"MlpPolicy"`` means ``DirectionPolicy`` here."""
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": DirectionPolicy}
 
     def __init__(self, *args: Any, reward_scale: float = 1.0, progress_weight: float = 0.0,
                  reach_curriculum: tuple[float, float] | list[float] | None = None,
