@@ -71,7 +71,7 @@ DEFAULT_HPARAMS: dict[str, Any] = {
     "max_grad_norm": 0.5,
     "reward_scale": 0.1,
     "progress_weight": 3.0,
-    "policy_kwargs": {"net_arch": [64, 64], "log_std_init": -1.0,
+    "policy_kwargs": {"net_arch": [64, 64], "log_std_init": 0.0,
                       "features_extractor_class": DirectionFeatures},
 }
 #: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower.
@@ -91,7 +91,9 @@ class DirectionPolicy(ActorCriticPolicy):
     nearly random direction; on the unit sphere the same std is a +-20 deg cone. The projection
     sits inside ``action_net``, so the exported actor emits the same unit vector."""
 
-    action_init_gain = 1.0
+    def __init__(self, *args: Any, action_init_gain: float = 1.0, **kwargs: Any) -> None:
+        self.action_init_gain = float(action_init_gain)  # read by _build, inside super().__init__
+        super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Any) -> None:
         super()._build(lr_schedule)
