@@ -18,10 +18,16 @@ learned nothing"):
   the shared gradient.
 * Time-limit truncations bootstrap with the value of ``terminal_observation`` (a truncated
   episode did not end), as SB3 does.
-* ``DirectionFeatures`` (optional, via ``policy_kwargs``) feeds the network the observation's
+* ``DirectionFeatures`` (default, via ``policy_kwargs``) feeds the network the observation's
   position part as a unit vector and a log distance beside the raw observation. It is a fixed
   function of the contract observation inside the network, so the exported actor still sees
   only the contract observation.
+* ``DirectionPolicy`` (what ``"MlpPolicy"`` means here) projects the Gaussian mean onto the
+  unit sphere: the contract commands only the action's direction.
+* ``progress_weight``: potential-based shaping, the env's own progress reward weighted up on
+  non-terminal steps (the +-30 steps unchanged).
+* ``reach_curriculum`` (off by default): a larger reach radius for the *training* envs early on.
+  It sets ``GatesCore._reach_m`` of the training env directly; held-out envs are built fresh.
 """
 
 from __future__ import annotations
