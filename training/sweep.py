@@ -49,8 +49,8 @@ class SweepConfig:
     """per-run budget in environment steps (0: use --episodes)"""
     episodes: int = 1000
     """per-run budget in training episodes (the thesis: 1000)"""
-    n_envs: int = 1
-    """vectorised environment copies per run"""
+    n_envs: int = 0
+    """vectorised environment copies per run (0: each algorithm's default)"""
     observation: str = "kf"
     """kf, truth or raw"""
     out: str = "runs"

@@ -71,8 +71,8 @@ class TrainConfig:
     """budget in environment steps (summed over the vectorised copies)"""
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
-    n_envs: int = 1
-    """number of vectorised environment copies"""
+    n_envs: int = 0
+    """number of vectorised environment copies (0: the algorithm's default, 1; vecppo 128)"""
     observation: str = "kf"
     """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
     dynamics: str = "px4"
@@ -123,6 +123,8 @@ class TrainConfig:
             raise TrainError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         if self.steps < 0 or self.episodes < 0:
             raise TrainError(f"steps/episodes: must be >= 0, got {self.steps}/{self.episodes}")
+        if self.n_envs == 0:  # frozen: the algorithm's default is set once, here
+            object.__setattr__(self, "n_envs", spec(self.algo).n_envs)
         if not 1 <= self.n_envs <= 1024:
             raise TrainError(f"n_envs: must be in [1, 1024], got {self.n_envs}")
         if self.observation not in OBSERVATIONS:
@@ -155,10 +157,11 @@ class TrainConfig:
             raise TrainError(f"actor_warmup_steps: must be >= 0, got {self.actor_warmup_steps}")
         if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0.0):
             raise TrainError(f"bc_weight: must be a finite number >= 0, got {self.bc_weight}")
+        actor_critics = [a for a in CONTINUOUS_ALGOS if not spec(a).on_policy]
         if (self.actor_warmup_steps or self.bc_weight) and (
-                self.algo not in CONTINUOUS_ALGOS or not self.dagger_steps):
+                self.algo not in actor_critics or not self.dagger_steps):
             raise TrainError("actor_warmup_steps/bc_weight: only for "
-                             f"{', '.join(CONTINUOUS_ALGOS)} with --dagger-steps, got algo "
+                             f"{', '.join(actor_critics)} with --dagger-steps, got algo "
                              f"{self.algo!r}, dagger_steps {self.dagger_steps}")
         if not (math.isfinite(self.margin_weight) and self.margin_weight >= 0.0):
             raise TrainError(f"margin_weight: must be a finite number >= 0, got "

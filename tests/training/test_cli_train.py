@@ -112,7 +112,8 @@ def test_help_documents_every_field():
     ({"algo": "dqn", "scenario": "3d-RSP_DG-continuous"}, "algo"),
     ({"algo": "sac", "scenario": "2d-RSP_DG-discrete"}, "algo"),
     ({"algo": "nope"}, "algo"),
-    ({"n_envs": 0}, "n_envs"),
+    ({"n_envs": -1}, "n_envs"),
+    ({"n_envs": 2000}, "n_envs"),
     ({"observation": "pixels"}, "observation"),
     ({"hparam": ("no_equals_sign",)}, "hparam"),
     ({"scenario": "4d-RSP_DG-continuous"}, "scenario"),
@@ -126,3 +127,10 @@ def test_several_seeds_give_one_run_directory_each():
     cfg = TrainConfig(seed=(0, 1), run_id="x")
     assert [cfg.run_id_for(s) for s in cfg.seed] == ["x_s0", "x_s1"]
     assert TrainConfig(seed=(4,)).run_id_for(4) == "3d-RSP_DG-continuous_sac_kf_s4"
+
+
+def test_n_envs_defaults_to_the_algorithms_own() -> None:
+    """No --n-envs: one copy for the SB3 algorithms, 128 for the fast trainer; a given one wins."""
+    assert TrainConfig(algo="sac").n_envs == 1
+    assert TrainConfig(algo="vecppo").n_envs == 128
+    assert TrainConfig(algo="vecppo", n_envs=16).n_envs == 16

@@ -24,6 +24,7 @@ from training.algos.registry import (
     spec,
 )
 from training.algos.sum_tree import SumTree
+from training.algos.vecppo import VecPPO
 
 __all__ = [
     "ALGOS",
@@ -39,6 +40,7 @@ __all__ = [
     "PrioritizedReplayBuffer",
     "PrioritizedReplayBufferSamples",
     "SumTree",
+    "VecPPO",
     "algo_class",
     "double_dqn_targets",
     "dueling_aggregate",

@@ -10,6 +10,7 @@ and sweep (and by nothing else that names algorithms).
 | dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network |
 | d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 |
 | per | ``training.algos.PERDQN`` | discrete | ``q`` | listing 4.3 |
+| vecppo | ``training.algos.VecPPO`` | continuous | ``on_policy`` | ``vecppo.DEFAULT_HPARAMS`` |
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
@@ -26,6 +27,7 @@ whether it is rollout-based, and the constructor's policy argument if not ``"Mlp
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -35,6 +37,9 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from training.algos.dqn_family import D3QN, PERDQN
 from training.algos.hparams import thesis_hparams
+from training.algos.vecppo import DEFAULT_HPARAMS as VECPPO_HPARAMS
+from training.algos.vecppo import DEFAULT_N_ENVS
+from training.algos.vecppo import VecPPO
 
 ActionKind = Literal["continuous", "discrete"]
 ExportHead = Literal["actor", "sac_actor", "on_policy", "q"]
@@ -60,6 +65,8 @@ class AlgoSpec:
     policy: str | type = "MlpPolicy"
     #: other spellings accepted by ``spec`` (kfrl-export's ``--algo perdqn``)
     aliases: tuple[str, ...] = ()
+    #: environment copies when ``kfrl-train --n-envs`` is not given
+    n_envs: int = 1
 
     def __post_init__(self) -> None:
         if not self.actions or any(a not in ("continuous", "discrete") for a in self.actions):
@@ -79,6 +86,10 @@ def _thesis(name: str) -> HparamsFn:
     return hparams
 
 
+def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
+    return copy.deepcopy(VECPPO_HPARAMS)
+
+
 _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg")),
     AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3")),
@@ -88,6 +99,8 @@ _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("d3qn", D3QN, ("discrete",), "q", _thesis("d3qn")),
     AlgoSpec("per", PERDQN, ("discrete",), "q", _thesis("per"),
              aliases=("perdqn", "per_dqn", "per-dqn")),
+    AlgoSpec("vecppo", VecPPO, ("continuous",), "on_policy", _vecppo, on_policy=True,
+             hparams_source="training.algos.vecppo.DEFAULT_HPARAMS", n_envs=DEFAULT_N_ENVS),
 )
 
 ALGO_SPECS: dict[str, AlgoSpec] = {s.name: s for s in _SPECS}
