@@ -55,8 +55,10 @@ def bounded_append(lst: list[float], v: float, limit: int = LATENCY_LIMIT) -> No
 def summary(code: int, c: Counters, *, exit_reason: str,
             gates_passed: Sequence[tuple[int, float]], n_gates: int | None,
             realtime_priority: int, nonfinite_actions: int, watchdog: Watchdog | None,
-            gc: dict[str, Any], flightlog: FlightLog | None) -> dict[str, Any]:
-    """``summary.json``: ``n_gates`` is None when the course never loaded."""
+            gc: dict[str, Any], flightlog: FlightLog | None,
+            px4_boot: tuple[float | None, int] = (None, 0)) -> dict[str, Any]:
+    """``summary.json``: ``n_gates`` is None when the course never loaded; ``px4_boot`` is
+    ``TelemetryCache.px4_boot()`` (the offset is None without ODOMETRY)."""
     tick_lat = {k: percentiles(v) for k, v in
                 (("tick_us", c.tick_us), ("detect_us", c.detect_us), ("send_us", c.send_us),
                  ("interval_ms", c.interval_ms), ("late_ms", c.late_ms))}
@@ -86,4 +88,6 @@ def summary(code: int, c: Counters, *, exit_reason: str,
         "log_failed": bool(flightlog and flightlog.failed),
         "log_flushes": flightlog.flushes if flightlog else 0,
         "log_flush_max_ms": round(flightlog.flush_max_ms, 3) if flightlog else 0.0,
+        # Daemon clock minus PX4's boot time: PX4 time = t - offset (flight.ulg says the same).
+        "px4_boot_offset_s": px4_boot[0], "px4_boot_offset_samples": px4_boot[1],
     }

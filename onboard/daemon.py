@@ -290,6 +290,7 @@ class Daemon:
                  "modes": _feed(v.flight_modes(), self.control.on_mode),
                  "armed": _feed(v.armed_states(), tm.on_armed),
                  "home": _feed(v.home_positions(), lambda _home: tm.on_home()),
+                 "odometry": _feed(v.odometry_stamps(), tm.on_odometry),
                  "connection": _feed(v.connection_states(), tm.on_connection),
                  "camera": self.intake.run(),
                  "control": self.control.run()}
@@ -387,7 +388,7 @@ class Daemon:
         return counters.summary(
             code, self.counters, exit_reason=self.exit_reason, gates_passed=self.gates_passed,
             n_gates=len(s.course.gates) if s is not None else None,
-            realtime_priority=self.realtime_priority,
+            realtime_priority=self.realtime_priority, px4_boot=self.telemetry.px4_boot(),
             nonfinite_actions=s.pipeline.safety.nonfinite_total if s is not None else 0,
             watchdog=self.watchdog, gc=self.gc.summary(), flightlog=self.flightlog)
 

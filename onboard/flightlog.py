@@ -133,9 +133,9 @@ class FlightLog:
             except OSError as e:
                 self._fail(e)
         if not self.failed and self.write_ulog:
-            self._ulog()
+            self._ulog(summary)
 
-    def _ulog(self) -> None:
+    def _ulog(self, summary: dict[str, Any] | None) -> None:
         """``flight.ulg`` from the closed JSON log: after the loop, so no tick waits on it."""
         import struct
 
@@ -143,7 +143,7 @@ class FlightLog:
 
         try:
             header, records = read_log(self.dir)
-            ulog.write(header, records, self.dir / ulog.ULOG_NAME)
+            ulog.write(header, records, self.dir / ulog.ULOG_NAME, summary)
         except (OSError, ValueError, KeyError, TypeError, struct.error) as e:
             # A record the writer cannot encode costs the ULog, never the flight's exit code.
             log.warning("flight log %s: no ULog written: %s", self.dir, e)

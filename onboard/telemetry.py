@@ -2,7 +2,8 @@
 telemetry sample.
 
 The daemon runs one task per MAVSDK stream (``Vehicle.positions``, ``attitudes``,
-``flight_modes``, ``armed_states``, ``home_positions``, ``connection_states``); each task only
+``flight_modes``, ``armed_states``, ``home_positions``, ``odometry_stamps``,
+``connection_states``); each task only
 forwards its samples here, so everything the daemon decides from telemetry can be tested by
 calling these methods with a fake clock.
 
@@ -12,6 +13,12 @@ calling these methods with a fake clock.
   steady rate or on change); the link-loss check ages it (F1).
 - ``connected`` is MAVSDK's heartbeat-based state (3 s): it catches heartbeats lost while
   telemetry still flows (F2).
+- PX4's boot time: ODOMETRY (30 Hz on PX4's API link) is the one MAVSDK stream that hands over
+  the autopilot's own stamp (``time_usec``, boot time). Each sample gives ``daemon clock at
+  receipt - time_usec``, i.e. the offset plus that sample's transport delay (>= 0), so the
+  minimum over the flight is the best estimate of the offset (``px4_boot_offset_s``). The two
+  crystals drift apart by ppm, a few ms over a long flight at most. A PX4 reboot restarts its
+  clock: the offset jumps up and the minimum keeps the first boot's.
 - ``changed`` is set on every sample that moves ``last_telemetry_s``: a step that waits for the
   vehicle (armed, altitude, a mode) waits on it and looks again.
 """
@@ -43,6 +50,8 @@ class TelemetryCache:
         self.home_seen = False
         self.connected = True
         self.last_telemetry_s = -math.inf
+        self.px4_boot_offset_s: float | None = None  # daemon clock minus PX4 boot time
+        self.px4_boot_samples = 0
         self.position_seen = asyncio.Event()
         self.home = asyncio.Event()
         self.changed = asyncio.Event()
@@ -73,6 +82,16 @@ class TelemetryCache:
     def on_home(self) -> None:
         self.home_seen = True
         self.home.set()
+
+    def on_odometry(self, time_usec: int) -> None:
+        offset_s = self._clock() - time_usec * 1e-6
+        if self.px4_boot_offset_s is None or offset_s < self.px4_boot_offset_s:
+            self.px4_boot_offset_s = offset_s
+        self.px4_boot_samples += 1
+
+    def px4_boot(self) -> tuple[float | None, int]:
+        """(offset of the daemon clock to PX4's boot time in s or None, samples it rests on)."""
+        return self.px4_boot_offset_s, self.px4_boot_samples
 
     def on_connection(self, connected: bool) -> None:
         if not connected:

@@ -21,11 +21,13 @@ Format facts that matter:
   ``multi_id`` = gate index.
 
 Time base: ``timestamp`` is the daemon's clock (``time.monotonic``, CLOCK_MONOTONIC) in
-microseconds, the same clock as the JSON log's ``t``. The daemon does not learn PX4's boot time
-(MAVSDK's position stream carries no ``time_boot_ms``), so the offset to PX4's own ``.ulg`` is not
-known here; the info message ``time_base`` says so, and ``kfrl_clock_monotonic_s`` /
-``kfrl_clock_unix_s`` (read together when the log opened) tie the clock to UTC, which PX4's log
-also records (``time_ref_utc`` / GPS time) when it has it.
+microseconds, the same clock as the JSON log's ``t``. PX4's own ``.ulg`` is on PX4's boot time;
+the daemon learns the offset between the two from ODOMETRY's ``time_usec`` (``TelemetryCache``:
+the minimum of receipt time minus stamp), and the summary passed at close carries it. The info
+messages give it as ``kfrl_px4_boot_offset_s`` (double, seconds) with ``kfrl_px4_boot_offset_samples``,
+and ``time_base`` spells the rule out: PX4 time = timestamp - offset. Without ODOMETRY (or
+without a summary) ``time_base`` says the offset is unknown. ``kfrl_clock_monotonic_s`` /
+``kfrl_clock_unix_s`` (read together when the log opened) tie the clock to UTC as well.
 """
 
 from __future__ import annotations
@@ -40,8 +42,12 @@ from typing import Any, BinaryIO
 ULOG_NAME = "flight.ulg"
 MAGIC = b"ULog\x01\x12\x35"
 VERSION = 1
-TIME_BASE = ("daemon CLOCK_MONOTONIC (time.monotonic) in us, the JSON log's t; offset to PX4 boot "
-             "time not known (no time_boot_ms from MAVSDK); kfrl_clock_* ties it to UTC")
+TIME_BASE = "daemon CLOCK_MONOTONIC (time.monotonic) in us, the JSON log's t; "
+TIME_BASE_KNOWN = (TIME_BASE + "PX4 boot time = timestamp - kfrl_px4_boot_offset_s * 1e6 (the least "
+                   "receipt-minus-stamp of kfrl_px4_boot_offset_samples ODOMETRY samples); "
+                   "kfrl_clock_* ties it to UTC")
+TIME_BASE_UNKNOWN = (TIME_BASE + "offset to PX4 boot time not known (no ODOMETRY received); "
+                     "kfrl_clock_* ties it to UTC")
 
 # Topic -> fields after ``uint64_t timestamp``; arrays are sized per flight (see _formats).
 _VEC3 = ["double x_m", "double y_m", "double z_m"]
@@ -179,14 +185,24 @@ def _tick(w: UlogWriter, r: dict[str, Any], last_mode: list[Any]) -> None:
         w.data("kfrl_latency", t, [_f(lat.get(k)) for k in keys])
 
 
-def write(header: dict[str, Any], records: list[dict[str, Any]], path: Path) -> Path:
-    """``records`` (``flightlog.read_log``'s) as ULog at ``path``; returns ``path``."""
+def _time_base(summary: dict[str, Any] | None) -> dict[str, Any]:
+    offset_s = (summary or {}).get("px4_boot_offset_s")
+    if not isinstance(offset_s, int | float):
+        return {"time_base": TIME_BASE_UNKNOWN}
+    return {"time_base": TIME_BASE_KNOWN, "kfrl_px4_boot_offset_s": float(offset_s),
+            "kfrl_px4_boot_offset_samples": int((summary or {}).get("px4_boot_offset_samples", 0))}
+
+
+def write(header: dict[str, Any], records: list[dict[str, Any]], path: Path,
+          summary: dict[str, Any] | None = None) -> Path:
+    """``records`` (``flightlog.read_log``'s) as ULog at ``path``; returns ``path``. ``summary``
+    (``summary.json``'s) gives the offset to PX4's boot time when the daemon learned it."""
     ticks = [r for r in records if r.get("kind") == "tick"]
     timed = [r for r in records if isinstance(r.get("t"), int | float)]
     start_us = _us(min(r["t"] for r in timed)) if timed else 0
     topics, instances = _shapes(ticks)
     clock = header.get("clock") or {}
-    info: dict[str, Any] = {"sys_name": "kfrl-onboard", "time_base": TIME_BASE,
+    info: dict[str, Any] = {"sys_name": "kfrl-onboard", **_time_base(summary),
                             "kfrl_format": str(header.get("format", "")),
                             "kfrl_model_sha256": str(header.get("model_sha256", "")),
                             "kfrl_scenario": str(header.get("scenario", ""))}

@@ -155,6 +155,12 @@ class Vehicle:
         async for h in self.telemetry.subscribe_home():
             yield (h.latitude_deg, h.longitude_deg, h.absolute_altitude_m)
 
+    async def odometry_stamps(self) -> AsyncIterator[int]:
+        """ODOMETRY's ``time_usec``: the autopilot's boot time (PX4's hrt clock), in microseconds."""
+        assert self.telemetry is not None
+        async for o in self.telemetry.subscribe_odometry():
+            yield int(o.time_usec)
+
     async def connection_states(self) -> AsyncIterator[bool]:
         async for c in self._system.is_connected_state():
             yield bool(c)

@@ -92,3 +92,18 @@ def test_attitude_updates_roll_pitch_yaw(yaw: float) -> None:
     tm = TelemetryCache(FakeClock())
     tm.on_attitude(Attitude(0.01, 0.02, yaw))
     assert (tm.roll_rad, tm.pitch_rad, tm.yaw_rad) == (0.01, 0.02, yaw)
+
+
+def test_px4_boot_offset_is_the_least_receipt_minus_stamp() -> None:
+    clock = FakeClock()
+    tm = TelemetryCache(clock)
+    assert tm.px4_boot() == (None, 0)
+    # PX4 booted at daemon time 20.0 s; the samples arrive 8, 2 and 5 ms after their stamps.
+    for stamp_s, delay_s in ((10.0, 0.008), (10.1, 0.002), (10.2, 0.005)):
+        clock.t_s = 20.0 + stamp_s + delay_s
+        tm.on_odometry(round(stamp_s * 1e6))
+    offset_s, n = tm.px4_boot()
+    assert n == 3 and offset_s == pytest.approx(20.002, abs=1e-9)
+    clock.t_s = 40.0  # a PX4 reboot restarts its clock: the offset jumps up, the minimum stays
+    tm.on_odometry(1_000_000)
+    assert tm.px4_boot() == (pytest.approx(20.002, abs=1e-9), 4)
