@@ -17,8 +17,8 @@ calling these methods with a fake clock.
   the autopilot's own stamp (``time_usec``, boot time). Each sample gives ``daemon clock at
   receipt - time_usec``, i.e. the offset plus that sample's transport delay (>= 0), so the
   minimum over the flight is the best estimate of the offset (``px4_boot_offset_s``). The two
-  crystals drift apart by ppm, a few ms over a long flight at most. A PX4 reboot restarts its
-  clock: the offset jumps up and the minimum keeps the first boot's.
+  crystals drift apart by tens of ppm (about 1 ms a minute), which the minimum does not follow.
+  A PX4 reboot restarts its clock: the offset jumps up and the minimum keeps the first boot's.
 - ``changed`` is set on every sample that moves ``last_telemetry_s``: a step that waits for the
   vehicle (armed, altitude, a mode) waits on it and looks again.
 """
