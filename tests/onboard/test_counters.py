@@ -10,7 +10,9 @@ KEYS = ["exit_code", "exit_reason", "gates_passed", "n_gates", "ticks", "setpoin
         "datagrams_unparsed", "detections_nonfinite", "bad_by_reason", "deadline_misses",
         "coasting_ticks", "late_ticks", "realtime_priority", "nonfinite_actions",
         "watchdog_tripped", "watchdog_tripped_at_s", "watchdog_stale_s", "gc", "latency",
-        "log_failed", "log_flushes", "log_flush_max_ms"]
+        "log_failed", "log_flushes", "log_flush_max_ms",
+        # issue 15: the offset to PX4's boot time, appended after the keys that were there
+        "px4_boot_offset_s", "px4_boot_offset_samples"]
 
 
 def _summary(c: Counters, **kw) -> dict:
@@ -32,6 +34,12 @@ def test_a_flight_that_never_loaded() -> None:
     assert (s["watchdog_tripped"], s["watchdog_tripped_at_s"], s["watchdog_stale_s"]) == (
         False, None, 0.0)
     assert (s["log_failed"], s["log_flushes"], s["log_flush_max_ms"]) == (False, 0, 0.0)
+    assert (s["px4_boot_offset_s"], s["px4_boot_offset_samples"]) == (None, 0)
+
+
+def test_the_offset_to_px4s_boot_time_is_reported() -> None:
+    s = _summary(Counters(), px4_boot=(1234.5, 300))
+    assert (s["px4_boot_offset_s"], s["px4_boot_offset_samples"]) == (1234.5, 300)
 
 
 def test_counts_and_the_watchdog_are_reported() -> None:
