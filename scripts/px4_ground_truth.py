@@ -1,0 +1,251 @@
+"""Ground truth for a flight against a real PX4 SITL (SIH): PX4's own position vs the rendered gates.
+
+Used by ``scripts/px4_sitl.sh``; run from the repository root (``python scripts/px4_ground_truth.py``).
+
+    record   --port 14550 --forward 127.0.0.1:P --out trajectory.csv
+    analyse  --trajectory trajectory.csv --camera-ready camera_ready.json --seed S --out gt.json
+    table    gt1.json gt2.json ...
+    config   --out flight.toml --camera-port P      (the daemon's config for this run)
+    ports-free 14540 14550 14580 18570
+
+``record`` owns PX4's GCS port (SIH's GCS link streams LOCAL_POSITION_NED at ~50 Hz to
+127.0.0.1:14550 from 18570, with no GCS needed to start it). Only one process can bind that
+port, and ``kfrl-sitl --camera-only`` needs the same stream to render, so ``record`` forwards
+every datagram unchanged to the renderer's ``--listen`` port and keeps, per LOCAL_POSITION_NED,
+its arrival time on this host's ``time.monotonic()``: the clock the renderer's gates and the
+daemon's camera stamps use. It ignores everything but sysid 1 / compid 1.
+
+``analyse`` rebuilds the renderer's gates exactly (``sitl.world.sample_gates`` with the
+renderer's seed, swing time zero at the renderer's ``t0_monotonic_s`` from its ready file) and
+replays the trajectory through ``sitl.ground_truth.GroundTruth``, the mock's own recorder: a
+gate pass is the crossing of the gate's x plane, interpolated between two samples, compared
+with the gate's true centre at that instant. The course frame is PX4's local NED: SIH boots at
+the origin on the ground, as the course assumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:  # run as a script from anywhere: import this checkout's packages
+    sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+from onboard.course import load_course  # noqa: E402
+from sitl.ground_truth import GroundTruth  # noqa: E402
+from sitl.world import sample_gates  # noqa: E402
+
+AUTOPILOT = (1, 1)  # PX4 SITL instance 0: sysid 1, autopilot compid 1
+FLYING_BELOW_Z_M = -0.3  # NED z above the ground at which the world box starts to count
+TRAJECTORY_FIELDS = ("t_s", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "time_boot_ms")
+
+
+def _loopback(addr: str) -> tuple[str, int]:
+    host, _, port = addr.rpartition(":")
+    if not host.startswith("127."):
+        raise SystemExit(f"refused: {addr} is not a loopback address")
+    return host, int(port)
+
+
+def record(port: int, forward: str, out: Path, stop: threading.Event) -> int:
+    """Bind 127.0.0.1:port, forward each datagram, write LOCAL_POSITION_NED rows to ``out``."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    fwd = _loopback(forward)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", port))
+    rx.settimeout(0.2)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.bind(("127.0.0.1", 0))
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True  # a bad datagram is skipped, never fatal
+    rows = 0
+    with open(out, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRAJECTORY_FIELDS)
+        while not stop.is_set():
+            try:
+                data, _ = rx.recvfrom(65536)
+            except TimeoutError:
+                continue
+            t_s = time.monotonic()  # arrival: the renderer gets the same datagram now
+            tx.sendto(data, fwd)
+            for m in parser.parse_buffer(data) or []:
+                if (m.get_type() == "LOCAL_POSITION_NED"
+                        and (m.get_srcSystem(), m.get_srcComponent()) == AUTOPILOT):
+                    w.writerow((f"{t_s:.6f}", m.x, m.y, m.z, m.vx, m.vy, m.vz, m.time_boot_ms))
+                    rows += 1
+            f.flush()
+    rx.close()
+    tx.close()
+    print(f"recorded {rows} LOCAL_POSITION_NED samples to {out}", flush=True)
+    return 0
+
+
+def load_trajectory(path: Path) -> np.ndarray:
+    """(n, 4) array of t_s, x_m, y_m, z_m."""
+    with open(path, newline="") as f:
+        rows = [(float(r["t_s"]), float(r["x_m"]), float(r["y_m"]), float(r["z_m"]))
+                for r in csv.DictReader(f)]
+    return np.array(rows, dtype=np.float64).reshape(-1, 4)
+
+
+def analyse(trajectory: np.ndarray, t0_s: float, seed: int, course_path: Path | None = None,
+            static_gates: bool = False, omega_rad_s: float | None = None) -> dict[str, Any]:
+    """Gate passes of a trajectory among the gates ``kfrl-sitl --camera-only --seed`` rendered."""
+    course = load_course(course_path)
+    gates = sample_gates(course, np.random.default_rng(seed), 1, dynamic=not static_gates,
+                         omega_rad_s=omega_rad_s)
+    gt = GroundTruth(course, gates, t0_s)
+    for t_s, *pos in trajectory:
+        p = np.array(pos)
+        gt.step(float(t_s), p, flying=bool(p[2] < FLYING_BELOW_Z_M))
+    out = gt.summary({"seed": seed, "samples": len(trajectory),
+                      "clock": "host time.monotonic() at LOCAL_POSITION_NED arrival"})
+    out["gates_result"] = gate_results(out["gate_passes"], len(course.gates))
+    return out
+
+
+def gate_results(passes: list[dict[str, Any]], n_gates: int) -> list[dict[str, Any]]:
+    """Per gate, the first forward crossing: pass (inside the opening) or miss, with the distance."""
+    results = []
+    for gi in range(n_gates):
+        first = next((p for p in passes if p["gate_index"] == gi and p["direction"] > 0), None)
+        if first is None:
+            results.append({"gate": gi + 1, "result": "not reached", "miss_m": None})
+            continue
+        results.append({"gate": gi + 1, "result": "pass" if first["inside_opening"] else "miss",
+                        "miss_m": round(first["miss_m"], 3), "reached": first["reached"],
+                        "t_s": first["t_s"]})
+    return results
+
+
+def table(paths: list[Path]) -> str:
+    lines = ["| flight | seed | daemon exit | gate 1 | miss 1 (m) | gate 2 | miss 2 (m) |",
+             "|---:|---:|---:|---|---:|---|---:|"]
+    misses: list[float] = []
+    both = 0
+    for i, p in enumerate(paths, 1):
+        g = json.loads(p.read_text())
+        r = g["gates_result"]
+        cells = []
+        for gr in r[:2]:
+            cells += [gr["result"], "-" if gr["miss_m"] is None else f"{gr['miss_m']:.3f}"]
+            if gr["miss_m"] is not None:
+                misses.append(gr["miss_m"])
+        both += all(gr["result"] == "pass" for gr in r)
+        lines.append(f"| {i} | {g['seed']} | {g.get('daemon_exit', '?')} | " + " | ".join(cells)
+                     + " |")
+    lines.append("")
+    lines.append(f"both gates passed: {both}/{len(paths)} flights")
+    if misses:
+        m = np.array(misses)
+        lines.append(f"miss distance over {len(m)} crossings: p50 {np.median(m):.3f} m, "
+                     f"max {m.max():.3f} m")
+    return "\n".join(lines)
+
+
+def write_config(out: Path, camera_port: int, log_dir: Path) -> None:
+    """The bundled flight.toml with this run's camera port and log dir (loopback, udpin 14540)."""
+    src = (REPO / "onboard" / "data" / "flight.toml").read_text()
+    lines = []
+    section = ""
+    for line in src.splitlines():
+        s = line.strip()
+        if s.startswith("["):
+            section = s
+        if section == "[camera]" and s.startswith("port ="):
+            line = f"port = {camera_port}"
+        elif section == "[log]" and s.startswith("dir ="):
+            line = f"dir = {json.dumps(str(log_dir))}"
+        elif section == "[model]" and s.startswith(("path =", "params_file =")):
+            # "" means the bundled file relative to the package; this copy lives elsewhere.
+            key = s.split("=")[0].strip()
+            target = ("onboard/data/policy.onnx" if key == "path"
+                      else "firmware_params/kfrl.params")
+            line = f"{key} = {json.dumps(str(REPO / target))}"
+        lines.append(line)
+    out.write_text("\n".join(lines) + "\n")
+
+
+def ports_free(ports: list[int]) -> int:
+    busy = []
+    for port in ports:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                busy.append(port)
+    if busy:
+        print(f"UDP ports in use on 127.0.0.1: {busy} (another PX4 SITL or GCS running?)",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("record")
+    r.add_argument("--port", type=int, default=14550)
+    r.add_argument("--forward", required=True, help="127.0.0.1:PORT of the renderer's --listen")
+    r.add_argument("--out", type=Path, required=True)
+    a = sub.add_parser("analyse")
+    a.add_argument("--trajectory", type=Path, required=True)
+    a.add_argument("--camera-ready", type=Path, required=True)
+    a.add_argument("--seed", type=int, required=True)
+    a.add_argument("--course", type=Path, default=None)
+    a.add_argument("--daemon-exit", type=int, default=None)
+    a.add_argument("--out", type=Path, required=True)
+    t = sub.add_parser("table")
+    t.add_argument("files", type=Path, nargs="+")
+    c = sub.add_parser("config")
+    c.add_argument("--out", type=Path, required=True)
+    c.add_argument("--camera-port", type=int, required=True)
+    c.add_argument("--log-dir", type=Path, required=True)
+    f = sub.add_parser("ports-free")
+    f.add_argument("ports", type=int, nargs="+")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = _parser().parse_args(argv)
+    if a.cmd == "record":
+        stop = threading.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        return record(a.port, a.forward, a.out, stop)
+    if a.cmd == "analyse":
+        t0_s = float(json.loads(a.camera_ready.read_text())["t0_monotonic_s"])
+        out = analyse(load_trajectory(a.trajectory), t0_s, a.seed, a.course)
+        out["daemon_exit"] = a.daemon_exit
+        tmp = a.out.with_suffix(".tmp")
+        tmp.write_text(json.dumps(out, indent=2, default=str))
+        os.replace(tmp, a.out)
+        print(" ".join(f"gate {g['gate']}: {g['result']} "
+                       f"{'' if g['miss_m'] is None else g['miss_m']}" for g in out["gates_result"]))
+        return 0
+    if a.cmd == "table":
+        print(table(a.files))
+        return 0
+    if a.cmd == "config":
+        write_config(a.out, a.camera_port, a.log_dir)
+        return 0
+    return ports_free(a.ports)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
