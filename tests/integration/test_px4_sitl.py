@@ -169,7 +169,7 @@ def test_record_forwards_and_keeps_only_the_autopilots_position(tmp_path: Path) 
         assert got[0] == msgs[0] and got[1:] == msgs[1:]
     finally:
         proc.send_signal(signal.SIGTERM)
-        stdout, stderr = proc.communicate(timeout=10)
+        _, stderr = proc.communicate(timeout=10)
         fwd.close()
     assert proc.returncode == 0, stderr
     rows = list(csv.DictReader(out.open()))
