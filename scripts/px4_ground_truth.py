@@ -115,7 +115,19 @@ def analyse(trajectory: np.ndarray, t0_s: float, seed: int, course_path: Path | 
     out = gt.summary({"seed": seed, "samples": len(trajectory),
                       "clock": "host time.monotonic() at LOCAL_POSITION_NED arrival"})
     out["gates_result"] = gate_results(out["gate_passes"], len(course.gates))
+    out["world_box_excess_m"] = round(world_box_excess_m(trajectory, course), 3)
     return out
+
+
+def world_box_excess_m(trajectory: np.ndarray, course: Any) -> float:
+    """How far the vehicle got outside the course's world box while flying (0 = never left)."""
+    pos = trajectory[:, 1:4]
+    pos = pos[pos[:, 2] < FLYING_BELOW_Z_M]
+    if len(pos) == 0:
+        return 0.0
+    lo, hi = np.asarray(course.world.min_m), np.asarray(course.world.max_m)
+    outside = np.maximum(lo - pos, 0.0) + np.maximum(pos - hi, 0.0)
+    return float(np.linalg.norm(outside, axis=1).max())
 
 
 def gate_results(passes: list[dict[str, Any]], n_gates: int) -> list[dict[str, Any]]:
@@ -133,8 +145,9 @@ def gate_results(passes: list[dict[str, Any]], n_gates: int) -> list[dict[str, A
 
 
 def table(paths: list[Path]) -> str:
-    lines = ["| flight | seed | daemon exit | gate 1 | miss 1 (m) | gate 2 | miss 2 (m) |",
-             "|---:|---:|---:|---|---:|---|---:|"]
+    lines = ["| flight | seed | daemon exit | gate 1 | miss 1 (m) | gate 2 | miss 2 (m) "
+             "| outside world box (m) |",
+             "|---:|---:|---:|---|---:|---|---:|---:|"]
     misses: list[float] = []
     both = 0
     for i, p in enumerate(paths, 1):
@@ -147,7 +160,7 @@ def table(paths: list[Path]) -> str:
                 misses.append(gr["miss_m"])
         both += all(gr["result"] == "pass" for gr in r)
         lines.append(f"| {i} | {g['seed']} | {g.get('daemon_exit', '?')} | " + " | ".join(cells)
-                     + " |")
+                     + f" | {g.get('world_box_excess_m', 0.0):.2f} |")
     lines.append("")
     lines.append(f"both gates passed: {both}/{len(paths)} flights")
     if misses:

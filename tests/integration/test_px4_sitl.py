@@ -115,6 +115,14 @@ def test_analyse_reports_a_gate_never_crossed() -> None:
     assert g2 == {"gate": 2, "result": "not reached", "miss_m": None}
 
 
+def test_analyse_measures_how_far_the_vehicle_left_the_world_box() -> None:
+    inside, _ = _line_through(seed=1, t0_s=100.0, offset2_m=(0.0, 0.0), x_end_m=19.9)
+    beyond, _ = _line_through(seed=1, t0_s=100.0, offset2_m=(0.0, 0.0), x_end_m=21.5)
+    assert px4_ground_truth.analyse(inside, 100.0, 1)["world_box_excess_m"] == 0.0
+    # the course's world box ends at x = 20 m; the last sample is within a step of 21.5 m
+    assert 1.4 < px4_ground_truth.analyse(beyond, 100.0, 1)["world_box_excess_m"] <= 1.5
+
+
 def test_analyse_cli_and_table(tmp_path: Path) -> None:
     traj, _ = _line_through(seed=2, t0_s=50.0, offset2_m=(0.0, 1.2), x_end_m=20.0)
     csv_path = tmp_path / "trajectory.csv"
@@ -132,7 +140,7 @@ def test_analyse_cli_and_table(tmp_path: Path) -> None:
     t = subprocess.run([sys.executable, str(GT), "table", str(tmp_path / "gt.json")],
                        capture_output=True, text=True, timeout=60)
     assert t.returncode == 0, t.stderr
-    assert "| 1 | 2 | 0 | pass | 0.000 | miss | 1.200 |" in t.stdout
+    assert "| 1 | 2 | 0 | pass | 0.000 | miss | 1.200 | 0.00 |" in t.stdout
     assert "both gates passed: 0/1" in t.stdout
 
 
