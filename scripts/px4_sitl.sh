@@ -119,10 +119,15 @@ fly_once() { # fly_once N: one flight in $OUT/flight_NN; sets DAEMON_EXIT
     return 1
   }
 
-  DAEMON_EXIT=0
+  # In the background and waited for: a TERM/INT to this script runs its trap at once (bash
+  # defers traps while a foreground child runs), and stop_all TERMs the daemon (-> Hold).
   (cd "$REPO" && exec timeout -s INT -k 10 "$FLIGHT_S" \
     "$PY" -m onboard.cli --config "$run/flight.toml" --log-dir "$run/flight") \
-    >"$run/daemon.log" 2>&1 || DAEMON_EXIT=$?
+    >"$run/daemon.log" 2>&1 &
+  local daemon=$!
+  PIDS+=($daemon)
+  DAEMON_EXIT=0
+  wait "$daemon" || DAEMON_EXIT=$?
   sleep 1 # the last LOCAL_POSITION_NED samples past the last gate
   stop_all
   "${GT[@]}" analyse --trajectory "$run/trajectory.csv" --camera-ready "$run/camera_ready.json" \
