@@ -107,13 +107,37 @@ def test_F17_watchdog_ignores_wall_clock(monkeypatch) -> None:
     assert 0.05 <= trip_delay_s <= 0.05 + 0.04
 
 
+#: Where onboard/ may read the wall clock: recorded, never compared with anything.
+WALL_CLOCK_RECORDED = {("flightlog.py", "__init__"): "the log header's UTC tie-in (clock.unix_s)"}
+
+
+def _wall_clock_reads(tree: ast.AST) -> list[tuple[str, int, str]]:
+    """(enclosing function, line, "time.time") for every wall-clock read in a module."""
+    found = []
+
+    def visit(node: ast.AST, func: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            name = child.name if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef) else func
+            if (isinstance(child, ast.Attribute) and isinstance(child.value, ast.Name)
+                    and child.value.id in ("time", "datetime")
+                    and child.attr in ("time", "time_ns", "now", "utcnow")):
+                found.append((func, child.lineno, f"{child.value.id}.{child.attr}"))
+            visit(child, name)
+
+    visit(tree, "<module>")
+    return found
+
+
 def test_F17_no_wall_clock_in_onboard_deadlines() -> None:
-    """Only the log directory's name may use the wall clock (``time.strftime``)."""
+    """No deadline may use the wall clock: only the log directory's name (``time.strftime``)
+    and the reads listed in ``WALL_CLOCK_RECORDED`` touch it."""
     offenders = []
+    allowed_seen = set()
     for path in sorted(ONBOARD.glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            if (isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name)
-                    and node.value.id in ("time", "datetime")
-                    and node.attr in ("time", "time_ns", "now", "utcnow")):
-                offenders.append(f"{path.name}:{node.lineno} {node.value.id}.{node.attr}")
+        for func, line, what in _wall_clock_reads(ast.parse(path.read_text())):
+            if (path.name, func) in WALL_CLOCK_RECORDED:
+                allowed_seen.add((path.name, func))
+                continue
+            offenders.append(f"{path.name}:{line} {what}")
+    assert allowed_seen == set(WALL_CLOCK_RECORDED), "an allowed read moved: update the list"
     assert not offenders, offenders

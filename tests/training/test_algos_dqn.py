@@ -29,7 +29,7 @@ from training.algos.hparams import (
     StepDecaySchedule,
     thesis_hparams,
 )
-from training.algos.registry import ALGOS, DISCRETE_ALGOS, algo_class
+from training.algos.registry import ALGOS, DISCRETE_ALGOS, algo_class, spec
 
 th.set_num_threads(1)
 
@@ -307,7 +307,11 @@ class _BoxEnv(gym.Env):
         return np.zeros(3, np.float32), 0.0, False, False, {}
 
 
-@pytest.mark.parametrize("algo_name", ALGOS)
+#: the algorithms whose registry hyperparameters are the thesis' listings (vecppo has its own)
+THESIS_ALGOS = [a for a in ALGOS if spec(a).hparams_source == "training.algos.hparams.thesis_hparams"]
+
+
+@pytest.mark.parametrize("algo_name", THESIS_ALGOS)
 @pytest.mark.parametrize("dims", ["2d", "3d"])
 def test_thesis_hparams_construct_their_algorithm(algo_name: str, dims: str) -> None:
     if algo_name in DISCRETE_ALGOS and dims == "3d":
