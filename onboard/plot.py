@@ -64,8 +64,11 @@ def pass_points(pos: np.ndarray, gate_x_m: list[float]) -> list[tuple[int, np.nd
 
 
 def _swing_envelopes(header: dict[str, Any]) -> list[tuple[float, np.ndarray]]:
-    """Per gate (x, centres over the swing's range): c = pivot + L (0, sin θ, -cos θ) at the
-    middle rod length and θ in ±(largest amplitude). Empty when the course cannot be loaded."""
+    """Per gate (x, the outline of where its centre can be): c = pivot + L (0, sin θ, -cos θ)
+    over θ in ±(largest amplitude), out along the longest rod and back along the shortest, so
+    the gate of any flight on this course swings inside it (a flight's own rod length and
+    amplitude are drawn per episode by the world and are not in the log). Empty when the
+    course cannot be loaded."""
     from onboard.course import CourseError, load_course
 
     try:
@@ -74,8 +77,10 @@ def _swing_envelopes(header: dict[str, Any]) -> list[tuple[float, np.ndarray]]:
         return []
     out = []
     for g in course.gates:
-        rod_m = 0.5 * (g.rod_length_m[0] + g.rod_length_m[1])
-        th = np.linspace(-g.amplitude_rad[1], g.amplitude_rad[1], 41)
+        arc = np.linspace(-g.amplitude_rad[1], g.amplitude_rad[1], 41)
+        th = np.concatenate([arc, arc[::-1], arc[:1]])
+        rod_m = np.concatenate([np.full(41, g.rod_length_m[1]), np.full(41, g.rod_length_m[0]),
+                                [g.rod_length_m[1]]])
         c = np.stack([np.full_like(th, g.pivot_m[0]), g.pivot_m[1] + rod_m * np.sin(th),
                       g.pivot_m[2] - rod_m * np.cos(th)], axis=1)
         out.append((g.pivot_m[0], c))
@@ -89,7 +94,7 @@ def figure(directory: Path | str) -> Any:
     header, records = read_log(directory)
     ticks = [r for r in records if r.get("kind") == "tick"]
     fig = Figure(figsize=(12, 10), layout="constrained")
-    fig.suptitle(f"kfrl flight {Path(directory).name}: {header.get('scenario', '')}")
+    fig.suptitle(f"kfrl: {header.get('scenario', '')}, log {Path(directory).name}")
     top, side, vel, lat = fig.subplots(4, 1, height_ratios=(1.2, 1.0, 1.0, 0.8))
     t0 = ticks[0]["t"] if ticks else 0.0
     t = np.array([r["t"] - t0 for r in ticks])
