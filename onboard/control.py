@@ -94,11 +94,10 @@ class ControlLoop:
     def on_mode(self, mode: str) -> None:
         """The flight-mode stream's handler: a change is logged; OFFBOARD seen while we
         command arms the takeover check (a flicker between two ticks counts too)."""
-        if mode != self.telemetry.mode:
+        if self.telemetry.on_mode(mode):
             log.info("flight mode %s", mode)
             if self.flightlog is not None:
                 self.flightlog.event(self.clock(), "mode", mode=mode)
-        self.telemetry.on_mode(mode)
         if mode == OFFBOARD and self.commanding:
             self.seen_offboard = True
 

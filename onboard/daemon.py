@@ -23,9 +23,7 @@ The parts it orchestrates, each testable on its own:
 Tasks (one ``asyncio.TaskGroup``): the plan, one per telemetry stream, the camera intake and
 the control loop (which ticks from the start, so trackers lock before arming, and commands only
 in the ``fly`` phase). Whatever happens, the ``finally`` leaves the vehicle in Hold (or Land on
-a signal if configured) and closes the log.
-
-Exit codes (``kfrl-onboard``): ``onboard.preflight`` lists them, ``EXIT_*`` here too.
+a signal if configured) and closes the log. Exit codes: ``onboard.preflight``, ``EXIT_*`` here.
 """
 
 from __future__ import annotations
@@ -179,26 +177,28 @@ class Daemon:
             self.log_dir, log_header(self.cfg, setup))
         _signal_handlers(self._on_signal)
         code = EXIT_INTERNAL
-        with self.realtime as rt:
-            if rt.requested:
-                fl.event(self.clock(), "realtime", requested=rt.requested, applied=rt.applied,
-                         reason=rt.reason)
-            try:
-                async with asyncio.TaskGroup() as tg:
-                    self._tg = tg
-                    self._plan_task = tg.create_task(self._plan(), name="plan")
-                code = self._plan_task.result()
-            except* Exception as eg:
-                log.error("daemon failed: %s", eg.exceptions[0], exc_info=eg.exceptions[0])
-                self.exit_reason = f"internal error: {eg.exceptions[0]!r}"
-                code = EXIT_INTERNAL
-            finally:
-                _signal_handlers(None)
-                self._release()
-                fl.close(self.summary(code))
+        try:
+            with self.realtime as rt:
+                if rt.requested:
+                    fl.event(self.clock(), "realtime", requested=rt.requested, applied=rt.applied,
+                             reason=rt.reason)
+                try:
+                    async with asyncio.TaskGroup() as tg:
+                        self._tg = tg
+                        self._plan_task = tg.create_task(self._plan(), name="plan")
+                    code = self._plan_task.result()
+                except* Exception as eg:
+                    log.error("daemon failed: %s", eg.exceptions[0], exc_info=eg.exceptions[0])
+                    self.exit_reason = f"internal error: {eg.exceptions[0]!r}"
+                    code = EXIT_INTERNAL
+                finally:
+                    self._release()
+        finally:  # outside the real-time class: closing writes the ULog (seconds after a long flight)
+            fl.close(self.summary(code))
         return code
 
     def _release(self) -> None:
+        _signal_handlers(None)
         if self.watchdog is not None:
             self.watchdog.stop()
         if self.vehicle is not None:

@@ -55,10 +55,8 @@ def _clean(v: Any) -> Any:
 
 
 class FlightLog:
-    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20,
-                 write_ulog: bool = True) -> None:
+    def __init__(self, directory: Path, header: dict[str, Any], flush_every: int = 20) -> None:
         self.dir = Path(directory)
-        self.write_ulog = write_ulog
         self.flush_every = flush_every
         self._pending = 0
         self._f: TextIO | None = None
@@ -132,7 +130,7 @@ class FlightLog:
                 (self.dir / SUMMARY_NAME).write_text(json.dumps(_clean(summary), indent=2) + "\n")
             except OSError as e:
                 self._fail(e)
-        if not self.failed and self.write_ulog:
+        if not self.failed:
             self._ulog(summary)
 
     def _ulog(self, summary: dict[str, Any] | None) -> None:

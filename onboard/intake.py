@@ -148,6 +148,8 @@ class Intake:
         return _found(self.detector.detect(decode_jpeg(jpeg)))
 
     def add_measurements(self, capture_s: float, found: Found) -> None:
+        if not found:
+            return
         pose = self.telemetry.poses.at(capture_s)
         if pose is None:
             return
@@ -155,8 +157,6 @@ class Intake:
         roll = pitch = 0.0
         if not self.cam.stabilised:
             roll, pitch = self.telemetry.roll_rad, self.telemetry.pitch_rad
-        if not found:
-            return
         # Plain floats: the numpy helpers cost more than the maths for one or two gates.
         world = camera_to_world([c for _, c in found], self.course.camera, pos, yaw, roll, pitch)
         for (gi, _), (z, rng) in zip(found, world, strict=True):

@@ -14,7 +14,7 @@ given the clock now:
 
 After each tick :meth:`TickSchedule.ticked` records how late it woke against its deadline
 (``late_ms``; over ``late_tick_ms`` counts as a late tick and extends ``late_streak``) and
-returns the interval since the previous tick. The daemon turns ``miss_streak`` and
+returns the interval since the previous tick. ``checks.flight_check`` turns ``miss_streak`` and
 ``late_streak`` into Hold (``limits.max_deadline_misses``, ``limits.max_late_ticks``, F11).
 """
 

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from onboard.course import load_course
+from onboard.demo import free_udp_port
 from sitl.world import sample_gates
 
 REPO = Path(__file__).resolve().parents[2]
@@ -30,12 +31,6 @@ PX4_DIR = os.environ.get("PX4_DIR")
 
 sys.path.insert(0, str(REPO / "scripts"))
 import px4_ground_truth  # noqa: E402
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _script(args: list[str], env_extra: dict[str, str] | None = None,
@@ -148,7 +143,7 @@ def test_analyse_cli_and_table(tmp_path: Path) -> None:
 def test_record_forwards_and_keeps_only_the_autopilots_position(tmp_path: Path) -> None:
     from pymavlink.dialects.v20 import common as mavlink2
 
-    port, fwd_port = _free_udp_port(), _free_udp_port()
+    port, fwd_port = free_udp_port(), free_udp_port()
     fwd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     fwd.bind(("127.0.0.1", fwd_port))
     fwd.settimeout(5.0)
@@ -187,7 +182,7 @@ def test_record_forwards_and_keeps_only_the_autopilots_position(tmp_path: Path) 
 
 
 def test_record_refuses_a_non_loopback_forward(tmp_path: Path) -> None:
-    r = subprocess.run([sys.executable, str(GT), "record", "--port", str(_free_udp_port()),
+    r = subprocess.run([sys.executable, str(GT), "record", "--port", str(free_udp_port()),
                         "--forward", "10.0.0.1:14551", "--out", str(tmp_path / "t.csv")],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "not a loopback address" in r.stderr
