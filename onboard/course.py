@@ -2,8 +2,21 @@
 
 One schema read by the training environment, the mock's camera and the onboard detector, so the
 three agree on where the gates are and what the camera sees. Frames: the NED course frame (x north
-along the course, y east, z down; z = 0 is the ground). A gate swings in the y-z plane about its
-pivot, like an inverted pendulum: ``c(t) = pivot + L (0, sin θ, -cos θ)``.
+along the course, y east, z down; z = 0 is the ground).
+
+Two schema versions (``docs/course.md``):
+
+- v1 (no ``[course] schema`` key, or ``schema = 1``): every gate faces north and swings in the
+  world's y-z plane about its pivot, like an inverted pendulum, ``c(t) = pivot + L (0, sin θ,
+  -cos θ)``; gates follow each other in x.
+- v2 (``schema = 2``): each gate has a pose, a ``centre_m`` (static) or a ``pivot_m`` (swinging),
+  a ``heading_deg`` (yaw of its normal) and an optional ``tilt_deg``; a swinging gate swings in its
+  own plane (``onboard.gateframe``). A v2 course with every gate swinging, facing north and
+  untilted is a v1 course and compares equal to it.
+
+The environment, the mock and the daemon still fly v1 geometry only, so :func:`load_course`
+refuses a course that needs v2 geometry unless the caller says it handles it
+(``v2_geometry=True``); :meth:`Course.v2_features` says what needs it.
 
 Course files are untrusted input: sizes are bounded, every field is type-checked, and an error names
 the field and the allowed range (``CourseError: gates[1].omega_rad_s: ...``).
@@ -19,11 +32,18 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from onboard import course_layout, gateframe
 from onboard.textio import read_bounded
 
 MAX_COURSE_BYTES = 64 * 1024
 MAX_GATES = 16
 MAX_MARKERS_PER_GATE = 16
+SCHEMA_VERSIONS = (1, 2)
+#: Beyond this tilt a gate would be more floor than wall (and a swing in its plane no pendulum).
+MAX_TILT_DEG = 60.0
+_SWING_FIELDS = ("rod_length_m", "amplitude_rad", "phase_rad", "omega_rad_s")
 #: OpenCV ArUco dictionaries the detector supports (names as in ``cv2.aruco``).
 ARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_6X6_50")
 
@@ -60,9 +80,10 @@ def _check_positive(name: str, value: float, hi: float = math.inf) -> None:
 
 @dataclass(frozen=True)
 class MarkerLayout:
-    """ArUco markers on a gate, in the gate frame (x along the course, y east, z down, origin at
-    the gate centre). Each marker's ``centres_m[i]`` is where marker ``ids[i]``'s centre sits on
-    the gate's front face; markers face the approaching drone (-x)."""
+    """ArUco markers on a gate, in the gate's own frame (x along its normal, y to the flyer's
+    right, z down in its face, origin at the gate centre; for a v1 gate x north, y east). Each
+    marker's ``centres_m[i]`` is where marker ``ids[i]``'s centre sits on the gate's front face;
+    markers face the approaching drone (-x) and swing with the gate."""
 
     dictionary: str
     ids: tuple[int, ...]
@@ -86,34 +107,78 @@ class MarkerLayout:
             raise CourseError(
                 f"markers.centres_m: {len(self.centres_m)} centres for {len(self.ids)} ids"
             )
+        for yz in self.centres_m:
+            for v in yz:
+                _check_finite("markers.centres_m", v)
 
 
 @dataclass(frozen=True)
 class Gate:
-    """One gate: its place in the course and the ranges its swing is drawn from per episode."""
+    """One gate: its pose in the course and the ranges its swing is drawn from per episode.
+
+    A static gate (schema v2's ``centre_m``, ``swinging=False``) keeps its centre in ``pivot_m``
+    with zero rod, amplitude, phase and ω ranges, so the pendulum formula gives the centre at any
+    time and code written for swinging gates needs no special case.
+    """
 
     order: int
     opening_m: float  # side of the square opening
-    pivot_m: Vec3  # NED course frame; x is the gate's position along the course
+    pivot_m: Vec3  # NED course frame: the pivot (swinging) or the centre (static)
     rod_length_m: Range
     amplitude_rad: Range
     phase_rad: Range
     omega_rad_s: Range
     markers: MarkerLayout
+    heading_deg: float = 0.0  # yaw of the gate's normal (the way it is flown through), 0 = north
+    tilt_deg: float = 0.0  # pitch of the normal, positive = flown through climbing
+    swinging: bool = True
 
     @property
     def x_m(self) -> float:
-        """Position along the course."""
+        """Position along the course (v1's meaning: gates face north)."""
         return self.pivot_m[0]
+
+    @property
+    def position_field(self) -> str:
+        """The file's name for ``pivot_m``: ``pivot_m`` or, for a static gate, ``centre_m``."""
+        return "pivot_m" if self.swinging else "centre_m"
+
+    @property
+    def rod_mid_m(self) -> float:
+        return 0.5 * (self.rod_length_m[0] + self.rod_length_m[1])
 
     def validate(self, where: str) -> None:
         _check_positive(f"{where}.opening_m", self.opening_m, 10.0)
         for v in self.pivot_m:
-            _check_finite(f"{where}.pivot_m", v)
+            _check_finite(f"{where}.{self.position_field}", v)
+        _check_finite(f"{where}.heading_deg", self.heading_deg)
+        if not -360.0 <= self.heading_deg <= 360.0:
+            raise CourseError(f"{where}.heading_deg: must be in [-360, 360], got {self.heading_deg}")
+        _check_finite(f"{where}.tilt_deg", self.tilt_deg)
+        if not -MAX_TILT_DEG <= self.tilt_deg <= MAX_TILT_DEG:
+            raise CourseError(
+                f"{where}.tilt_deg: must be in [-{MAX_TILT_DEG:g}, {MAX_TILT_DEG:g}], got {self.tilt_deg}"
+            )
+        if not self.swinging:
+            for name in _SWING_FIELDS:
+                if getattr(self, name) != (0.0, 0.0):
+                    raise CourseError(f"{where}.{name}: a static gate (centre_m) does not swing")
+            return
         _check_range(f"{where}.rod_length_m", self.rod_length_m, 0.1, 20.0)
         _check_range(f"{where}.amplitude_rad", self.amplitude_rad, 0.0, math.pi / 2)
         _check_range(f"{where}.phase_rad", self.phase_rad, -2 * math.pi, 2 * math.pi)
         _check_range(f"{where}.omega_rad_s", self.omega_rad_s, 0.0, 10.0)
+
+    def v2_features(self) -> list[str]:
+        """What about this gate v1 geometry cannot express (empty: a v1 gate)."""
+        out = []
+        if not self.swinging:
+            out.append("static (centre_m)")
+        if self.heading_deg % 360.0 != 0.0:
+            out.append(f"heading_deg = {self.heading_deg:g}")
+        if self.tilt_deg != 0.0:
+            out.append(f"tilt_deg = {self.tilt_deg:g}")
+        return out
 
 
 @dataclass(frozen=True)
@@ -197,23 +262,15 @@ class Course:
     detection_noise_per_m: float = 0.01  # sigma growth per metre of range
     detection_dropout: float = 0.05  # probability that a visible gate is not detected in a frame
     source: str = field(default="<memory>", compare=False)
+    # The file's schema picks the rules; it is not part of the course (v2 thesis == v1 thesis).
+    schema: int = field(default=1, compare=False)
 
     def __post_init__(self) -> None:
         if not self.name or len(self.name) > 128:
             raise CourseError("course.name: must be 1..128 characters")
-        if not 1 <= len(self.gates) <= MAX_GATES:
-            raise CourseError(f"gates: need 1..{MAX_GATES} gates, got {len(self.gates)}")
-        for i, g in enumerate(self.gates):
-            g.validate(f"gates[{i}]")
-        orders = [g.order for g in self.gates]
-        if orders != sorted(orders) or len(set(orders)) != len(orders):
-            raise CourseError(f"gates: order must be strictly increasing, got {orders}")
-        xs = [g.x_m for g in self.gates]
-        if any(b <= a for a, b in itertools.pairwise(xs)):
-            raise CourseError(f"gates: pivot x must increase along the course, got {xs}")
-        all_ids = [i for g in self.gates for i in g.markers.ids]
-        if len(set(all_ids)) != len(all_ids):
-            raise CourseError("gates.markers.ids: a marker id is used by more than one gate")
+        if self.schema not in SCHEMA_VERSIONS:
+            raise CourseError(f"course.schema: must be one of {list(SCHEMA_VERSIONS)}, got {self.schema}")
+        self._check_gates()
         self.camera.validate()
         self.world.validate("world")
         self.start.random.validate("start.random")
@@ -222,6 +279,10 @@ class Course:
         for corner in (self.start.random.min_m, self.start.random.max_m):
             if not self.world.contains(corner):
                 raise CourseError("start.random: region must lie inside the world box")
+        if self.schema >= 2:
+            problem = course_layout.layout_problem(self)
+            if problem:
+                raise CourseError(problem)
         _check_positive("course.reach_radius_m", self.reach_radius_m, 5.0)
         _check_finite("course.detection_noise_m", self.detection_noise_m)
         if not 0.0 <= self.detection_noise_m <= 5.0:
@@ -236,217 +297,104 @@ class Course:
                 f"course.detection_dropout: must be in [0, 1), got {self.detection_dropout}"
             )
 
+    def _check_gates(self) -> None:
+        if not 1 <= len(self.gates) <= MAX_GATES:
+            raise CourseError(f"gates: need 1..{MAX_GATES} gates, got {len(self.gates)}")
+        for i, g in enumerate(self.gates):
+            g.validate(f"gates[{i}]")
+            if self.schema == 1 and g.v2_features():
+                raise CourseError(f"gates[{i}]: {g.v2_features()[0]} needs [course] schema = 2")
+        orders = [g.order for g in self.gates]
+        if orders != sorted(orders) or len(set(orders)) != len(orders):
+            raise CourseError(f"gates: order must be strictly increasing, got {orders}")
+        if self.schema == 1:
+            # v1's one layout rule (v2's heading rule is this rule for gates facing north).
+            xs = [g.x_m for g in self.gates]
+            if any(b <= a for a, b in itertools.pairwise(xs)):
+                raise CourseError(f"gates: pivot x must increase along the course, got {xs}")
+        all_ids = [i for g in self.gates for i in g.markers.ids]
+        if len(set(all_ids)) != len(all_ids):
+            raise CourseError("gates.markers.ids: a marker id is used by more than one gate")
+
     def nominal_centre_m(self, k: int) -> Vec3:
         """Gate ``k``'s centre at rest: the pivot plus the middle of its rod-length range,
-        upright (the fallback target before the gate's first detection)."""
+        upright in the gate's plane (the fallback target before the gate's first detection)."""
         g = self.gates[k]
-        rod_m = 0.5 * (g.rod_length_m[0] + g.rod_length_m[1])
-        return (g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - rod_m)
+        if g.heading_deg == 0.0 and g.tilt_deg == 0.0:
+            return (g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - g.rod_mid_m)
+        c = gateframe.swing_centre_m(
+            np.array(g.pivot_m), math.radians(g.heading_deg), math.radians(g.tilt_deg), g.rod_mid_m, 0.0
+        )
+        return (float(c[0]), float(c[1]), float(c[2]))
 
     def gate_by_marker(self) -> dict[int, int]:
         """Marker id -> gate index, for associating detections with gates."""
         return {mid: gi for gi, g in enumerate(self.gates) for mid in g.markers.ids}
+
+    def v2_features(self) -> list[str]:
+        """What about this course v1 geometry cannot express, each naming its gate (empty: the
+        environment, the mock and the daemon fly it as they fly v1 courses)."""
+        return [f"gates[{i}] {f}" for i, g in enumerate(self.gates) for f in g.v2_features()]
 
 
 # ---------------------------------------------------------------------------------------------
 # Loading
 
 
-class _Reader:
-    """Typed access to one TOML table; every error names the dotted field."""
-
-    def __init__(self, table: Any, where: str) -> None:
-        if not isinstance(table, dict):
-            raise CourseError(f"{where}: must be a table, got {type(table).__name__}")
-        self.t = table
-        self.where = where
-        self.used: set[str] = set()
-
-    def _name(self, key: str) -> str:
-        return f"{self.where}.{key}" if self.where else key
-
-    def has(self, key: str) -> bool:
-        return key in self.t
-
-    def raw(self, key: str, default: Any = ...) -> Any:
-        self.used.add(key)
-        if key not in self.t:
-            if default is ...:
-                raise CourseError(f"{self._name(key)}: missing required field")
-            return default
-        return self.t[key]
-
-    def num(self, key: str, default: Any = ...) -> float:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise CourseError(f"{self._name(key)}: must be a number, got {v!r}")
-        if not math.isfinite(float(v)):
-            raise CourseError(f"{self._name(key)}: must be finite, got {v!r}")
-        return float(v)
-
-    def int_(self, key: str, default: Any = ...) -> int:
-        v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise CourseError(f"{self._name(key)}: must be an integer, got {v!r}")
-        return v
-
-    def str_(self, key: str, default: Any = ...) -> str:
-        v = self.raw(key, default)
-        if not isinstance(v, str):
-            raise CourseError(f"{self._name(key)}: must be a string, got {v!r}")
-        return v
-
-    def vec(self, key: str, n: int, default: Any = ...) -> tuple[float, ...]:
-        v = self.raw(key, default)
-        if not isinstance(v, list | tuple) or len(v) != n:
-            raise CourseError(f"{self._name(key)}: must be a list of {n} numbers, got {v!r}")
-        out = []
-        for x in v:
-            if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
-                raise CourseError(f"{self._name(key)}: must be a list of {n} finite numbers")
-            out.append(float(x))
-        return tuple(out)
-
-    def range_(self, key: str, default: Any = ...) -> Range:
-        a, b = self.vec(key, 2, default)
-        return (a, b)
-
-    def table(self, key: str) -> _Reader:
-        return _Reader(self.raw(key, {}), self._name(key))
-
-    def done(self) -> None:
-        unknown = set(self.t) - self.used
-        if unknown:
-            raise CourseError(f"{self.where or 'course file'}: unknown field(s) {sorted(unknown)}")
-
-
-def _gate(r: _Reader) -> Gate:
-    m = r.table("markers")
-    ids = m.raw("ids")
-    if not isinstance(ids, list) or not all(isinstance(i, int) and not isinstance(i, bool) for i in ids):
-        raise CourseError(f"{m.where}.ids: must be a list of integers")
-    centres_raw = m.raw("centres_m")
-    if not isinstance(centres_raw, list):
-        raise CourseError(f"{m.where}.centres_m: must be a list of [y, z] pairs")
-    centres = []
-    for c in centres_raw:
-        if (
-            not isinstance(c, list)
-            or len(c) != 2
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in c)
-        ):
-            raise CourseError(f"{m.where}.centres_m: must be a list of [y, z] pairs")
-        centres.append((float(c[0]), float(c[1])))
-    markers = MarkerLayout(
-        dictionary=m.str_("dictionary", "DICT_4X4_50"),
-        ids=tuple(ids),
-        size_m=m.num("size_m"),
-        centres_m=tuple(centres),
-    )
-    m.done()
-    pivot = r.vec("pivot_m", 3)
-    g = Gate(
-        order=r.int_("order"),
-        opening_m=r.num("opening_m"),
-        pivot_m=(pivot[0], pivot[1], pivot[2]),
-        rod_length_m=r.range_("rod_length_m"),
-        amplitude_rad=r.range_("amplitude_rad"),
-        phase_rad=r.range_("phase_rad", [0.0, 2 * math.pi]),
-        omega_rad_s=r.range_("omega_rad_s", [0.45, 0.90]),
-        markers=markers,
-    )
-    r.done()
-    return g
-
-
-def _box(r: _Reader) -> Box:
-    lo, hi = r.vec("min_m", 3), r.vec("max_m", 3)
-    r.done()
-    return Box(min_m=(lo[0], lo[1], lo[2]), max_m=(hi[0], hi[1], hi[2]))
-
-
-def _camera(r: _Reader) -> Camera:
-    d = Camera()
-    mount = r.vec("mount_xyz_m", 3, list(d.mount_xyz_m))
-    rpy = r.vec("mount_rpy_deg", 3, list(d.mount_rpy_deg))
-    dist = r.raw("distortion", list(d.distortion))
-    if not isinstance(dist, list) or not all(
-        isinstance(x, int | float) and not isinstance(x, bool) for x in dist
-    ):
-        raise CourseError("camera.distortion: must be a list of numbers")
-    cam = Camera(
-        width_px=r.int_("width_px", d.width_px),
-        height_px=r.int_("height_px", d.height_px),
-        fx_px=r.num("fx_px", d.fx_px),
-        fy_px=r.num("fy_px", d.fy_px),
-        cx_px=r.num("cx_px", d.cx_px),
-        cy_px=r.num("cy_px", d.cy_px),
-        distortion=tuple(float(x) for x in dist),
-        mount_xyz_m=(mount[0], mount[1], mount[2]),
-        mount_rpy_deg=(rpy[0], rpy[1], rpy[2]),
-        fov_h_deg=r.num("fov_h_deg", d.fov_h_deg),
-        fov_v_deg=r.num("fov_v_deg", d.fov_v_deg),
-        range_m=r.num("range_m", d.range_m),
-        latency_s=r.num("latency_s", d.latency_s),
-    )
-    r.done()
-    return cam
-
-
 def parse_course(data: dict[str, Any], source: str = "<memory>") -> Course:
-    """Build a validated :class:`Course` from a parsed TOML document."""
-    top = _Reader(data, "")
-    c = top.table("course")
-    name = c.str_("name")
-    reach = c.num("reach_radius_m", 0.4)
-    noise = c.num("detection_noise_m", 0.03)
-    noise_per_m = c.num("detection_noise_per_m", 0.01)
-    dropout = c.num("detection_dropout", 0.05)
-    c.done()
-    gates_raw = top.raw("gates")
-    if not isinstance(gates_raw, list) or not gates_raw:
-        raise CourseError("gates: need at least one [[gates]] table")
-    if len(gates_raw) > MAX_GATES:
-        raise CourseError(f"gates: at most {MAX_GATES} gates, got {len(gates_raw)}")
-    gates = tuple(_gate(_Reader(g, f"gates[{i}]")) for i, g in enumerate(gates_raw))
-    camera = _camera(top.table("camera"))
-    world = _box(top.table("world"))
-    s = top.table("start")
-    fixed = s.vec("fixed_m", 3)
-    random_box = _box(s.table("random"))
-    s.done()
-    top.done()
-    return Course(
-        name=name,
-        gates=gates,
-        camera=camera,
-        world=world,
-        start=Start(fixed_m=(fixed[0], fixed[1], fixed[2]), random=random_box),
-        reach_radius_m=reach,
-        detection_noise_m=noise,
-        detection_noise_per_m=noise_per_m,
-        detection_dropout=dropout,
-        source=source,
-    )
+    """Build a validated :class:`Course` from a parsed TOML document (``onboard.course_toml``)."""
+    # Imported here: the reader builds this module's classes, so it imports this module.
+    from onboard.course_toml import parse
+
+    return parse(data, source)
 
 
-def load_course(path: str | Path | None = None) -> Course:
-    """Load and validate a course file; ``None`` loads the bundled default (the thesis' two gates)."""
+def load_course(path: str | Path | None = None, *, v2_geometry: bool = False) -> Course:
+    """Load and validate a course file; ``None`` loads the bundled default (the thesis' two gates).
+
+    ``v2_geometry=False`` (what the environment, mock and daemon pass today) refuses a course that
+    needs v2 geometry (:meth:`Course.v2_features`): they would fly its gates as if they faced north.
+    """
     if path is None:
         text = resources.files("onboard.data").joinpath("default_course.toml").read_bytes()
-        source = "onboard/data/default_course.toml"
-    else:
-        text = read_bounded(path, MAX_COURSE_BYTES, "course file", CourseError)
-        source = str(Path(path))
+        return _load_text(text, "onboard/data/default_course.toml", v2_geometry)
+    text = read_bounded(path, MAX_COURSE_BYTES, "course file", CourseError)
+    return _load_text(text, str(Path(path)), v2_geometry)
+
+
+def _load_text(text: bytes, source: str, v2_geometry: bool) -> Course:
     try:
         data = tomllib.loads(text.decode("utf-8"))
     except (UnicodeDecodeError, tomllib.TOMLDecodeError) as e:
         raise CourseError(f"{source}: not valid TOML: {e}") from e
     try:
-        return parse_course(data, source)
+        course = parse_course(data, source)
     except CourseError as e:
         raise CourseError(f"{source}: {e}") from None
+    features = course.v2_features()
+    if features and not v2_geometry:
+        more = f" and {len(features) - 2} more" if len(features) > 2 else ""
+        raise CourseError(
+            f"{source}: needs course schema v2 geometry ({'; '.join(features[:2])}{more}), which the "
+            "environment, the mock and the daemon do not fly yet (docs/course.md)"
+        )
+    return course
 
 
 def default_course() -> Course:
     return load_course(None)
+
+
+def bundled_course_names() -> list[str]:
+    """Names of the courses in ``onboard/data/courses/`` (``thesis``, ``slalom``, ``loop``, ...)."""
+    folder = resources.files("onboard.data").joinpath("courses")
+    return sorted(p.name[: -len(".toml")] for p in folder.iterdir() if p.name.endswith(".toml"))
+
+
+def load_bundled_course(name: str, *, v2_geometry: bool = False) -> Course:
+    """A bundled course by name; ``v2_geometry`` as for :func:`load_course`."""
+    names = bundled_course_names()
+    if name not in names:
+        raise CourseError(f"course {name!r}: not a bundled course; bundled: {names}")
+    text = resources.files("onboard.data").joinpath("courses", f"{name}.toml").read_bytes()
+    return _load_text(text, f"onboard/data/courses/{name}.toml", v2_geometry)
