@@ -211,6 +211,8 @@ class Camera:
         _check_finite("camera.cy_px", self.cy_px)
         if len(self.distortion) not in (4, 5, 8):
             raise CourseError(f"camera.distortion: need 4, 5 or 8 coefficients, got {len(self.distortion)}")
+        for k in self.distortion:
+            _check_finite("camera.distortion", k)
         _check_positive("camera.fov_h_deg", self.fov_h_deg, 179.0)
         _check_positive("camera.fov_v_deg", self.fov_v_deg, 179.0)
         _check_positive("camera.range_m", self.range_m, 1000.0)

@@ -4,6 +4,7 @@ import copy
 import dataclasses
 import itertools
 import math
+import random
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -24,6 +25,7 @@ from onboard.course import (
     parse_course,
 )
 from onboard.course_toml import dump_course
+from tests.reliability._fuzz_inputs import _text_input
 
 
 def _default_doc() -> dict:
@@ -69,6 +71,7 @@ def _mutate(path: list, value: object) -> dict:
         (["course", "name"], KeyError, r"course\.name: missing required field"),
         (["camera", "colour"], "red", r"camera: unknown field\(s\) \['colour'\]"),
         (["gates", 1, "markers", "ids"], [0, 9, 10, 11], r"marker id is used by more than one"),
+        (["camera", "distortion"], [0.0, math.nan, 0.0, 0.0, 0.0], r"camera\.distortion: must be finite"),
     ],
 )
 def test_bad_course_names_the_field(path: list, value: object, message: str) -> None:
@@ -268,8 +271,8 @@ def test_tilted_gate_round_trips_and_tilts_its_nominal_centre() -> None:
 def test_bad_v2_course_names_the_field(course: str, path: list, value: object, message: str | None) -> None:
     doc = _mutated(_bundled_doc(course), path, value)
     if message is None:
-        # Gate 2 moved sideways of gate 1 and faced east, so it is flown through away from gate 1
-        # but lies exactly abeam (90 deg) of gate 1's normal: behind it, not ahead.
+        # gates[1] moved to the side of gates[0] and facing east is flown through away from
+        # gates[0], but lies exactly abeam (90 deg) of gates[0]'s normal: behind it, not ahead.
         doc["gates"][1]["heading_deg"] = 90.0
         message = r"gates\[1\]\.centre_m: lies behind gates\[0\] \(90 deg off gates\[0\]'s normal"
     with pytest.raises(CourseError, match=message):
@@ -280,3 +283,25 @@ def test_v1_file_with_a_v2_field_says_which_schema() -> None:
     doc = _mutated(_default_doc(), ["gates", 0, "heading_deg"], 10.0)
     with pytest.raises(CourseError, match=r"gates\[0\]\.heading_deg: a schema-2 field; set \[course\]"):
         parse_course(doc)
+
+
+@pytest.mark.parametrize("name", ["slalom", "loop"])
+def test_mutated_v2_files_are_refused_by_name_or_round_trip(name: str) -> None:
+    """The reliability fuzzer's text mutations of a v2 file: each is a CourseError or a course
+    that writes and reads back equal (tests/reliability fuzzes the v1 default the same way)."""
+    seed = resources.files("onboard.data").joinpath("courses", f"{name}.toml").read_bytes()
+    outcomes = {"refused": 0, "accepted": 0}
+    for i in range(300):
+        data = _text_input(random.Random(i), seed)
+        try:
+            doc = tomllib.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+            continue
+        try:
+            c = parse_course(doc)
+        except CourseError:
+            outcomes["refused"] += 1
+            continue
+        assert parse_course(tomllib.loads(dump_course(c))) == c
+        outcomes["accepted"] += 1
+    assert outcomes["refused"] > 0 and outcomes["accepted"] > 0
