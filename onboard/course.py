@@ -144,6 +144,14 @@ class Gate:
         return "pivot_m" if self.swinging else "centre_m"
 
     @property
+    def heading_rad(self) -> float:
+        return math.radians(self.heading_deg)
+
+    @property
+    def tilt_rad(self) -> float:
+        return math.radians(self.tilt_deg)
+
+    @property
     def rod_mid_m(self) -> float:
         return 0.5 * (self.rod_length_m[0] + self.rod_length_m[1])
 
@@ -325,7 +333,7 @@ class Course:
         if g.heading_deg == 0.0 and g.tilt_deg == 0.0:
             return (g.pivot_m[0], g.pivot_m[1], g.pivot_m[2] - g.rod_mid_m)
         c = gateframe.swing_centre_m(
-            np.array(g.pivot_m), math.radians(g.heading_deg), math.radians(g.tilt_deg), g.rod_mid_m, 0.0
+            np.array(g.pivot_m), g.heading_rad, g.tilt_rad, g.rod_mid_m, 0.0
         )
         return (float(c[0]), float(c[1]), float(c[2]))
 

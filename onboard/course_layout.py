@@ -42,8 +42,8 @@ def layout_problem(course: Course) -> str | None:
     """The first v2 layout rule ``course`` breaks, as a field-named message; None if none."""
     gates = course.gates
     centres = np.array([course.nominal_centre_m(k) for k in range(len(gates))])
-    normals = gateframe.normal(np.radians([g.heading_deg for g in gates]),
-                               np.radians([g.tilt_deg for g in gates]))
+    normals = gateframe.normal(np.array([g.heading_rad for g in gates]),
+                               np.array([g.tilt_rad for g in gates]))
     for k, g in enumerate(gates):
         problem = _outside_world(g, f"gates[{k}]", course.world) or _too_close(gates, centres, k)
         if problem:
@@ -88,8 +88,8 @@ def centre_reach_m(g: Gate) -> np.ndarray:
     range, from -Θmax to +Θmax (the pivot itself for a static gate)."""
     theta = np.linspace(-g.amplitude_rad[1], g.amplitude_rad[1], _SWING_SAMPLES)
     rods = np.array(g.rod_length_m)[:, None]
-    return gateframe.swing_centre_m(np.array(g.pivot_m), math.radians(g.heading_deg),
-                                    math.radians(g.tilt_deg), rods, theta[None, :]).reshape(-1, 3)
+    return gateframe.swing_centre_m(np.array(g.pivot_m), g.heading_rad, g.tilt_rad, rods,
+                                    theta[None, :]).reshape(-1, 3)
 
 
 def _cos(a: np.ndarray, b: np.ndarray) -> float:

@@ -79,6 +79,14 @@ def vector_to_gate(v_world: np.ndarray, R: np.ndarray) -> np.ndarray:
     return np.einsum("...ji,...j->...i", R, np.asarray(v_world, dtype=np.float64))
 
 
+def relative_pose(origin_a_m: np.ndarray, R_a: np.ndarray, origin_b_m: np.ndarray,
+                  R_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gate b's pose in gate a's frame: (b's origin in a's frame ``(..., 3)``, R_a^T R_b
+    ``(..., 3, 3)``), e.g. the next gate as seen from the target gate."""
+    R_ab = np.einsum("...ji,...jk->...ik", R_a, R_b)
+    return to_gate(origin_b_m, origin_a_m, R_a), R_ab
+
+
 def swing_angle_rad(amplitude_rad: ArrayLike, omega_rad_s: ArrayLike, phase_rad: ArrayLike,
                     t_s: ArrayLike) -> np.ndarray:
     """θ(t) = Θ sin(ω t + φ)."""

@@ -50,6 +50,21 @@ def test_world_gate_transforms_hand_cases() -> None:
     np.testing.assert_allclose(v, [C30, 0.0, S30], atol=1e-15)
 
 
+def test_relative_pose_of_the_next_gate() -> None:
+    # Target facing north at (8, 0, -2.5); next gate 8 m on, facing north-east at (16, 2, -2.5):
+    # 8 m ahead, 2 m right, turned 45 deg to the right.
+    pos, R_ab = gf.relative_pose(np.array([8.0, 0.0, -2.5]), gf.rotation(0.0),
+                                 np.array([16.0, 2.0, -2.5]), gf.rotation(math.pi / 4))
+    np.testing.assert_allclose(pos, [8.0, 2.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(R_ab, gf.rotation(math.pi / 4), atol=1e-15)
+    # Seen from a gate facing east at the origin, a gate 3 m north facing north is 3 m to its
+    # left and turned 90 deg to the left.
+    pos, R_ab = gf.relative_pose(np.zeros(3), gf.rotation(math.pi / 2), np.array([3.0, 0.0, 0.0]),
+                                 gf.rotation(0.0))
+    np.testing.assert_allclose(pos, [0.0, -3.0, 0.0], atol=1e-15)
+    np.testing.assert_allclose(R_ab, gf.rotation(-math.pi / 2), atol=1e-15)
+
+
 def test_swing_centre_in_the_gates_own_plane() -> None:
     # Facing east, pivot at the origin, L = 2 m, swung +30 deg: the rod leans to the gate's right
     # (south), c = 2 (sin 30 * right - cos 30 * down) = (-1, 0, -sqrt 3).
