@@ -53,6 +53,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="no autopilot: render from the pose an existing autopilot reports")
     p.add_argument("--listen", default="udpin:127.0.0.1:14550",
                    help="--camera-only: pymavlink URL of the autopilot's telemetry")
+    p.add_argument("--signing-key", type=Path, default=None,
+                   help="PX4 signing key file (32-byte key + timestamp, see docs/sitl.md); "
+                        "with a key, unsigned commands are ignored")
     p.add_argument("--duration-s", type=float, default=None, help="stop after this long")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -86,6 +89,7 @@ def _run_mock(args: argparse.Namespace) -> int:
         omega_rad_s=args.omega, static_gates=args.static_gates,
         attitude_rate_hz=args.attitude_rate_hz, out_dir=args.out, camera=args.camera,
         camera_port=args.camera_port, camera_rate_hz=args.camera_rate_hz,
+        signing_key_path=args.signing_key,
     )
     mock = MockPX4(cfg)
     server = ControlServer(mock.control, args.control_port, cfg.host).start()
@@ -96,6 +100,7 @@ def _run_mock(args: argparse.Namespace) -> int:
         "pid": os.getpid(), "sysid": cfg.sysid, "mavlink_port": mock.mavlink_port,
         "api_port": cfg.api_port, "gcs_port": cfg.gcs_port, "control_port": server.port,
         "camera": cfg.camera, "camera_port": cfg.camera_port, "t0_monotonic_s": mock.t0_s,
+        "signing": mock.signing.enabled,
     })
     deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
     while not stop.wait(0.1) and not mock.stopped:

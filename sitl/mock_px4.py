@@ -46,6 +46,7 @@ from sitl.ground_truth import GroundTruth
 from sitl.link import Link
 from sitl.param_server import ParamServer
 from sitl.router import Router
+from sitl.signing import MockSigning
 from sitl.telemetry import DEFAULT_STREAM_RATES_HZ, MAX_STREAM_RATE_HZ, Telemetry
 from sitl.world import sample_gates
 
@@ -82,6 +83,7 @@ class MockConfig:
     camera_port: int = 5600
     camera_rate_hz: float = 20.0
     stream_rates_hz: dict[int, float] = field(default_factory=dict)  # overrides
+    signing_key_path: Path | None = None  # PX4 key file (sitl.signing); None: never signs
 
     def __post_init__(self) -> None:
         for name in ("api_port", "camera_port"):
@@ -148,6 +150,8 @@ class MockPX4:
                                    self.telemetry, cfg.home_alt_m)
         self.router = Router(cfg.sysid, self.commander, self.telemetry, self.param_server,
                              self.truth, self.counters, self._lock, clock)
+        self.signing = MockSigning(cfg.signing_key_path, self.router._rx, tx, self.counters)
+        self.router.signing = self.signing
         self.handlers = ControlHandlers(self)
         self.camera_streamer: Any = None
         if cfg.camera != "off":
@@ -292,7 +296,7 @@ class MockPX4:
                 "setpoints_received": self.truth.setpoints_total,
                 "faults": self.handlers.faults(),
                 "counters": dict(self.counters), "mavlink_port": self.mavlink_port,
-                "kernel_rx_stamps": self.kernel_rx_stamps,
+                "kernel_rx_stamps": self.kernel_rx_stamps, "signing": self.signing.enabled,
             }
 
     def control(self, cmd: str, args: dict[str, Any]) -> Any:

@@ -29,6 +29,7 @@ from sitl.commander import MODE_BY_PX4, Commander
 from sitl.ground_truth import GroundTruth
 from sitl.link import Addr
 from sitl.param_server import ParamServer
+from sitl.signing import MockSigning
 from sitl.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -54,6 +55,7 @@ class Router:
         self.ignored: set[int] = set()  # fault: command ids never answered
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
+        self.signing: MockSigning | None = None  # set by MockPX4 (sitl.signing)
         self._commands: dict[int, Callable[[tuple, float], int]] = {
             **commander.commands(), **telemetry.commands()}
         self._handlers: dict[str, Callable[[Any, Addr, float, float], None]] = {
@@ -66,6 +68,7 @@ class Router:
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": lambda msg, addr, _t, _a: self.telemetry.timesync(msg, addr),
             "PING": lambda msg, addr, _t, _a: self.telemetry.ping(msg, addr),
+            "SETUP_SIGNING": self._on_setup_signing,
         }
 
     def receive(self, data: bytes, addr: Addr, t_arrival_s: float | None = None) -> None:
@@ -84,7 +87,8 @@ class Router:
     def _handle(self, msg: Any, addr: Addr, t_rx: float, t_arrival: float) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
-            self.counters["rx_bad"] += 1
+            if self.signing is None or not self.signing.rejected(msg):
+                self.counters["rx_bad"] += 1
             return
         self.counters["rx_messages"] += 1
         handler = self._handlers.get(mtype)
@@ -165,3 +169,7 @@ class Router:
         if self._for_us(msg.target_system, msg.target_component):
             for m in self.params.on_set(msg):
                 self.telemetry.reply(m, addr)
+
+    def _on_setup_signing(self, msg: Any, _addr: Addr, _t: float, _a: float) -> None:
+        if self.signing is not None and self._for_us(msg.target_system, msg.target_component):
+            self.signing.on_setup_signing(msg, self.commander.flight.armed)
