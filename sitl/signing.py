@@ -160,8 +160,8 @@ def mavproxy_argv(master: str, out: str, sysid: int = 1, compid: int = 195) -> l
     MAVProxy re-packs each forwarded message to sign it (its ``mavfwd_signing``), and that
     re-pack stamps MAVProxy's own system and component ids on it: the router therefore takes
     MAVSDK's companion identity (1/195), or the autopilot would address its ACKs to the router
-    and MAVSDK would time out. Its own heartbeat and stream-rate requests are off, so the only
-    traffic it originates is none; only the signing module is loaded.
+    and MAVSDK would time out. Its own heartbeat and stream-rate requests are off and only the
+    signing module is loaded, so the router adds next to no traffic of its own.
     """
     return [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={master}", f"--out={out}",
             "--non-interactive", "--no-state", "--default-modules=signing", "--streamrate=-1",
