@@ -122,6 +122,7 @@ class MockSigning:
         log.info("signing: on (key %s...)", hashlib.sha256(key).hexdigest()[:8])
 
     def _allow_unsigned(self, _mav: Any, msg_id: int) -> bool:
+        log.debug("signing: unsigned or badly signed message id %d", msg_id)
         return msg_id in UNSIGNED_ALLOWED
 
     def rejected(self, bad: Any) -> bool:
@@ -171,7 +172,12 @@ def mavproxy_argv(master: str, out: str, sysid: int = 1, compid: int = 195) -> l
 
 def write_router_keys(home: Path, master: str, passphrase: str) -> Path:
     """``HOME/.mavproxy/signing.keys`` (mode 600), where MAVProxy looks up the passphrase of a
-    link by its device (``host:port`` matches any protocol): never on a command line."""
+    link by its device (``host:port`` matches any protocol): never on a command line. MAVProxy
+    splits each line on whitespace and silently skips a line that is not two words: a
+    passphrase with a space would leave the link unsigned, so it is refused here."""
+    if not passphrase or any(c.isspace() for c in passphrase) or not passphrase.isascii():
+        raise ValueError("passphrase: must be non-empty ASCII without whitespace (MAVProxy's "
+                         "signing.keys format)")
     d = Path(home) / ".mavproxy"
     d.mkdir(parents=True, exist_ok=True, mode=0o700)
     device = master.split(":", 1)[1] if master.startswith(("udpin:", "udpout:", "udp:")) \

@@ -23,6 +23,7 @@ from sitl.signing import (
     read_key_file,
     signing_timestamp_now,
     write_key_file,
+    write_router_keys,
 )
 from tests.sitl.conftest import free_udp_port
 
@@ -205,3 +206,11 @@ def test_setup_signing_refused_armed_accepted_disarmed_and_persisted(tmp_path: P
         c.close()
         mock.stop()
 
+
+
+def test_router_keys_file_refuses_what_mavproxy_would_skip(tmp_path: Path) -> None:
+    p = write_router_keys(tmp_path, "udpin:127.0.0.1:14541", "s3cret-phrase")
+    assert p.read_text() == "127.0.0.1:14541 s3cret-phrase\n"
+    assert (p.stat().st_mode & 0o777) == 0o600
+    with pytest.raises(ValueError, match="whitespace"):
+        write_router_keys(tmp_path, "udpin:127.0.0.1:14541", "two words")
