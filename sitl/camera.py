@@ -1,9 +1,9 @@
 """The synthetic forward camera: renders the course's ArUco-marked gates, and packs datagrams.
 
 Frames. The course frame is NED (x north along the course, y east, z down). The vehicle pose is a
-position (3,) NED and a yaw (rad, 0 = north, positive towards east); the renderer assumes roll =
-pitch = 0 (a multicopter flying slowly is nearly level, and the onboard detector reports the gate
-in the camera frame anyway, so the tilt only matters for the daemon's camera-to-NED step). The
+position (3,) NED and a yaw (rad, 0 = north, positive towards east), with roll = pitch = 0 unless
+given (``roll_rad``/``pitch_rad``: a camera fixed to the body, ``kfrl-sitl --camera-only
+--camera-stabilised false``; the default level camera is a gimbal's, or the mock's). The
 camera sits at ``course.camera.mount_xyz_m`` in the body frame (FRD), rotated by
 ``mount_rpy_deg`` (roll, pitch, yaw, ZYX order, mount-to-body). The optical frame is OpenCV's: x
 right, y down, z forward; with zero mount rotation optical z = body x, optical x = body y,
@@ -165,18 +165,21 @@ class GateCamera:
             out[k, :, 2] = (zc - half, zc - half, zc + half, zc + half)
         return out
 
-    def _camera_pose(self, vehicle_pos_m: np.ndarray, vehicle_yaw_rad: float):
+    def _camera_pose(self, vehicle_pos_m: np.ndarray, vehicle_yaw_rad: float,
+                     roll_rad: float = 0.0, pitch_rad: float = 0.0):
         """(R_opt_ned, camera origin in NED): p_opt = R_opt_ned @ (p_ned - origin)."""
-        R_ned_body = _rot_z(float(vehicle_yaw_rad))
+        R_ned_body = (rpy_matrix(roll_rad, pitch_rad, float(vehicle_yaw_rad))
+                      if roll_rad or pitch_rad else _rot_z(float(vehicle_yaw_rad)))
         origin = np.asarray(vehicle_pos_m, dtype=np.float64).reshape(3) + R_ned_body @ self.mount_m
         R_ned_opt = R_ned_body @ self.R_body_opt
         return R_ned_opt.T, origin
 
     def ned_to_optical(
-        self, points_ned_m: np.ndarray, vehicle_pos_m: np.ndarray, vehicle_yaw_rad: float
+        self, points_ned_m: np.ndarray, vehicle_pos_m: np.ndarray, vehicle_yaw_rad: float,
+        roll_rad: float = 0.0, pitch_rad: float = 0.0,
     ) -> np.ndarray:
-        """NED points (..., 3) to the camera optical frame (roll = pitch = 0)."""
-        R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad)
+        """NED points (..., 3) to the camera optical frame."""
+        R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad, roll_rad, pitch_rad)
         return (np.asarray(points_ned_m, dtype=np.float64) - origin) @ R.T
 
     def _project(self, pts_opt: np.ndarray) -> np.ndarray:
@@ -272,6 +275,8 @@ class GateCamera:
         gate_centres_m: np.ndarray,
         gate_angles_rad: np.ndarray,
         grey: bool = False,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
     ) -> np.ndarray:
         """The camera image (H, W, 3) uint8 BGR for a vehicle at ``vehicle_pos_m`` (NED) with
         yaw ``vehicle_yaw_rad`` (roll = pitch = 0), gates at ``gate_centres_m`` (G, 3) NED swung
@@ -289,10 +294,12 @@ class GateCamera:
             and np.all(np.isfinite(angles))
             and np.all(np.isfinite(vehicle_pos_m))
             and math.isfinite(vehicle_yaw_rad)
+            and math.isfinite(roll_rad)
+            and math.isfinite(pitch_rad)
         ):
             raise CameraError("render: vehicle pose and gate states must be finite")
         img = np.full((self.height_px, self.width_px), self.options.background, np.uint8)
-        R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad)
+        R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad, roll_rad, pitch_rad)
         range_m = self.course.camera.range_m
         # Far gates first, so a near gate covers a far one.
         order = np.argsort(-np.linalg.norm(centres - origin, axis=1))
@@ -348,10 +355,13 @@ class GateCamera:
         vehicle_yaw_rad: float,
         gate_centres_m: np.ndarray,
         gate_angles_rad: np.ndarray,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
     ) -> bytes:
         """:meth:`render`, JPEG-encoded to at most ``MAX_JPEG_BYTES``."""
         # A grey scene encodes to the same picture with a third of the work.
-        grey = self.render(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad, True)
+        grey = self.render(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad, True,
+                           roll_rad, pitch_rad)
         return encode_jpeg(grey, self.options.jpeg_quality)
 
     # --- the pixel-free path --------------------------------------------------------------------
@@ -365,6 +375,8 @@ class GateCamera:
         noise_m: float | None = None,
         noise_per_m: float | None = None,
         dropout: float | None = None,
+        roll_rad: float = 0.0,
+        pitch_rad: float = 0.0,
     ) -> list[tuple[int, np.ndarray]]:
         """Noisy gate centres in the camera optical frame (m) for every gate inside the field of
         view and range, each dropped with probability ``dropout``. The noise is isotropic with
@@ -377,6 +389,8 @@ class GateCamera:
             np.asarray(gate_centres_m, dtype=np.float64).reshape(-1, 3),
             vehicle_pos_m,
             vehicle_yaw_rad,
+            roll_rad,
+            pitch_rad,
         )
         out: list[tuple[int, np.ndarray]] = []
         for gi, p in enumerate(opt):

@@ -29,7 +29,7 @@ class CameraStreamer:
         course: Course,
         gates: GateMotions,
         t0_s: float,
-        pose: Callable[[], tuple[np.ndarray, float] | None],
+        pose: Callable[[], tuple[float, ...] | tuple[np.ndarray, float] | None],
         mode: str = "frames",
         host: str = "127.0.0.1",
         port: int = 5600,
@@ -78,15 +78,17 @@ class CameraStreamer:
         p = self.pose()
         if p is None:
             return None
-        pos, yaw = p
+        pos, yaw, *tilt = p  # (pos, yaw) or (pos, yaw, roll, pitch): a body-fixed camera
+        roll, pitch = (float(tilt[0]), float(tilt[1])) if tilt else (0.0, 0.0)
         t_cap = self.clock()
         t_gate = t_cap - self.t0_s
         centres = self.gates.centres_m(t_gate)[0]
         if self.mode == "frames":
             angles = self.gates.angle_rad(t_gate)[0]
-            jpeg = self.camera.render_jpeg(pos, yaw, centres, angles)
+            jpeg = self.camera.render_jpeg(pos, yaw, centres, angles, roll, pitch)
             return encode_frame_datagram(frame_id, t_cap, jpeg)
-        dets = self.camera.detections(pos, yaw, centres, self._rng)
+        dets = self.camera.detections(pos, yaw, centres, self._rng, roll_rad=roll,
+                                      pitch_rad=pitch)
         return encode_detection_datagram(frame_id, t_cap, dets)
 
     def _run(self) -> None:

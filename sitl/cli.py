@@ -52,7 +52,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-only", action="store_true",
                    help="no autopilot: render from the pose an existing autopilot reports")
     p.add_argument("--listen", default="udpin:127.0.0.1:14550",
-                   help="--camera-only: pymavlink URL of the autopilot's telemetry")
+                   help="--camera-only: pymavlink URL of the autopilot's telemetry (the "
+                        "autopilot is --sysid, component 1; everything else is ignored)")
+    p.add_argument("--camera-stabilised", choices=("true", "false"), default="true",
+                   help="--camera-only: true = a level camera (gimbal), rendered by yaw only; "
+                        "false = fixed to the body, rendered with roll and pitch too (the "
+                        "daemon's camera.stabilised must say the same)")
     p.add_argument("--signing-key", type=Path, default=None,
                    help="PX4 signing key file (32-byte key + timestamp, see docs/sitl.md); "
                         "with a key, unsigned commands are ignored")
@@ -112,9 +117,10 @@ def _run_mock(args: argparse.Namespace) -> int:
 
 
 def _run_camera_only(args: argparse.Namespace) -> int:
-    """Render the gates from the pose a real autopilot reports (LOCAL_POSITION_NED + ATTITUDE)."""
+    """Render the gates from the pose the autopilot ``--sysid`` reports (sitl.camera_only)."""
     from pymavlink import mavutil
 
+    from sitl.camera_only import PoseSource, read_loop
     from sitl.camera_stream import CameraStreamer
 
     if args.camera == "off":
@@ -124,33 +130,27 @@ def _run_camera_only(args: argparse.Namespace) -> int:
     gates = sample_gates(course, np.random.default_rng(args.seed), 1,
                          dynamic=not args.static_gates, omega_rad_s=args.omega)
     t0 = time.monotonic()
-    state: dict[str, Any] = {"pos": None, "yaw": 0.0}
-    lock = threading.Lock()
-
-    def pose() -> tuple[np.ndarray, float] | None:
-        with lock:
-            return None if state["pos"] is None else (state["pos"].copy(), state["yaw"])
-
-    conn = mavutil.mavlink_connection(args.listen, dialect="common")
-    streamer = CameraStreamer(course, gates, t0, pose, args.camera, args.host, args.camera_port,
-                              args.camera_rate_hz, args.seed)
+    # A ground station's identity (255/190) by default: it asks for streams, never commands.
+    conn = mavutil.mavlink_connection(args.listen, dialect="common", source_system=255,
+                                      source_component=190)
+    source = PoseSource(conn, args.sysid, args.camera_rate_hz,
+                        stabilised=args.camera_stabilised == "true")
+    streamer = CameraStreamer(course, gates, t0, source.pose, args.camera, args.host,
+                              args.camera_port, args.camera_rate_hz, args.seed)
     stop = threading.Event()
     _install_signals(stop)
     streamer.start()
     _write_ready(args.ready_file, {"pid": os.getpid(), "camera": args.camera,
-                                   "camera_port": args.camera_port, "t0_monotonic_s": t0})
+                                   "camera_port": args.camera_port, "t0_monotonic_s": t0,
+                                   "sysid": args.sysid})
     deadline = None if args.duration_s is None else time.monotonic() + args.duration_s
-    while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
-        msg = conn.recv_match(type=["LOCAL_POSITION_NED", "ATTITUDE"], blocking=True, timeout=0.2)
-        if msg is None:
-            continue
-        with lock:
-            if msg.get_type() == "LOCAL_POSITION_NED":
-                state["pos"] = np.array([msg.x, msg.y, msg.z])
-            else:
-                state["yaw"] = float(msg.yaw)
+    read_loop(conn, source, lambda: not stop.is_set() and (
+        deadline is None or time.monotonic() < deadline))
     streamer.stop()
     conn.close()
+    print(f"kfrl-sitl: camera-only: {streamer.frames_sent} frames sent, {source.stale_frames} "
+          f"skipped on a stale pose, {source.foreign} messages from other systems ignored, "
+          f"{source.requests_sent} SET_MESSAGE_INTERVAL requests", file=sys.stderr, flush=True)
     return 0
 
 
