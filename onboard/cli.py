@@ -122,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         print(msg)
         if code != daemon.EXIT_OK:
             return code
+        from onboard.signing_check import signing_report
+
+        print(signing_report(cfg.link), flush=True)
         vcode, vmsg = asyncio.run(daemon.check_vehicle(cfg, a.check_vehicle_s))
         print(vmsg)
         if vcode == daemon.EXIT_PARAMS:

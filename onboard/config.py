@@ -70,10 +70,21 @@ def check_link_url(url: str) -> str:
 class LinkConfig:
     url: str = "udpin://127.0.0.1:14540"
     autopilot_sysid: int = 1  # obey only this system (F20)
+    # "off": MAVSDK (which cannot sign) talks to the autopilot's link directly, unsigned.
+    # "router": a MAVLink 2 signing router (deploy/kfrl-signing-router.service) sits between
+    # MAVSDK on loopback (``url``) and the autopilot; --check listens for signed traffic.
+    signing: str = "off"
+    signing_keys: str = ""  # the router's signing.keys, for --check (its mode, never its text)
 
     def __post_init__(self) -> None:
         check_link_url(self.url)
         _num("link.autopilot_sysid", self.autopilot_sysid, 1, 255, integer=True)
+        if self.signing not in ("off", "router"):
+            raise ConfigError(f"link.signing: must be 'off' or 'router', got {self.signing!r}")
+        m = _UDPIN.match(self.url)
+        if self.signing == "router" and (m is None or not m["host"].startswith("127.")):
+            raise ConfigError("link.signing = 'router': link.url must be the router's loopback "
+                              f"port, e.g. 'udpin://127.0.0.1:14540', got {self.url!r}")
 
 
 @dataclass(frozen=True)

@@ -214,3 +214,42 @@ def test_router_keys_file_refuses_what_mavproxy_would_skip(tmp_path: Path) -> No
     assert (p.stat().st_mode & 0o777) == 0o600
     with pytest.raises(ValueError, match="whitespace"):
         write_router_keys(tmp_path, "udpin:127.0.0.1:14541", "two words")
+
+
+@pytest.mark.parametrize("signed", [True, False])
+def test_check_line_tells_a_signed_link_from_an_unsigned_one(tmp_path: Path, signed: bool) -> None:
+    from onboard.config import LinkConfig
+    from onboard.signing_check import signing_report
+
+    key_path = None
+    if signed:
+        key_path = tmp_path / "secret"
+        write_key_file(key_path, KEY, signing_timestamp_now())
+    keys = tmp_path / "signing.keys"
+    keys.write_text("127.0.0.1:1 x\n")
+    keys.chmod(0o600)
+    mock, port = _mock(key_path)  # streams to ``port``, where the router would forward it
+    try:
+        line = signing_report(LinkConfig(url=f"udpin://127.0.0.1:{port}", signing="router",
+                                         signing_keys=str(keys)), listen_s=1.2)
+    finally:
+        mock.stop()
+    if signed:
+        assert "router: signed:" in line and "all signed" in line and "mode 600" in line
+    else:
+        assert "NOT SIGNED" in line
+    keys.chmod(0o644)
+    off = signing_report(LinkConfig(url=f"udpin://127.0.0.1:{port}"))
+    assert off.startswith("link signing: off")
+    nobody = signing_report(LinkConfig(url=f"udpin://127.0.0.1:{free_udp_port()}",
+                                       signing="router", signing_keys=str(keys)), listen_s=0.3)
+    assert "NOTHING heard" in nobody and "readable by others" in nobody
+
+
+def test_config_refuses_a_router_not_on_loopback() -> None:
+    from onboard.config import ConfigError, LinkConfig
+
+    with pytest.raises(ConfigError, match="loopback"):
+        LinkConfig(url="serial:///dev/ttyAMA0:921600", signing="router")
+    with pytest.raises(ConfigError, match="'off' or 'router'"):
+        LinkConfig(signing="mavproxy")
