@@ -6,6 +6,7 @@ the autopilot's signature check (the unsigned on/off pair is tests/sitl/test_sig
 
 from __future__ import annotations
 
+import importlib.util
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,6 +36,9 @@ def pursuit(tmp_path_factory) -> Path:
 
 def test_signed_flight_passes_and_unsigned_foreign_commands_are_dropped(
         tmp_path: Path, pursuit: Path) -> None:
+    if importlib.util.find_spec("MAVProxy") is None:
+        pytest.fail("MAVProxy is not installed: pip install --no-deps MAVProxy==1.8.75 "
+                    "(pyproject.toml, the signing extra, says why --no-deps)")
     key_path = tmp_path / "sd" / "mavlink" / ".secret"
     key_path.parent.mkdir(parents=True)
     write_key_file(key_path, key_from_passphrase(PASSPHRASE), signing_timestamp_now())
