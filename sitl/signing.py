@@ -163,11 +163,13 @@ def mavproxy_argv(master: str, out: str, sysid: int = 1, compid: int = 195) -> l
     MAVSDK's companion identity (1/195), or the autopilot would address its ACKs to the router
     and MAVSDK would time out. Its own heartbeat and stream-rate requests are off and only the
     signing module is loaded, so the router adds next to no traffic of its own.
+    ``allow_unsigned 0``: MAVProxy's default accepts (and forwards to MAVSDK) unsigned or badly
+    signed packets from the autopilot's side; off, only RADIO and RADIO_STATUS pass unsigned.
     """
     return [sys.executable, "-m", "MAVProxy.mavproxy", f"--master={master}", f"--out={out}",
             "--non-interactive", "--no-state", "--default-modules=signing", "--streamrate=-1",
             f"--source-system={sysid}", f"--source-component={compid}", "--mavversion=2.0",
-            "--cmd=set heartbeat 0"]
+            "--cmd=set heartbeat 0", "--cmd=set allow_unsigned 0"]
 
 
 def write_router_keys(home: Path, master: str, passphrase: str) -> Path:

@@ -90,3 +90,25 @@ def test_signed_flight_passes_and_unsigned_foreign_commands_are_dropped(
     # Every unsigned message was a foreign command: the router signed all of ours.
     assert sent["foreign"] >= 20
     assert counters["signature_rejected"] == sent["foreign"]
+
+
+@pytest.mark.parametrize("mock_keyed", [True, False])
+def test_router_passes_up_only_signed_packets(tmp_path: Path, mock_keyed: bool) -> None:
+    """Downlink: with ``allow_unsigned 0`` the router forwards the autopilot's packets to
+    MAVSDK only when they are signed with the key (an unkeyed autopilot is not heard)."""
+    from sitl.mock_px4 import MockConfig, MockPX4
+
+    key_path = None
+    if mock_keyed:
+        key_path = tmp_path / "secret"
+        write_key_file(key_path, key_from_passphrase(PASSPHRASE), signing_timestamp_now())
+    master_port, out_port = free_udp_port(), free_udp_port()
+    mock = MockPX4(MockConfig(api_port=master_port, signing_key_path=key_path)).start()
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{out_port}")
+    try:
+        with SigningRouter(tmp_path / "router", PASSPHRASE, master_port, out_port):
+            hb = listener.recv_match(type="HEARTBEAT", blocking=True, timeout=8.0)
+    finally:
+        listener.close()
+        mock.stop()
+    assert (hb is not None) == mock_keyed
