@@ -150,7 +150,7 @@ class MockPX4:
                                    self.telemetry, cfg.home_alt_m)
         self.router = Router(cfg.sysid, self.commander, self.telemetry, self.param_server,
                              self.truth, self.counters, self._lock, clock)
-        self.signing = MockSigning(cfg.signing_key_path, self.router._rx, tx, self.counters)
+        self.signing = MockSigning(cfg.signing_key_path, self.router.parser, tx, self.counters)
         self.router.signing = self.signing
         self.handlers = ControlHandlers(self)
         self.camera_streamer: Any = None

@@ -71,6 +71,11 @@ class Router:
             "SETUP_SIGNING": self._on_setup_signing,
         }
 
+    @property
+    def parser(self) -> Any:
+        """The MAVLink parser every datagram goes through (signing verifies in it)."""
+        return self._rx
+
     def receive(self, data: bytes, addr: Addr, t_arrival_s: float | None = None) -> None:
         """One datagram (the link's ``Receiver``)."""
         try:
