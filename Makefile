@@ -15,8 +15,12 @@ $(PY):
 install-fly: $(PY)
 	$(PIP) install --quiet -e '.[sitl,plot]'
 
+# MAVProxy is the signing router (docs/safety.md). Its own requirements pull in vtk and
+# opencv-python, which would shadow opencv-python-headless: its few real needs are in the
+# `signing` extra, MAVProxy itself goes in without its dependencies.
 install-dev: $(PY)
 	$(PIP) install --quiet -e '.[sitl,train,dev]'
+	$(PIP) install --quiet --no-deps 'MAVProxy==1.8.75'
 
 demo: install-fly
 	$(PY) -m onboard.demo
