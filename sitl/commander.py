@@ -1,21 +1,30 @@
 """The mock's commander: vehicle commands, flight modes, arming and the failsafes, as PX4's
-commander and offboard mode do them (shared/notes/MAVSDK4_AND_PX4_FACTS.md is the reference).
+commander and offboard mode do them (shared/notes/MAVSDK4_AND_PX4_FACTS.md is the reference;
+docs/sitl.md lists the PX4 source file behind each rule).
 
 Every method that depends on time takes ``now_s`` (the mock's clock), so the rules below are
 testable without sockets or threads.
 
-- Modes are PX4's (main, sub) pairs (``PX4_MODES``); every arm or mode change announces an
-  extra heartbeat (it cuts MAVSDK's view lag).
+- Modes are PX4's (main, sub) pairs (``PX4_MODES``), including the manual ones an operator can
+  take over to. A mode or arm change is seen on the ground only with the next 1 Hz heartbeat,
+  as on PX4 (the commander announces nothing itself).
+- The manual modes (``MANUAL_MODES``) need manual control: over MAVLink they are refused, as
+  PX4 refuses them without RC; the control port's ``set_mode`` is an operator with RC.
 - Offboard needs a fresh setpoint stream (>2 Hz: the latest setpoint younger than
   ``SETPOINT_STREAM_S``), both to switch to OFFBOARD and to arm while OFFBOARD is selected;
   one fresh setpoint is enough, which is why MAVSDK's ``set_*()`` then ``start()`` works.
 - In OFFBOARD a setpoint older than COM_OF_LOSS_T triggers COM_OBL_RC_ACT and a STATUSTEXT.
   Without RC, PX4 cannot fall back to Position/Altitude/Stabilized: those choices hold, then
   return after ``NO_RC_FALLBACK_DELAY_S`` (docs/sitl.md: what real SIH does).
-- Auto-disarm: COM_DISARM_LAND after a touchdown, COM_DISARM_PRFLT when armed and never
-  lifted off. Disarming in the air is denied unless forced (``FORCE_DISARM_MAGIC``).
+- Landed is the land detector's (``sitl.land_detector``), not the touchdown: disarming in the
+  air is denied unless forced (``FORCE_DISARM_MAGIC``); auto-disarm COM_DISARM_LAND after
+  landed, or COM_SPOOLUP_TIME + COM_DISARM_PRFLT after arming without a take-off.
+- Take-off: spool-up and the take-off ramp (``sitl.land_detector.TakeoffHandling``) limit the
+  climb of any mode, offboard included.
+- Home is set again at arming and at take-off (COM_HOME_EN), as PX4's commander does; RTL and
+  the geofence are relative to it.
 - Geofence: GF_MAX_HOR_DIST / GF_MAX_VER_DIST (0 = off), GF_ACTION on the breach's edge.
-- SET_POSITION_TARGET_LOCAL_NED: PX4's type_mask and frame rules (``parse_setpoint``).
+- SET_POSITION_TARGET_LOCAL_NED: PX4's type_mask, frame and NaN rules (``sitl.setpoint``).
 """
 
 from __future__ import annotations
@@ -29,23 +38,33 @@ from typing import Any, Protocol
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl.flight_model import FlightModel, ParamLookup, Setpoint
+from sitl import land_detector as ld
+from sitl.flight_model import FlightModel, ParamLookup
 from sitl.ground_truth import GroundTruth
+from sitl.setpoint import Setpoint, parse_setpoint, setpoint_to_fly, setpoint_valid
 
 log = logging.getLogger(__name__)
 
 M = mavlink
 
-#: PX4 (main mode, sub mode) for the modes the mock knows.
+#: PX4 (main mode, sub mode) for the modes the mock knows (px4_custom_mode.h).
 PX4_MODES: dict[str, tuple[int, int]] = {
+    "MANUAL": (1, 0),
+    "ALTCTL": (2, 0),
     "POSCTL": (3, 0),
-    "OFFBOARD": (6, 0),
     "TAKEOFF": (4, 2),
     "HOLD": (4, 3),
     "RTL": (4, 5),
     "LAND": (4, 6),
+    "ACRO": (5, 0),
+    "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0),
 }
 MODE_BY_PX4 = {v: k for k, v in PX4_MODES.items()}
+#: Modes that need manual control (PX4's mode_requirements.cpp): refused over MAVLink, no RC.
+MANUAL_MODES = frozenset({"MANUAL", "ALTCTL", "POSCTL", "ACRO", "STABILIZED"})
+_MODE_TEXT = {"MANUAL": "Manual", "ALTCTL": "Altitude", "POSCTL": "Position", "ACRO": "Acro",
+              "STABILIZED": "Stabilized"}
 
 FORCE_DISARM_MAGIC = 21196  # param2 of ARM_DISARM that forces a disarm in the air
 NO_RC_FALLBACK_DELAY_S = 1.0
@@ -59,53 +78,11 @@ _RC_FALLBACK_ACTIONS = (0, 1, 2)  # Position, Altitude, Stabilized: need RC, whi
 _GEOFENCE_MODE = {2: "HOLD", 3: "RTL", 5: "LAND"}  # GF_ACTION; 4 terminates, 1 only warns
 _GF_TERMINATE = 4
 
-# SET_POSITION_TARGET_LOCAL_NED type_mask bits (POSITION_TARGET_TYPEMASK)
-_IGNORE_POS = (1, 2, 4)
-_IGNORE_VEL = (8, 16, 32)
-_IGNORE_YAW = 1024
-_IGNORE_YAW_RATE = 2048
-_FORCE_SET = 512
-_OFFBOARD_FRAMES = (
-    M.MAV_FRAME_LOCAL_NED,
-    M.MAV_FRAME_LOCAL_OFFSET_NED,
-    M.MAV_FRAME_BODY_NED,
-    M.MAV_FRAME_BODY_OFFSET_NED,
-)
-
 
 class Announcer(Protocol):
     """What the commander tells the ground (the telemetry side implements it)."""
 
-    def heartbeat_now(self, now_s: float) -> None: ...
-
     def statustext(self, severity: int, text: str, now_s: float) -> None: ...
-
-
-def parse_setpoint(msg: Any, t_rx: float, yaw_rad: float,
-                   position_m: np.ndarray) -> Setpoint | None:
-    """PX4's rules: a known local frame; per axis a component counts if its ignore bit is
-    clear and its value finite (NaN means "not set"); body frames rotate by the current
-    yaw, offset frames are relative to the current position. None: rejected."""
-    mask, frame = msg.type_mask, msg.coordinate_frame
-    if frame not in _OFFBOARD_FRAMES or mask & _FORCE_SET:
-        return None
-    raw_p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-    raw_v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-    pos = np.array([raw_p[i] if not mask & b else np.nan for i, b in enumerate(_IGNORE_POS)])
-    vel = np.array([raw_v[i] if not mask & b else np.nan for i, b in enumerate(_IGNORE_VEL)])
-    if frame in (M.MAV_FRAME_BODY_NED, M.MAV_FRAME_BODY_OFFSET_NED):
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        pos = rot @ np.nan_to_num(pos, nan=0.0) + np.where(np.isnan(pos), np.nan, 0.0)
-        if np.any(np.isnan(vel)) and not np.all(np.isnan(vel[:2])):
-            vel = np.where(np.isnan(vel), 0.0, vel)  # a body velocity needs both xy axes
-        vel = rot @ vel
-    if frame != M.MAV_FRAME_LOCAL_NED:
-        pos = pos + position_m
-    yaw = msg.yaw if not mask & _IGNORE_YAW and math.isfinite(msg.yaw) else math.nan
-    yaw_rate = (msg.yaw_rate if not mask & _IGNORE_YAW_RATE and math.isfinite(msg.yaw_rate)
-                else math.nan)
-    return Setpoint(t_rx, pos, vel, float(yaw), float(yaw_rate))
 
 
 class Commander:
@@ -118,6 +95,7 @@ class Commander:
         self.truth = truth
         self.announce = announce
         self.home_alt_m = home_alt_m
+        self.ground = ld.Ground(flight, param)
         self.reset(0.0)
 
     def reset(self, now_s: float, hovering: bool = False) -> None:
@@ -127,7 +105,10 @@ class Commander:
         self.mode = "HOLD"
         self.hold_target_m = pos.copy()
         self.takeoff_target_m = pos.copy()
+        self.home_m = np.zeros(3) if pos[2] < 0.0 else pos.copy()
         self.setpoint: Setpoint | None = None
+        self.last_valid: Setpoint | None = None
+        self.flown: Setpoint | None = None  # what the position controller flies in OFFBOARD
         self.setpoint_times: deque[float] = deque(maxlen=2)
         self.t_armed_s = -math.inf
         self.t_landed_s = now_s
@@ -135,7 +116,9 @@ class Commander:
         self.fence_breached = False
         self.failsafe_latched = False
         self.fallback_rtl_at_s: float | None = None
-        if hovering and not self.flight.landed:
+        flying = hovering and not self.flight.landed
+        self.ground.reset(flying)
+        if flying:
             self.flight.armed = True
             self.t_armed_s = now_s
             self.took_off_since_arm = True
@@ -143,6 +126,11 @@ class Commander:
     @property
     def armed(self) -> bool:
         return self.flight.armed
+
+    @property
+    def landed(self) -> bool:
+        """The land detector's landed state (what PX4 reports and acts on)."""
+        return self.ground.land.landed
 
     # --- modes and arming -----------------------------------------------------------------
     def set_mode(self, name: str, reason: str, now_s: float) -> None:
@@ -154,7 +142,7 @@ class Commander:
             self.hold_target_m = f.position_m + f.velocity_m_s * HOLD_LOOKAHEAD_S
             if f.landed:
                 self.hold_target_m = f.position_m
-        if name == "LAND":
+        if name in ("LAND", "ALTCTL"):
             self.hold_target_m = f.position_m
         f.yaw_target_rad = f.yaw_rad
         self.failsafe_latched = False
@@ -163,18 +151,23 @@ class Commander:
         if old != name:
             log.info("mode %s -> %s (%s)", old, name, reason)
             self.truth.mode_change(now_s, old, name, reason)
-        self.announce.heartbeat_now(now_s)
 
     def set_armed(self, armed: bool, reason: str, now_s: float) -> None:
         if armed == self.armed:
             return
         self.flight.set_armed(armed)
+        log.info("%s (%s)", "armed" if armed else "disarmed", reason)
+        self.truth.event(now_s, "armed" if armed else "disarmed", reason)
         if armed:
             self.t_armed_s = now_s
             self.took_off_since_arm = False
-        log.info("%s (%s)", "armed" if armed else "disarmed", reason)
-        self.truth.event(now_s, "armed" if armed else "disarmed", reason)
-        self.announce.heartbeat_now(now_s)
+            self._set_home("arming", now_s)
+
+    def _set_home(self, why: str, now_s: float) -> None:
+        """Commander's HomePosition::setHomePosition, at arming and at take-off."""
+        if self.param("COM_HOME_EN", 1) >= 0.5:
+            self.home_m = self.flight.position_m
+            self.truth.event(now_s, "home", f"{why}: {np.round(self.home_m, 2).tolist()}")
 
     def setpoints_fresh(self, now_s: float) -> bool:
         ts = self.setpoint_times
@@ -186,6 +179,11 @@ class Commander:
             self.announce.statustext(M.MAV_SEVERITY_CRITICAL,
                                      "Switching to Offboard is currently not possible", now_s)
             return M.MAV_RESULT_TEMPORARILY_REJECTED
+        if name in MANUAL_MODES:  # no manual control input: PX4 refuses these modes
+            self.announce.statustext(
+                M.MAV_SEVERITY_CRITICAL,
+                f"Switching to {_MODE_TEXT[name]} is currently not possible", now_s)
+            return M.MAV_RESULT_TEMPORARILY_REJECTED
         if name == "TAKEOFF":
             if not self.armed:
                 return M.MAV_RESULT_TEMPORARILY_REJECTED
@@ -195,14 +193,17 @@ class Commander:
 
     def _set_takeoff_target(self, alt_m: float) -> None:
         pos = self.flight.position_m
-        self.takeoff_target_m = np.array([pos[0], pos[1], min(-alt_m, pos[2])])
+        self.takeoff_target_m = np.array([pos[0], pos[1], min(self.home_m[2] - alt_m, pos[2])])
 
     def on_setpoint(self, msg: Any, t_rx: float) -> bool:
         """An offboard setpoint read at ``t_rx``; False if PX4's rules reject it."""
-        sp = parse_setpoint(msg, t_rx, self.flight.yaw_rad, self.flight.position_m)
+        sp, why = parse_setpoint(msg, t_rx, self.flight.yaw_rad)
         if sp is None:
+            self.announce.statustext(M.MAV_SEVERITY_CRITICAL, why, t_rx)
             return False
         self.setpoint = sp
+        if setpoint_valid(sp):
+            self.last_valid = sp
         self.setpoint_times.append(t_rx)
         return True
 
@@ -228,7 +229,7 @@ class Commander:
             return M.MAV_RESULT_ACCEPTED
         if not self.armed:
             return M.MAV_RESULT_ACCEPTED
-        if not self.flight.landed and round(p[1]) != FORCE_DISARM_MAGIC:
+        if not self.landed and round(p[1]) != FORCE_DISARM_MAGIC:
             self.announce.statustext(M.MAV_SEVERITY_CRITICAL, "Disarming denied: not landed",
                                      now_s)
             return M.MAV_RESULT_DENIED
@@ -239,8 +240,9 @@ class Commander:
         if not self.armed:
             return M.MAV_RESULT_TEMPORARILY_REJECTED
         alt = self.param("MIS_TAKEOFF_ALT", 2.5)
-        if math.isfinite(p[6]) and p[6] - self.home_alt_m > 0.5:
-            alt = p[6] - self.home_alt_m  # param7 is AMSL
+        home_amsl_m = self.home_alt_m - self.home_m[2]
+        if math.isfinite(p[6]) and p[6] - home_amsl_m > 0.5:
+            alt = p[6] - home_amsl_m  # param7 is AMSL
         self._set_takeoff_target(alt)
         self.set_mode("TAKEOFF", "command", now_s)
         return M.MAV_RESULT_ACCEPTED
@@ -263,28 +265,38 @@ class Commander:
 
     # --- one tick -------------------------------------------------------------------------
     def step(self, t_s: float) -> None:
-        """The failsafes at ``t_s``, then the mode's command through one physics step."""
+        """The failsafes at ``t_s``, then the mode's command through the take-off handling
+        and one physics step, then the land detector."""
         self.failsafes(t_s)
         f = self.flight
         cmd = yaw_rate = None
         if f.armed:
-            cmd = self._mode_command(t_s)
+            cmd = self.ground.limit(self._mode_command(t_s), self.mode, self.setpoint, t_s)
             sp = self.setpoint
             if self.mode == "OFFBOARD" and sp is not None and math.isnan(sp.yaw_rad) \
                     and not math.isnan(sp.yaw_rate_rad_s):
                 yaw_rate = sp.yaw_rate_rad_s
-        lifted_off, touched_down = f.step(cmd, yaw_rate)
-        if lifted_off:
-            self.took_off_since_arm = True
+        _lifted_off, touched_down = f.step(cmd, yaw_rate)
         if touched_down:
-            self.t_landed_s = t_s
             self.truth.event(t_s, "touchdown", f"at {np.round(f.position_m, 2).tolist()}")
+        self._detect_land(t_s, cmd)
+
+    def _detect_land(self, t_s: float, cmd: np.ndarray | None) -> None:
+        change = self.ground.update(t_s, cmd)
+        if change == "takeoff":
+            self.took_off_since_arm = True
+            self.truth.event(t_s, "takeoff detected", "land detector")
+            self._set_home("take-off", t_s)
+        elif change == "landed":
+            self.t_landed_s = t_s
+            self.truth.event(t_s, "landed", "land detector")
 
     def _mode_command(self, t_s: float) -> np.ndarray:
         """The velocity command (NED) the current mode asks of the velocity controller."""
         f, m = self.flight, self.mode
         if m == "OFFBOARD":
-            return f.offboard_command(self.setpoint)
+            self.flown = setpoint_to_fly(self.setpoint, self.last_valid, t_s)
+            return f.offboard_command(self.flown)
         if m == "TAKEOFF":
             cmd = f.takeoff_command(self.takeoff_target_m)
             if abs(f.position_m[2] - self.takeoff_target_m[2]) < TAKEOFF_DONE_M:
@@ -294,7 +306,11 @@ class Commander:
         if m == "LAND":
             return f.land_command(self.hold_target_m)
         if m == "RTL":
-            return f.rtl_command()
+            return f.rtl_command(self.home_m)
+        if m == "ALTCTL":
+            return f.coast_command(self.hold_target_m[2])
+        if m in ("MANUAL", "STABILIZED", "ACRO"):
+            return f.coast_command(None)
         return f.hold_command(self.hold_target_m)
 
     # --- failsafes ------------------------------------------------------------------------
@@ -303,7 +319,7 @@ class Commander:
             sp_t = self.setpoint_times[-1] if self.setpoint_times else -math.inf
             if now_s - sp_t > self.param("COM_OF_LOSS_T", 1.0):
                 self._offboard_loss(now_s)
-        if self.armed and self.flight.landed:
+        if self.armed:
             self._auto_disarm(now_s)
         if self.fallback_rtl_at_s is not None and now_s >= self.fallback_rtl_at_s:
             self.set_mode("RTL", "failsafe: offboard loss, no RC fallback", now_s)
@@ -311,13 +327,15 @@ class Commander:
             self._geofence(now_s)
 
     def _auto_disarm(self, now_s: float) -> None:
+        """Commander::handleAutoDisarm: landed for COM_DISARM_LAND after a take-off, or
+        COM_SPOOLUP_TIME + COM_DISARM_PRFLT after arming without one."""
         if self.took_off_since_arm:
             limit = self.param("COM_DISARM_LAND", 2.0)
-            if limit > 0 and now_s - self.t_landed_s > limit:
+            if limit > 0 and self.landed and now_s - self.t_landed_s >= limit:
                 self.set_armed(False, "auto disarm after landing", now_s)
         else:
             limit = self.param("COM_DISARM_PRFLT", 10.0)
-            if limit > 0 and now_s - self.t_armed_s > limit:
+            if limit > 0 and now_s - self.t_armed_s >= limit + self.param("COM_SPOOLUP_TIME", 1.0):
                 self.set_armed(False, "auto disarm: no takeoff", now_s)
 
     def _offboard_loss(self, now_s: float) -> None:
@@ -335,7 +353,7 @@ class Commander:
         self.failsafe_latched = True
 
     def _geofence(self, now_s: float) -> None:
-        pos = self.flight.position_m
+        pos = self.flight.position_m - self.home_m  # PX4's geofence distances are from home
         hor_max = self.param("GF_MAX_HOR_DIST", 0.0)
         ver_max = self.param("GF_MAX_VER_DIST", 0.0)
         breach = (hor_max > 0 and math.hypot(pos[0], pos[1]) > hor_max) or \

@@ -146,8 +146,7 @@ class ControlHandlers:
         now = m.clock()
         m.reset_vehicle(np.zeros(3) if position_m is None else np.asarray(position_m),
                         now, hovering=hovering)
-        m.truth.event(now, "reset", "control interface")
-        m.telemetry.heartbeat_now(now)
+        m.truth.event(now, "reset", "control interface")  # the streams restart: due now
 
     def shutdown(self) -> None:
         self.mock.request_stop()

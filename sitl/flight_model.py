@@ -5,7 +5,8 @@ limits from the parameters) for one vehicle, plus what the autopilot adds around
   when disarmed in the air.
 - Yaw with a rate limit (MPC_YAWRAUTO_MAX), a P loop on the yaw target or an offboard yaw rate.
 - Attitude: roll and pitch are the tilt that produces the horizontal acceleration, low-passed.
-- Small P position loops for Hold / Takeoff / Land / RTL and for offboard position setpoints;
+- Small P position loops for Hold / Takeoff / Land / RTL and for offboard position setpoints,
+  and the operator's centred sticks in the manual modes (``coast_command``);
   velocity setpoints go straight into the velocity response (what PX4's offboard velocity
   control does). Acceleration-only setpoints are not modelled (zero velocity).
 - The ``drift`` fault: the reported (estimated) position walks away from the truth.
@@ -17,11 +18,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
+from sitl.setpoint import Setpoint
 from sitl.world import GRAVITY_M_S2, VehicleBatch, VehicleParams
+
+__all__ = ["FlightModel", "ParamLookup", "Setpoint", "clamp_velocity", "wrap_pi"]
 
 # Position-loop gains of the mock's own controllers (Hold, Takeoff, Land, RTL, position setpoints)
 KP_XY_1_S = 1.0
@@ -34,17 +37,6 @@ _RTL_CLIMB_FIRST_M = 1.0  # farther from home than this, climb to the return alt
 
 #: A parameter lookup: (name, default) -> value.
 ParamLookup = Callable[[str, float], float]
-
-
-@dataclass
-class Setpoint:
-    """The last valid offboard setpoint, resolved into the local NED frame at arrival."""
-
-    t_s: float
-    pos_m: np.ndarray  # NaN where not used
-    vel_m_s: np.ndarray  # NaN where not used
-    yaw_rad: float  # NaN = not used
-    yaw_rate_rad_s: float  # NaN = not used
 
 
 def wrap_pi(a: float) -> float:
@@ -160,16 +152,29 @@ class FlightModel:
     def hold_command(self, hold_target_m: np.ndarray) -> np.ndarray:
         return np.zeros(3) if self.landed else self.goto(hold_target_m)
 
-    def rtl_command(self) -> np.ndarray:
-        """Climb to RTL_RETURN_ALT (if far), fly home at that altitude, then descend."""
+    def rtl_command(self, home_m: np.ndarray | None = None) -> np.ndarray:
+        """Climb to RTL_RETURN_ALT above home (default: the origin) if far, fly home at that
+        altitude, then descend."""
+        home_m = np.zeros(3) if home_m is None else home_m
         pos = self.position_m
-        alt = max(self.param("RTL_RETURN_ALT", 5.0), -pos[2])
-        if math.hypot(pos[0], pos[1]) > _RTL_AT_HOME_M:
-            if -pos[2] < alt - _RTL_AT_HOME_M and math.hypot(pos[0], pos[1]) > _RTL_CLIMB_FIRST_M:
-                return self.goto(np.array([pos[0], pos[1], -alt]))
-            return self.goto(np.array([0.0, 0.0, -alt]))
-        cmd = self.goto(np.array([0.0, 0.0, pos[2]]))
+        rel = pos - home_m
+        alt = max(self.param("RTL_RETURN_ALT", 5.0), -rel[2])
+        dist = math.hypot(rel[0], rel[1])
+        if dist > _RTL_AT_HOME_M:
+            if -rel[2] < alt - _RTL_AT_HOME_M and dist > _RTL_CLIMB_FIRST_M:
+                return self.goto(np.array([pos[0], pos[1], home_m[2] - alt]))
+            return self.goto(np.array([home_m[0], home_m[1], home_m[2] - alt]))
+        cmd = self.goto(np.array([home_m[0], home_m[1], pos[2]]))
         cmd[2] = self.param("MPC_LAND_SPEED", 0.7)
+        return cmd
+
+    def coast_command(self, hold_z_m: float | None) -> np.ndarray:
+        """An operator's centred sticks in a manual mode: no position hold, the vehicle keeps
+        its velocity (the velocity response's drag slows it); ``hold_z_m`` holds altitude
+        (ALTCTL), None lets the vertical speed coast too (STABILIZED, MANUAL, ACRO)."""
+        cmd = self.velocity_m_s
+        if hold_z_m is not None:
+            cmd[2] = KP_Z_1_S * (hold_z_m - self.position_m[2])
         return cmd
 
     # --- one physics step -----------------------------------------------------------------

@@ -139,10 +139,10 @@ class MockPX4:
                          kernel_stamps=clock is time.monotonic)
         self._dt_s = 1.0 / cfg.physics_rate_hz
         tx = mavlink.MAVLink(None, srcSystem=cfg.sysid, srcComponent=1)  # one sequence
-        self.param_server = ParamServer(self.params_path, tx)
+        self.param_server = ParamServer(self.params_path, tx, cfg.sysid)
         self.flight = FlightModel(self._dt_s, self.param_server.get)
         self.param_server.on_change = self.flight.set_limits  # the limits follow, as on PX4
-        self.telemetry = Telemetry(cfg, tx, self.flight, lambda: self.commander.mode,
+        self.telemetry = Telemetry(cfg, tx, self.flight, lambda: self.commander,
                                    self.truth, self.link, self._lock, clock, self.t0_s)
         self.commander = Commander(self.flight, self.param_server.get, self.truth,
                                    self.telemetry, cfg.home_alt_m)

@@ -38,14 +38,43 @@ from onboard.params import (
 
 __all__ = [
     "INT32_MAX", "INT32_MIN", "MAX_PARAMS_FILE_BYTES", "MAX_PARAM_NAME_CHARS", "PARAM_TYPES",
-    "PARAM_TYPE_INT32", "PARAM_TYPE_REAL32", "ParamValue", "ParamsError", "check_value",
-    "decode_value", "default_params_path", "encode_value", "load_params", "parse_params",
-    "values",
+    "PARAM_TYPE_INT32", "PARAM_TYPE_REAL32", "PX4_DEFAULTS", "ParamValue", "ParamsError",
+    "check_value", "decode_value", "default_params_path", "encode_value", "load_params",
+    "parse_params", "values", "with_px4_defaults",
 ]
 
 PARAM_TYPES = (PARAM_TYPE_INT32, PARAM_TYPE_REAL32)
 
 ParamValue = tuple[float | int, int]
+
+#: The PX4 parameters the mock reads, at PX4's defaults (each one's ``*_params.yaml`` or
+#: ``module.yaml`` in PX4-Autopilot: commander, land_detector, mc_pos_control, navigator,
+#: geofence). A ``.params`` file overrides any of them; the mock serves the rest as PX4 would.
+PX4_DEFAULTS: dict[str, ParamValue] = {
+    "COM_OF_LOSS_T": (1.0, PARAM_TYPE_REAL32),
+    "COM_OBL_RC_ACT": (0, PARAM_TYPE_INT32),
+    "COM_DISARM_LAND": (2.0, PARAM_TYPE_REAL32),
+    "COM_DISARM_PRFLT": (10.0, PARAM_TYPE_REAL32),
+    "COM_SPOOLUP_TIME": (1.0, PARAM_TYPE_REAL32),
+    "COM_HOME_EN": (1, PARAM_TYPE_INT32),
+    "MPC_XY_VEL_MAX": (12.0, PARAM_TYPE_REAL32),
+    "MPC_XY_CRUISE": (5.0, PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_MAX_UP": (3.0, PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_MAX_DN": (1.5, PARAM_TYPE_REAL32),
+    "MPC_Z_VEL_P_ACC": (4.0, PARAM_TYPE_REAL32),
+    "MPC_ACC_HOR": (3.0, PARAM_TYPE_REAL32),
+    "MPC_LAND_SPEED": (0.7, PARAM_TYPE_REAL32),
+    "MPC_TKO_SPEED": (1.5, PARAM_TYPE_REAL32),
+    "MPC_TKO_RAMP_T": (3.0, PARAM_TYPE_REAL32),
+    "MPC_YAWRAUTO_MAX": (60.0, PARAM_TYPE_REAL32),
+    "MIS_TAKEOFF_ALT": (2.5, PARAM_TYPE_REAL32),
+    "RTL_RETURN_ALT": (30.0, PARAM_TYPE_REAL32),  # SIH airframe (the yaml: 60)
+    "LNDMC_Z_VEL_MAX": (0.25, PARAM_TYPE_REAL32),
+    "LNDMC_XY_VEL_MAX": (1.5, PARAM_TYPE_REAL32),
+    "GF_ACTION": (2, PARAM_TYPE_INT32),
+    "GF_MAX_HOR_DIST": (0.0, PARAM_TYPE_REAL32),
+    "GF_MAX_VER_DIST": (0.0, PARAM_TYPE_REAL32),
+}
 
 
 def check_value(name: str, value: float | int, param_type: int) -> float | int:
@@ -80,6 +109,14 @@ def parse_params(text: str, where: str = "<memory>") -> dict[str, ParamValue]:
 def load_params(path: str | Path | None = None) -> dict[str, ParamValue]:
     """Read a QGroundControl ``.params`` file (default: ``firmware_params/kfrl.params``)."""
     return _served(onboard_params.load_params(path))
+
+
+def with_px4_defaults(params: dict[str, ParamValue]) -> dict[str, ParamValue]:
+    """``params`` in their order, then every ``PX4_DEFAULTS`` entry they do not set."""
+    out = dict(params)
+    for name, (value, ptype) in PX4_DEFAULTS.items():
+        out.setdefault(name, (check_value(name, value, ptype), ptype))
+    return out
 
 
 def values(params: dict[str, ParamValue]) -> dict[str, float]:

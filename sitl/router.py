@@ -152,16 +152,16 @@ class Router:
 
     # --- parameters -------------------------------------------------------------------------
     def _on_param_request_read(self, msg: Any, addr: Addr, _t: float, _a: float) -> None:
-        if self._for_us(msg.target_system, msg.target_component):
+        if self.params.for_us(msg):
             for m in self.params.on_request_read(msg):
                 self.telemetry.reply(m, addr)
 
     def _on_param_request_list(self, msg: Any, addr: Addr, _t: float, _a: float) -> None:
-        if self._for_us(msg.target_system, msg.target_component):
+        if self.params.for_us(msg):
             for m in self.params.on_request_list(msg):
                 self.telemetry.reply(m, addr)
 
     def _on_param_set(self, msg: Any, addr: Addr, _t: float, _a: float) -> None:
-        if self._for_us(msg.target_system, msg.target_component):
+        if self.params.for_us(msg):
             for m in self.params.on_set(msg):
                 self.telemetry.reply(m, addr)

@@ -1,19 +1,28 @@
 """The mock's telemetry: MAVLink message builders, the stream table and the sending side.
 
-- HEARTBEAT 1 Hz from ``sysid``/compid 1 as a PX4 quadrotor, ``custom_mode = main << 16 |
-  sub << 24``, plus an extra one on every arm or mode change (``heartbeat_now``).
+- HEARTBEAT at a constant 1 Hz from ``sysid``/compid 1 as a PX4 quadrotor, ``custom_mode =
+  main << 16 | sub << 24``. Nothing else sends one: PX4's HEARTBEAT stream is never sped up
+  (``src/modules/mavlink/mavlink_main.cpp``), so a client sees a mode or arm change up to 1 s
+  late.
 - The streams at PX4's "onboard" rates (``DEFAULT_STREAM_RATES_HZ``), changed by
   SET_MESSAGE_INTERVAL (interval 0: back to the default, < 0: off) up to
   ``MAX_STREAM_RATE_HZ``; a stream that falls behind skips ahead rather than bursting.
 - REQUEST_MESSAGE and REQUEST_AUTOPILOT_CAPABILITIES answer *after* the COMMAND_ACK, as PX4
   does (``after_ack``).
-- SYS_STATUS reports the sensors present, enabled and healthy, with PREARM_CHECK set (what
-  MAVSDK's ``health.is_armable`` reads).
+- SYS_STATUS as PX4's stream composes it (``src/modules/mavlink/streams/SYS_STATUS.hpp``):
+  health is set for every component PX4 reports that has no error, present or not; enabled is
+  present or unhealthy; PREARM_CHECK only in health (what MAVSDK's ``health.is_armable``
+  reads). PX4 reports no geofence bit and sends no FENCE_STATUS, so neither does the mock (a
+  ground station that reads a clear GEOFENCE health bit as a breach, as MAVProxy's fence module
+  does, says so for a real PX4 too).
+- EXTENDED_SYS_STATE's landed state is the land detector's (``sitl.land_detector``).
+- HOME_POSITION is the commander's home, set again at arming and take-off.
 - ODOMETRY's velocity is in the child frame (body FRD), rotated by yaw only (the level-flight
   approximation: roll and pitch stay small).
-- GLOBAL_POSITION_INT, GPS_RAW_INT and HOME_POSITION come from a fixed home latitude,
-  longitude and altitude with a flat-earth approximation; the local NED frame is the course
-  frame, its origin at home.
+- GLOBAL_POSITION_INT, GPS_RAW_INT and HOME_POSITION come from a fixed origin latitude,
+  longitude and altitude (``MockConfig.home_*``, the boot home) with a flat-earth
+  approximation; the local NED frame is the course frame, its origin there;
+  GLOBAL_POSITION_INT's relative altitude is above the current home.
 - Position and velocity are the *reported* ones (the ``drift`` fault moves them).
 - The ``drop_heartbeats`` fault drops only heartbeats; ``Link.drop_all`` drops everything
   before it is packed (so the sequence numbers do not advance).
@@ -32,7 +41,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl.clock import Clock
-from sitl.commander import PX4_MODES
+from sitl.commander import PX4_MODES, Commander
 from sitl.flight_model import FlightModel
 from sitl.ground_truth import GroundTruth
 from sitl.link import Addr, Link
@@ -63,16 +72,26 @@ MAX_STREAM_RATE_HZ = 200.0
 _EARTH_RADIUS_M = 6_371_000.0
 _STATUSTEXT_BYTES = 50
 
-# The sensors PX4 reports present/enabled/healthy in SYS_STATUS (what MAVSDK's health reads).
-_SENSORS = (
-    M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-    | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
-    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
-    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_AHRS
-    | M.MAV_SYS_STATUS_SENSOR_BATTERY
-    | M.MAV_SYS_STATUS_PREARM_CHECK  # MAVSDK's health.is_armable reads this bit
+# The components PX4's SYS_STATUS stream reports (SYS_STATUS.hpp's fillOutComponent calls):
+# health is set for each one without an error, whether present or not.
+SYS_STATUS_REPORTED = (
+    M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_RECOVERY_SYSTEM | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_LOGGING | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+)
+# What a simulated PX4 multicopter has: IMU, mag, baro, GPS, estimator, battery, logger
+# (no RC, no airspeed sensor, no parachute, no ESC telemetry).
+SYS_STATUS_PRESENT = (
+    M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_LOGGING | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
 )
 
 
@@ -88,12 +107,12 @@ class Telemetry:
     """Builds and sends what the autopilot reports; implements ``commander.Announcer``."""
 
     def __init__(self, config: MockConfig, tx: mavlink.MAVLink, flight: FlightModel,
-                 mode: Callable[[], str], truth: GroundTruth, link: Link,
+                 commander: Callable[[], Commander], truth: GroundTruth, link: Link,
                  lock: threading.RLock, clock: Clock, t0_s: float) -> None:
         self.config = config
         self.tx = tx  # the mock's one encoder: one sequence number across all its messages
         self.flight = flight
-        self.mode = mode
+        self.commander = commander  # a callable: the commander is built after the telemetry
         self.truth = truth
         self.link = link
         self.lock = lock
@@ -145,12 +164,8 @@ class Telemetry:
                 self.send(self.builders[msgid]())
                 slot[1] = due + period if now_s - due < period else now_s + period
 
-    def heartbeat_now(self, now_s: float) -> None:
-        """The extra heartbeat on every arm or mode change."""
-        self.send(self.msg_heartbeat())
-        hb = self.streams.get(M.MAVLINK_MSG_ID_HEARTBEAT)
-        if hb is not None:
-            hb[1] = now_s + hb[0]
+    def mode(self) -> str:
+        return self.commander().mode
 
     def statustext(self, severity: int, text: str, now_s: float) -> None:
         log.info("STATUSTEXT %s", text)
@@ -258,8 +273,9 @@ class Telemetry:
         p, v = self.flight.reported_position_m, self.flight.reported_velocity_m_s
         lat, lon, alt = self._geodetic(p)
         hdg = round(math.degrees(self.flight.yaw_rad) % 360 * 100) % 36000
+        rel_alt_m = self.commander().home_m[2] - p[2]
         return self.tx.global_position_int_encode(
-            self._time_boot_ms(), lat, lon, alt, round(-p[2] * 1000),
+            self._time_boot_ms(), lat, lon, alt, round(rel_alt_m * 1000),
             round(v[0] * 100), round(v[1] * 100), round(v[2] * 100), hdg)
 
     def _msg_gps_raw(self) -> Any:
@@ -269,11 +285,14 @@ class Telemetry:
             80, 120, int(np.linalg.norm(self.flight.velocity_m_s[:2]) * 100), 0, 12)
 
     def _msg_sys_status(self) -> Any:
-        return self.tx.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 150, 16_200, 500, 90,
+        present = SYS_STATUS_PRESENT
+        health = SYS_STATUS_REPORTED | M.MAV_SYS_STATUS_PREARM_CHECK  # no errors: can arm
+        enabled = present | (SYS_STATUS_REPORTED & ~health)
+        return self.tx.sys_status_encode(present, enabled, health, 150, 16_200, 500, 90,
                                          0, 0, 0, 0, 0, 0)
 
     def _landed_state(self) -> int:
-        if self.flight.landed:
+        if self.commander().landed:
             return M.MAV_LANDED_STATE_ON_GROUND
         mode = self.mode()
         if mode == "TAKEOFF":
@@ -286,10 +305,10 @@ class Telemetry:
         return self.tx.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self._landed_state())
 
     def _msg_home_position(self) -> Any:
-        cfg = self.config
+        home = self.commander().home_m
+        lat, lon, alt = self._geodetic(home)
         return self.tx.home_position_encode(
-            round(cfg.home_lat_deg * 1e7), round(cfg.home_lon_deg * 1e7),
-            round(cfg.home_alt_m * 1000), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
+            lat, lon, alt, *(float(x) for x in home), (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
             self._time_usec())
 
     def msg_autopilot_version(self) -> Any:

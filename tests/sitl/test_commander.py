@@ -25,12 +25,11 @@ BOOT = {"COM_OF_LOSS_T": 0.5, "COM_OBL_RC_ACT": 5, "COM_DISARM_LAND": 2.0,
 
 
 class Announcements:
-    def __init__(self) -> None:
-        self.heartbeats: list[float] = []
-        self.texts: list[tuple[float, str]] = []
+    """The commander's only channel to the ground: STATUSTEXT (heartbeats are the telemetry's
+    constant 1 Hz stream, never the commander's)."""
 
-    def heartbeat_now(self, now_s: float) -> None:
-        self.heartbeats.append(now_s)
+    def __init__(self) -> None:
+        self.texts: list[tuple[float, str]] = []
 
     def statustext(self, severity: int, text: str, now_s: float) -> None:
         self.texts.append((now_s, text))
@@ -95,7 +94,7 @@ def test_offboard_switch_needs_a_setpoint_younger_than_half_a_second() -> None:
     assert rig.setpoint()
     rig.clock.advance(0.49)
     assert rig.cmd.request_mode("OFFBOARD", "test", rig.clock()) == M.MAV_RESULT_ACCEPTED
-    assert rig.cmd.mode == "OFFBOARD" and rig.said.heartbeats[-1] == rig.clock()
+    assert rig.cmd.mode == "OFFBOARD"
 
 
 def test_arming_while_offboard_selected_needs_the_stream() -> None:
@@ -107,7 +106,7 @@ def test_arming_while_offboard_selected_needs_the_stream() -> None:
     assert rig.said.texts[-1][1] == "Arming denied: offboard signal lost"
     rig.setpoint()
     assert _arm(rig) == M.MAV_RESULT_ACCEPTED and rig.cmd.armed
-    assert rig.truth.events[-1]["kind"] == "armed"
+    assert [e["kind"] for e in rig.truth.events[-2:]] == ["armed", "home"]  # home at arming
 
 
 def test_disarm_in_the_air_needs_the_force_magic() -> None:
@@ -122,14 +121,24 @@ def test_unknown_mode_and_non_custom_set_mode_are_unsupported() -> None:
                                 rig.clock()) == M.MAV_RESULT_UNSUPPORTED
     assert rig.cmd.cmd_set_mode((0.0, 4, 3, 0, 0, 0, 0), rig.clock()) == M.MAV_RESULT_UNSUPPORTED
     with pytest.raises(ValueError, match="mode: must be one of"):
-        rig.cmd.set_mode("ACRO", "test", rig.clock())
+        rig.cmd.set_mode("SPORT", "test", rig.clock())
 
 
 def test_rejected_setpoints_do_not_refresh_the_stream() -> None:
     rig = Rig()
     assert not rig.setpoint(frame=M.MAV_FRAME_GLOBAL)
-    assert not rig.setpoint(mask=VELOCITY_MASK | 512)  # FORCE_SET
+    assert not rig.setpoint(frame=M.MAV_FRAME_LOCAL_OFFSET_NED)  # PX4: LOCAL_NED, BODY_NED only
+    accel_mask = 0b0000_1100_0011_1111  # acceleration only, yaw and yaw rate ignored
+    assert not rig.setpoint(mask=accel_mask | 512)  # FORCE_SET with an acceleration
+    assert not rig.setpoint(mask=0b0000_1101_1111_1111)  # no position, velocity or acceleration
+    assert [t for _t, t in rig.said.texts] == [
+        "SET_POSITION_TARGET_LOCAL_NED coordinate frame 0 unsupported",
+        "SET_POSITION_TARGET_LOCAL_NED coordinate frame 7 unsupported",
+        "SET_POSITION_TARGET_LOCAL_NED force not supported",
+        "SET_POSITION_TARGET_LOCAL_NED invalid"]
     assert not rig.cmd.setpoint_times
+    assert rig.setpoint(mask=VELOCITY_MASK | 512)  # FORCE_SET without acceleration: accepted
+    assert len(rig.cmd.setpoint_times) == 1
 
 
 @pytest.mark.parametrize(("action", "first"), [(0, "HOLD"), (3, "RTL"), (4, "LAND"), (5, "HOLD")])
@@ -170,16 +179,16 @@ def test_a_steady_stream_keeps_offboard() -> None:
                                                 if e["kind"] == "failsafe"]
 
 
-def test_auto_disarm_without_takeoff_after_com_disarm_prflt() -> None:
-    rig = Rig()
+def test_auto_disarm_without_takeoff_after_spoolup_and_com_disarm_prflt() -> None:
+    rig = Rig(COM_SPOOLUP_TIME=1.0)
     t_arm_s = rig.clock()
     _arm(rig)
-    rig.run(9.99)
+    rig.run(10.99)  # PX4's handleAutoDisarm: COM_SPOOLUP_TIME + COM_DISARM_PRFLT
     assert rig.cmd.armed
     rig.run(0.03)
     assert not rig.cmd.armed
     (ev,) = [e for e in rig.truth.events if e["kind"] == "disarmed"]
-    assert ev["text"] == "auto disarm: no takeoff" and ev["t_s"] - t_arm_s > 10.0
+    assert ev["text"] == "auto disarm: no takeoff" and ev["t_s"] - t_arm_s >= 11.0
 
 
 def test_takeoff_climbs_to_mis_takeoff_alt_then_holds_and_lands_and_disarms() -> None:
@@ -188,21 +197,23 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds_and_lands_and_disarms() ->
         == M.MAV_RESULT_TEMPORARILY_REJECTED
     _arm(rig)
     assert rig.cmd.cmd_takeoff((0, 0, 0, 0, 0, 0, math.nan), rig.clock()) == M.MAV_RESULT_ACCEPTED
-    rig.run(8.0)
+    rig.run(12.0)
     assert rig.modes() == [("TAKEOFF", "command"), ("HOLD", "takeoff complete")]
-    assert rig.flight.position_m[2] == pytest.approx(-2.5, abs=0.15) and not rig.flight.landed
+    assert rig.flight.position_m[2] == pytest.approx(-2.5, abs=0.15) and not rig.cmd.landed
     rig.cmd.cmd_land((), rig.clock())
     for _ in range(round(10.0 / DT_S)):
         rig.run(DT_S)
         if rig.flight.landed:
             break
-    assert rig.flight.landed and rig.cmd.armed
+    assert rig.flight.landed and rig.cmd.armed and not rig.cmd.landed
     (touchdown,) = [e for e in rig.truth.events if e["kind"] == "touchdown"]
-    rig.run(2.1)
+    rig.run(4.0)
     assert not rig.cmd.armed
-    disarm = rig.truth.events[-1]
+    landed, disarm = [e for e in rig.truth.events if e["kind"] in ("landed", "disarmed")][-2:]
     assert disarm["text"] == "auto disarm after landing"
-    assert 2.0 < disarm["t_s"] - touchdown["t_s"] <= 2.0 + DT_S
+    # PX4's land detector: three stages of 1/3 s after the touchdown, then COM_DISARM_LAND.
+    assert 1.0 <= landed["t_s"] - touchdown["t_s"] <= 1.0 + 2 * DT_S
+    assert 2.0 <= disarm["t_s"] - landed["t_s"] <= 2.0 + DT_S
 
 
 def test_takeoff_altitude_from_param7_amsl() -> None:

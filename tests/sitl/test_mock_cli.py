@@ -118,7 +118,7 @@ def test_cli_process_control_camera_faults_and_ground_truth(tmp_path):
             with pytest.raises(ControlError, match="unknown command"):
                 ctl.call("fly_to_the_moon")
             with pytest.raises(ControlError, match="mode must be one of"):
-                ctl.set_mode("ACRO")
+                ctl.set_mode("SPORT")
             with pytest.raises(ControlError, match="unknown parameter"):
                 ctl.set_param("NOPE", 1)
             good = _datagrams(cam_sock, 1.0)

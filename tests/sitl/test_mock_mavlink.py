@@ -19,6 +19,10 @@ pytestmark = pytest.mark.integration
 
 M = mavlink
 GCS_SYSID, GCS_COMPID = 245, 190
+#: BODY_NED velocity (all three axes: PX4 drops a body velocity with any axis ignored), no yaw.
+BODY_VELOCITY_MASK = 0b1101_1100_0111
+#: velocity (zero) and yaw rate; position, acceleration and yaw ignored.
+YAW_RATE_MASK = 0b0101_1100_0111
 
 
 class Client:
@@ -92,28 +96,50 @@ def test_heartbeat_is_a_px4_quadrotor_with_px4_mode_encoding(client, mock):
     assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
     assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.custom_mode == 0x03040000  # HOLD = AUTO_LOITER
-    # An arm gets an immediate extra heartbeat (not the next 1 Hz one).
-    client.recv(0.05)
-    t_cmd = time.monotonic()
+    # PX4's HEARTBEAT is a constant 1 Hz stream: an arm and mode changes add none, so the
+    # armed heartbeat is the next 1 Hz one, and the spacing stays 1 s throughout.
+    t_hb = time.monotonic()
+    client.recv(0.3)
     client.send(client.tx.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0,
                                               0, 0, 0, 0, 0, 0))
-    got = client.recv(0.3, {"HEARTBEAT", "COMMAND_ACK"})
+    for name in ("TAKEOFF", "LAND", "HOLD"):
+        client.send(client.tx.command_long_encode(1, 1, M.MAV_CMD_DO_SET_MODE, 0,
+                                                  *_set_mode_params(name), 0, 0, 0, 0))
+    got = client.recv(2.5, {"HEARTBEAT", "COMMAND_ACK"})
     acks = [m for _t, m in got if m.get_type() == "COMMAND_ACK"]
     assert acks and acks[0].result == M.MAV_RESULT_ACCEPTED
     assert (acks[0].target_system, acks[0].target_component) == (GCS_SYSID, GCS_COMPID)
-    armed_hb = [t for t, m in got
-                if m.get_type() == "HEARTBEAT" and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED]
-    assert armed_hb and armed_hb[0] - t_cmd < 0.1
+    beats = [t for t, m in got if m.get_type() == "HEARTBEAT"]
+    assert len(beats) in (2, 3)
+    spacing = np.diff([t_hb, *beats])
+    assert spacing == pytest.approx(np.ones(len(spacing)), abs=0.06)
+    armed = [m for _t, m in got if m.get_type() == "HEARTBEAT"
+             and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED]
+    assert armed and armed[0].custom_mode == 0x03040000  # the last mode asked for: HOLD
 
 
 def test_mode_encodings_for_every_mode(client, mock):
     mock.ctl.reset(position_m=[0, 0, -3], hovering=True)
-    expected = {"POSCTL": 0x00030000, "HOLD": 0x03040000, "LAND": 0x06040000, "RTL": 0x05040000}
+    expected = {"HOLD": 0x03040000, "LAND": 0x06040000, "RTL": 0x05040000}
     for name, custom in expected.items():
         ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params(name))
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED, name
-        hb = client.wait("HEARTBEAT", 1.0, lambda m, c=custom: m.custom_mode == c)
+        hb = client.wait("HEARTBEAT", 1.1, lambda m, c=custom: m.custom_mode == c)
         assert hb is not None, name
+    # The manual modes (PX4's px4_custom_mode.h) need RC: refused over MAVLink, with PX4's
+    # STATUSTEXT; an operator (the control port) can still take over to each.
+    manual = {"MANUAL": 0x00010000, "ALTCTL": 0x00020000, "POSCTL": 0x00030000,
+              "ACRO": 0x00050000, "STABILIZED": 0x00070000}
+    for name, custom in manual.items():
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params(name))
+        assert ack is not None and ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED, name
+        assert mock.ctl.status()["mode"] == "RTL"
+        mock.ctl.set_mode(name)
+        hb = client.wait("HEARTBEAT", 1.1, lambda m, c=custom: m.custom_mode == c)
+        assert hb is not None, name
+        mock.ctl.set_mode("RTL")
+    texts = [e["text"] for e in mock.ctl.ground_truth()["events"] if e["kind"] == "statustext"]
+    assert "Switching to Altitude is currently not possible" in texts
     ack = client.command(M.MAV_CMD_DO_SET_MODE, float(M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 9, 9)
     assert ack is not None and ack.result == M.MAV_RESULT_UNSUPPORTED
 
@@ -252,7 +278,7 @@ def test_body_frame_velocity_rotates_with_yaw_and_setpoints_are_recorded(client,
     t_body = time.monotonic()
     while time.monotonic() - t_body < 2.0:
         client.send(client.tx.set_position_target_local_ned_encode(
-            0, 1, 1, M.MAV_FRAME_BODY_NED, 3559, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
+            0, 1, 1, M.MAV_FRAME_BODY_NED, BODY_VELOCITY_MASK, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0))
         time.sleep(0.05)
     st = mock.ctl.status()
     assert st["yaw_rad"] == pytest.approx(math.pi / 2, abs=0.05)
@@ -260,7 +286,8 @@ def test_body_frame_velocity_rotates_with_yaw_and_setpoints_are_recorded(client,
     assert v[1] > 0.5 and abs(v[0]) < 0.1
     sps = mock.ctl.setpoints(since_s=t_body)
     assert len(sps) == pytest.approx(40, abs=6)
-    assert all(s["frame"] == M.MAV_FRAME_BODY_NED and s["type_mask"] == 3559 for s in sps)
+    assert all(s["frame"] == M.MAV_FRAME_BODY_NED and s["type_mask"] == BODY_VELOCITY_MASK
+               for s in sps)
     assert all(t_body <= s["t_s"] <= time.monotonic() for s in sps)
 
 
@@ -369,12 +396,13 @@ def test_position_and_yaw_rate_setpoints(client, mock):
     _offboard_send(client, 3576, pos=(2.0, -1.0, -4.0), duration_s=6.0)
     st = mock.ctl.status()
     assert st["position_m"] == pytest.approx([2.0, -1.0, -4.0], abs=0.15)
-    # Yaw rate only (yaw ignored): 0.5 rad/s for 1 s, then 3 rad/s clipped to MPC_YAWRAUTO_MAX.
+    # Zero velocity and a yaw rate (yaw ignored): 0.5 rad/s for 1 s, then 3 rad/s clipped to
+    # MPC_YAWRAUTO_MAX (a yaw rate alone is no setpoint on PX4: see the NaN tests).
     y0 = mock.ctl.status()["yaw_rad"]
-    _offboard_send(client, 1024 | 0b111111111, yaw_rate=0.5, duration_s=1.0)
+    _offboard_send(client, YAW_RATE_MASK, yaw_rate=0.5, duration_s=1.0)
     y1 = mock.ctl.status()["yaw_rad"]
     assert y1 - y0 == pytest.approx(0.5, abs=0.1)
-    _offboard_send(client, 1024 | 0b111111111, yaw_rate=3.0, duration_s=1.0)
+    _offboard_send(client, YAW_RATE_MASK, yaw_rate=3.0, duration_s=1.0)
     y2 = mock.ctl.status()["yaw_rad"]
     assert (y2 - y1) % (2 * math.pi) == pytest.approx(math.radians(45.0), abs=0.12)
     # An unknown frame is not a setpoint (counted, and does not keep offboard alive).

@@ -28,6 +28,8 @@ pytestmark = [pytest.mark.integration, pytest.mark.slow]
 SIH_T_S = np.array([0.2, 0.4, 0.6, 0.8, 1.0, 1.4, 2.0, 3.0, 3.8])
 SIH_NORTH_2 = np.array([0.07, 0.45, 0.88, 1.18, 1.33, 1.45, 1.51, 1.58, 1.63])
 SIH_EAST_3 = np.array([0.14, 0.73, 1.31, 1.73, 1.97, 2.17, 2.28, 2.37, 2.44])
+#: A mode or arm change reaches MAVSDK with the next 1 Hz heartbeat (as on PX4), plus margin.
+HEARTBEAT_LAG_S = 1.5
 
 
 @dataclass
@@ -94,9 +96,10 @@ def test_arm_takeoff_offboard_move_hold_land_disarm(mock):
     async def run() -> None:
         async with connect(mock.api_port) as d:
             await d.act.arm()
-            await wait_for(d.tel.armed, 1.0)
+            await wait_for(d.tel.armed, HEARTBEAT_LAG_S)
             await d.act.takeoff()
-            await wait_for(lambda: _mode_is(d, FlightMode.HOLD), 6.0)
+            # spool-up 1 s, 1.9 s of ramp to lift-off, the climb, the next heartbeat
+            await wait_for(lambda: _mode_is(d, FlightMode.HOLD), 10.0)
             pv = await d.tel.position_velocity_ned()
             assert -pv.position.down_m == pytest.approx(2.5, abs=0.15)
             assert await d.tel.in_air()
@@ -117,7 +120,7 @@ def test_arm_takeoff_offboard_move_hold_land_disarm(mock):
             assert x1 - x0 == pytest.approx(predicted, rel=0.05)
             assert 2.0 < predicted < 3.0  # the vehicle lags a 3 m command, as PX4 does
             await d.off.stop()
-            await wait_for(lambda: _mode_is(d, FlightMode.HOLD), 1.0)
+            await wait_for(lambda: _mode_is(d, FlightMode.HOLD), HEARTBEAT_LAG_S)
             await d.act.land()
             await wait_for(lambda: _not(d.tel.in_air), 8.0)
             await wait_for(lambda: _not(d.tel.armed), 4.0)  # auto-disarm after COM_DISARM_LAND
@@ -269,7 +272,7 @@ def test_nack_and_ignore_commands(mock):
             assert time.monotonic() - t0 > 0.5
             mock.ctl.ignore(400, False)
             await d.act.arm()
-            assert await d.tel.armed()
+            await wait_for(d.tel.armed, HEARTBEAT_LAG_S)
     asyncio.run(run())
 
 
@@ -280,8 +283,8 @@ def test_operator_mode_change_param_override_and_drift(mock):
         async with connect(mock.api_port) as d:
             await wait_for(lambda: _mode_is(d, FlightMode.HOLD), 2.0)
             mock.ctl.set_mode("POSCTL")
-            dt = await wait_for(lambda: _mode_is(d, FlightMode.POSCTL), 1.0, 0.01)
-            assert dt < 0.5  # the extra heartbeat, not the next 1 Hz one
+            dt = await wait_for(lambda: _mode_is(d, FlightMode.POSCTL), HEARTBEAT_LAG_S, 0.01)
+            assert dt <= 1.1  # the next 1 Hz heartbeat carries it: no extra one
             mock.ctl.set_param("COM_OF_LOSS_T", 0.8)
             assert await d.par.get_param_float("COM_OF_LOSS_T") == pytest.approx(0.8)
             await wait_for(lambda: _position_known(d), 2.0)
