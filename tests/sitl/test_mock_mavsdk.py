@@ -98,6 +98,8 @@ def test_arm_takeoff_offboard_move_hold_land_disarm(mock):
             await d.act.arm()
             await wait_for(d.tel.armed, HEARTBEAT_LAG_S)
             await d.act.takeoff()
+            # Hold was the mode before: wait for TAKEOFF to show (the next heartbeat) first
+            await wait_for(lambda: _mode_is(d, FlightMode.TAKEOFF), HEARTBEAT_LAG_S)
             # spool-up 1 s, 1.9 s of ramp to lift-off, the climb, the next heartbeat
             await wait_for(lambda: _mode_is(d, FlightMode.HOLD), 10.0)
             pv = await d.tel.position_velocity_ned()
@@ -299,3 +301,27 @@ def test_operator_mode_change_param_override_and_drift(mock):
             true_pos = mock.ctl.status()["position_m"]
             assert true_pos[:2] == pytest.approx([0.0, 0.0], abs=0.05)  # only the estimate moved
     asyncio.run(run())
+
+
+def test_offboard_takeoff_from_the_ground_the_issue_flow(mock):
+    """Issue 14's flow: arm on the ground, -1 m/s up, start offboard, wait for OFFBOARD, sleep
+    3 s. Real PX4 SIH climbed 0.97 m, the mock without spool-up and take-off ramp 3.61 m. The
+    wait for OFFBOARD is the heartbeat's phase, so the climb is judged against the fake-clock
+    model of the same flow with the wait this run had."""
+    from tests.sitl.test_px4_strict import _offboard_takeoff_climb_m
+
+    async def run() -> tuple[float, float]:
+        async with connect(mock.api_port) as d:
+            await d.act.arm()
+            await d.off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, -1.0, 0.0))
+            await d.off.start()
+            wait_s = await wait_for(lambda: _mode_is(d, FlightMode.OFFBOARD), HEARTBEAT_LAG_S,
+                                    0.01)
+            await asyncio.sleep(3.0)
+            climbed = -(await d.tel.position_velocity_ned()).position.down_m
+            await d.off.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            return wait_s, climbed
+
+    wait_s, climbed = asyncio.run(run())
+    assert 0.1 < climbed < 1.3, climbed  # real SIH 0.97 m; never the old 3.61 m
+    assert climbed == pytest.approx(_offboard_takeoff_climb_m(wait_s), abs=0.2)
