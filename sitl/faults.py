@@ -17,7 +17,9 @@ on)``
 ``camera_garble(on)``    the camera streamer sends garbage
 ======================  ==============================================================
 
-and ``status()``, ``set_mode(name)`` (an operator's mode switch), ``set_param(name, value)``
+and ``status()``, ``set_mode(name)`` (an operator's mode switch, with RC: any of
+``PX4_MODES``, the manual ones included, which MAVLink requests cannot reach without RC),
+``set_param(name, value)``
 (announced on every link, as PX4 does), ``setpoints(since_s)``, ``trajectory(since_s)``,
 ``ground_truth()``, ``reset(position_m, hovering)`` and ``shutdown()``.
 """

@@ -284,7 +284,9 @@ class MockPX4:
             now = self.clock()
             f, sp_times = self.flight, self.commander.setpoint_times
             return {
-                "mode": self.commander.mode, "armed": f.armed, "landed": f.landed,
+                "mode": self.commander.mode, "armed": f.armed,
+                "landed": self.commander.landed,  # the land detector's, as PX4 reports it
+                "on_ground": f.landed, "home_m": self.commander.home_m.tolist(),
                 "position_m": f.position_m.tolist(), "velocity_m_s": f.velocity_m_s.tolist(),
                 "reported_position_m": f.reported_position_m.tolist(),
                 "yaw_rad": f.yaw_rad, "time_s": now, "t0_s": self.t0_s,
