@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from sitl.land_detector import LAND_STAGE_S, RAMPUP, Hysteresis
+from sitl.land_detector import RAMPUP, Hysteresis
 from sitl.setpoint import LAST_VALID_S
 from tests.sitl.test_commander import DT_S, VELOCITY_MASK, Rig, _arm
 
@@ -76,7 +76,8 @@ def test_touchdown_under_descent_is_landed_after_three_stages() -> None:
         if rig.cmd.landed:
             break
     assert t_touch is not None and rig.cmd.landed
-    assert rig.clock() - t_touch == pytest.approx(3 * LAND_STAGE_S, abs=2 * DT_S)
+    # PX4's land_detection_time, 1 s, split over the three stages
+    assert rig.clock() - t_touch == pytest.approx(1.0, abs=2 * DT_S)
     # the ground station's view follows the detector, not the touchdown
     landed_ev = [e for e in rig.truth.events if e["kind"] == "landed"]
     assert len(landed_ev) == 1
@@ -102,7 +103,7 @@ def test_disarm_is_denied_until_the_detector_says_landed() -> None:
     while not rig.flight.landed:
         rig.run(DT_S)
     assert rig.cmd.cmd_arm_disarm((0.0, 0, 0, 0, 0, 0, 0), rig.clock()) == M.MAV_RESULT_DENIED
-    rig.run(3 * LAND_STAGE_S + 2 * DT_S)
+    rig.run(1.0 + 2 * DT_S)
     assert rig.cmd.cmd_arm_disarm((0.0, 0, 0, 0, 0, 0, 0), rig.clock()) == M.MAV_RESULT_ACCEPTED
 
 
