@@ -276,6 +276,8 @@ class Commander:
             if self.mode == "OFFBOARD" and sp is not None and math.isnan(sp.yaw_rad) \
                     and not math.isnan(sp.yaw_rate_rad_s):
                 yaw_rate = sp.yaw_rate_rad_s
+        else:
+            self.ground.disarmed(t_s)  # the next arm spools up again
         _lifted_off, touched_down = f.step(cmd, yaw_rate)
         if touched_down:
             self.truth.event(t_s, "touchdown", f"at {np.round(f.position_m, 2).tolist()}")

@@ -182,6 +182,10 @@ class Ground:
         self.land.reset(landed=not flying)
         self.takeoff.reset(flying=flying)
 
+    def disarmed(self, t_s: float) -> None:
+        self.takeoff.update_state(False, self.land.landed, False,
+                                  self.param("COM_SPOOLUP_TIME", 1.0), t_s)
+
     def limit(self, cmd: np.ndarray, mode: str, sp: Setpoint | None, t_s: float) -> np.ndarray:
         """mc_pos_control's take-off handling of an armed vehicle's velocity command: no
         thrust before the ramp (or on the ground in flight, once ground contact is detected),

@@ -146,6 +146,18 @@ def test_auto_takeoff_also_spools_up_and_ramps() -> None:
     assert rig.cmd.mode == "HOLD" and rig.flight.position_m[2] == pytest.approx(-2.5, abs=0.15)
 
 
+def test_every_arm_spools_up_again() -> None:
+    rig = Rig(pos_m=(0, 0, -0.3), hovering=True)
+    rig.cmd.cmd_land((), rig.clock())
+    rig.run(4.0)  # down, detected, auto-disarmed
+    assert not rig.cmd.armed
+    rig.run(0.1)
+    _arm(rig)
+    rig.cmd.cmd_takeoff((0, 0, 0, 0, 0, 0, NAN), rig.clock())
+    rig.run(0.9)
+    assert rig.cmd.ground.takeoff.state < RAMPUP and rig.flight.position_m[2] == 0.0
+
+
 # --- home ----------------------------------------------------------------------------------
 def test_home_is_set_again_at_arming_and_rtl_returns_there() -> None:
     rig = Rig(pos_m=(6.0, -2.0, -0.3), hovering=True)
