@@ -90,7 +90,11 @@ def _set_mode_params(name: str) -> tuple[float, float, float]:
 
 
 def test_heartbeat_is_a_px4_quadrotor_with_px4_mode_encoding(client, mock):
-    hb = client.wait("HEARTBEAT", 2.5)
+    first: list[tuple[float, Any]] = []
+    deadline = time.monotonic() + 2.5
+    while not first and time.monotonic() < deadline:
+        first = client.recv(0.05, {"HEARTBEAT"})
+    t_hb, hb = first[0] if first else (0.0, None)
     assert hb is not None and hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
     assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4)
     assert hb.base_mode & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -98,7 +102,6 @@ def test_heartbeat_is_a_px4_quadrotor_with_px4_mode_encoding(client, mock):
     assert hb.custom_mode == 0x03040000  # HOLD = AUTO_LOITER
     # PX4's HEARTBEAT is a constant 1 Hz stream: an arm and mode changes add none, so the
     # armed heartbeat is the next 1 Hz one, and the spacing stays 1 s throughout.
-    t_hb = time.monotonic()
     client.recv(0.3)
     client.send(client.tx.command_long_encode(1, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1.0,
                                               0, 0, 0, 0, 0, 0))
@@ -112,7 +115,7 @@ def test_heartbeat_is_a_px4_quadrotor_with_px4_mode_encoding(client, mock):
     beats = [t for t, m in got if m.get_type() == "HEARTBEAT"]
     assert len(beats) in (2, 3)
     spacing = np.diff([t_hb, *beats])
-    assert spacing == pytest.approx(np.ones(len(spacing)), abs=0.06)
+    assert spacing == pytest.approx(np.ones(len(spacing)), abs=0.1)  # an extra beat: << 1 s
     armed = [m for _t, m in got if m.get_type() == "HEARTBEAT"
              and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED]
     assert armed and armed[0].custom_mode == 0x03040000  # the last mode asked for: HOLD

@@ -116,7 +116,7 @@ def test_home_position_is_set_again_at_arming(client, mock):
     assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
     t0 = time.monotonic()
     while mock.ctl.status()["armed"] and time.monotonic() - t0 < 6.0:
-        time.sleep(0.1)
+        client.recv(0.1)  # drain: a full socket buffer would drop the next ACK
     assert not mock.ctl.status()["armed"]  # landed, detected, auto-disarmed
     ack = client.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
     assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
