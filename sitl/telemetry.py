@@ -10,11 +10,11 @@
 - REQUEST_MESSAGE and REQUEST_AUTOPILOT_CAPABILITIES answer *after* the COMMAND_ACK, as PX4
   does (``after_ack``).
 - SYS_STATUS as PX4's stream composes it (``src/modules/mavlink/streams/SYS_STATUS.hpp``):
-  health is set for every component PX4 reports that has no error, present or not; enabled is
-  present or unhealthy; PREARM_CHECK only in health (what MAVSDK's ``health.is_armable``
-  reads). PX4 reports no geofence bit and sends no FENCE_STATUS, so neither does the mock (a
-  ground station that reads a clear GEOFENCE health bit as a breach, as MAVProxy's fence module
-  does, says so for a real PX4 too).
+  health is set for every component PX4 reports that has no error, present or not (no RC is
+  the one error); enabled is present or unhealthy; PREARM_CHECK only in health (what
+  MAVSDK's ``health.is_armable`` reads). PX4 reports no geofence bit and sends no
+  FENCE_STATUS, so neither does the mock (a ground station that reads a clear GEOFENCE health
+  bit as a breach, as MAVProxy's fence module does, says so for a real PX4 too).
 - EXTENDED_SYS_STATE's landed state is the land detector's (``sitl.land_detector``).
 - HOME_POSITION is the commander's home, set again at arming and take-off.
 - ODOMETRY's velocity is in the child frame (body FRD), rotated by yaw only (the level-flight
@@ -84,15 +84,17 @@ SYS_STATUS_REPORTED = (
     | M.MAV_SYS_STATUS_LOGGING | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
     | M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
 )
-# What a simulated PX4 multicopter has: IMU, mag, baro, GPS, estimator, battery, logger
-# (no RC, no airspeed sensor, no parachute, no ESC telemetry).
+# What PX4 SIH reports present (docs/sitl.md has the run): IMU, mag, baro, GPS, local position,
+# motors, battery, logger; no RC, airspeed sensor or parachute.
 SYS_STATUS_PRESENT = (
-    M.MAV_SYS_STATUS_SENSOR_BATTERY | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
-    | M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_AHRS
-    | M.MAV_SYS_STATUS_LOGGING | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    | M.MAV_SYS_STATUS_LOGGING
 )
+# The one component with an error: RC is required (for the manual modes) and there is none.
+SYS_STATUS_ERRORS = M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
 
 
 def euler_to_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
@@ -286,8 +288,8 @@ class Telemetry:
 
     def _msg_sys_status(self) -> Any:
         present = SYS_STATUS_PRESENT
-        health = SYS_STATUS_REPORTED | M.MAV_SYS_STATUS_PREARM_CHECK  # no errors: can arm
-        enabled = present | (SYS_STATUS_REPORTED & ~health)
+        health = (SYS_STATUS_REPORTED & ~SYS_STATUS_ERRORS) | M.MAV_SYS_STATUS_PREARM_CHECK
+        enabled = present | (SYS_STATUS_REPORTED & ~health)  # present, or required but bad
         return self.tx.sys_status_encode(present, enabled, health, 150, 16_200, 500, 90,
                                          0, 0, 0, 0, 0, 0)
 

@@ -91,11 +91,15 @@ def test_sys_status_as_px4_composes_it_and_no_fence_status(client, mock):
     fence = M.MAV_SYS_STATUS_GEOFENCE
     assert not (present | enabled | health) & fence  # PX4 reports no geofence component
     assert present & ~health == 0  # no present component has an error
-    assert enabled == present  # enabled = present, or required but unhealthy (none)
+    rc = M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    assert enabled == present | rc  # enabled = present, or required but unhealthy: RC
+    assert not health & rc and not present & rc
+    # what real PX4 SIH sent, disarmed on the ground (docs/sitl.md)
+    assert (present, enabled, health) == (0x300C02F, 0x301C02F, 0x1320C83F)
     assert health & M.MAV_SYS_STATUS_PREARM_CHECK and not present & M.MAV_SYS_STATUS_PREARM_CHECK
     # health is set for components that are not there (PX4: no error reported for them)
-    assert health & M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER and not present & \
-        M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    diff = M.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+    assert health & diff and not present & diff
     # bits PX4's stream never reports
     for bit in (M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL, M.MAV_SYS_STATUS_SENSOR_YAW_POSITION,
                 M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL):
