@@ -1,8 +1,9 @@
 """PX4's multicopter land detector and take-off handling, as far as the mock's flights meet them.
 
-Land detector (PX4 ``src/modules/land_detector/MulticopterLandDetector.cpp``, ``LandDetector.cpp``,
-``src/lib/hysteresis/hysteresis.cpp``): three chained states, each a hysteresis that takes
-1/3 s (``land_detection_time`` 1 s / 3) to go from false to true and none to go back:
+Land detector (PX4 ``src/modules/land_detector/MulticopterLandDetector.cpp``,
+``LandDetector.cpp``, ``src/lib/hysteresis/hysteresis.cpp``): three chained states, each a
+hysteresis that takes 1/3 s (``land_detection_time`` 1 s / 3) to go from false to true and none
+to go back:
 
 - ground contact: low thrust, no vertical movement (|vz| < LNDMC_Z_VEL_MAX, x2.5 once landed),
   no horizontal movement (|vxy| <= LNDMC_XY_VEL_MAX), and a commanded descent (vz setpoint >=
@@ -13,10 +14,12 @@ Land detector (PX4 ``src/modules/land_detector/MulticopterLandDetector.cpp``, ``
 Disarmed, every condition holds (``!_armed || ...``). So a touchdown under descent is detected
 about 1 s later, and a take-off the moment thrust rises.
 
-The mock has no thrust; ``Ground.thrust_fraction`` stands in for it: zero before the take-off ramp (PX4
-forces zero thrust then), the ramp's thrust during it, zero on the ground under a commanded
-descent in flight (PX4's velocity loop winds down against the ground, and forces zero thrust
-once ground contact is detected), hover thrust otherwise.
+The mock has no thrust; ``Ground.thrust_fraction`` stands in for it: zero before the take-off
+ramp (PX4 forces zero thrust then), the ramp's thrust during it, zero on the ground under a
+commanded descent in flight (PX4's velocity loop winds down against the ground, and forces
+zero thrust once ground contact is detected), hover thrust otherwise. With this stand-in the
+"commanded descent" condition never decides alone (low thrust on the ground already needs
+one); it is kept because it is PX4's rule.
 
 Take-off (PX4 ``src/modules/mc_pos_control/Takeoff/Takeoff.cpp``, driven from
 ``MulticopterPositionControl.cpp``): disarmed -> spool-up (COM_SPOOLUP_TIME after arming) ->
