@@ -7,7 +7,8 @@ first check that fires decides (the order is the priority):
 2. the mode left OFFBOARD after we saw it there: the operator took over (F15), we stop
    commanding and leave the mode alone; or OFFBOARD never showed within 3 s of the acked
    ``start()`` (heartbeats come at 1 Hz, plus one on each change);
-3. no telemetry for ``failsafe.link_lost_s`` (F1), or MAVSDK lost the heartbeat (F2);
+3. no telemetry for ``failsafe.link_lost_s`` (F1), no heartbeat for as long, or MAVSDK lost
+   the heartbeat (F2);
 4. ``limits.max_deadline_misses`` missed deadlines in a row, or ``limits.max_late_ticks`` late
    ticks in a row (F11);
 5. the pipeline: the last gate is done, or its safety layer asked for Hold (F5, F10, F16).
@@ -31,6 +32,7 @@ class Outcome(enum.StrEnum):
     SIGNAL = "signal"  # SIGINT/SIGTERM during the flight
     TAKEOVER = "takeover"
     WATCHDOG = "watchdog"
+    CONTROL_ERROR = "control_error"  # the control tick raised mid-flight (F3: "or raises")
     LINK_LOST = "link_lost"
     HEARTBEAT_LOST = "heartbeat_lost"
     OFFBOARD_NOT_CONFIRMED = "hold:offboard_not_confirmed"
@@ -65,6 +67,7 @@ class Vitals:
     connected: bool
     miss_streak: int
     late_streak: int
+    last_heartbeat_s: float | None = None  # None: not known (the heartbeat age is not checked)
 
 
 @dataclass(frozen=True)
@@ -86,6 +89,8 @@ def flight_check(v: Vitals, lim: Limits, done: bool, hold: bool,
             return Outcome.OFFBOARD_NOT_CONFIRMED  # start() was acked, the mode never showed
     if v.now_s - v.last_telemetry_s > lim.link_lost_s:
         return Outcome.LINK_LOST
+    if v.last_heartbeat_s is not None and v.now_s - v.last_heartbeat_s > lim.link_lost_s:
+        return Outcome.HEARTBEAT_LOST
     if not v.connected:
         return Outcome.HEARTBEAT_LOST
     if v.miss_streak >= lim.max_deadline_misses:

@@ -147,7 +147,9 @@ class FailsafeConfig:
     coast_s: float = 0.6  # fly on the tracker prediction this long without a detection (F4)
     lost_zero_s: float = 0.5  # then command zero this long before Hold (F5)
     watchdog_periods: float = 2.0  # stale control loop -> zero velocity + Hold (F3)
-    link_lost_s: float = 3.0  # no telemetry this long -> Hold attempt and exit (F1/F2)
+    # No telemetry, or no heartbeat (1 Hz), this long -> Hold attempt and exit (F1/F2). 2 s:
+    # two missed heartbeats, and detection (+ a tick) stays well inside the row's 3 s.
+    link_lost_s: float = 2.0
 
     def __post_init__(self) -> None:
         _num("failsafe.coast_s", self.coast_s, 0.0, 10.0)

@@ -118,7 +118,24 @@ class ControlLoop:
             interval_s = schedule.ticked(slot, now)
             if interval_s is not None and self.phase == "fly":
                 bounded_append(self.counters.interval_ms, interval_s * 1e3)
-            self.tick(now)
+            try:
+                self.tick(now)
+            except Exception as e:
+                if self.phase != "fly":
+                    raise  # before the flight: the daemon's internal error, nothing to stop
+                self._failed(e)
+                return
+
+    def _failed(self, e: Exception) -> None:
+        """The tick raised mid-flight (F3, "or raises"): zero velocity at once (else MAVSDK's
+        re-send keeps the last command flowing), then the plan's finish holds."""
+        log.error("control tick raised %r: zero velocity, then Hold", e, exc_info=e)
+        if self.commanding and self.vehicle is not None:
+            try:
+                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+            except VehicleError as e2:
+                log.error("zero setpoint not sent: %s", e2)
+        self.end(Outcome.CONTROL_ERROR)
 
     def tick(self, now: float) -> None:
         latest = self.telemetry.poses.latest()
@@ -162,7 +179,8 @@ class ControlLoop:
         self.seen_offboard = self.seen_offboard or tm.mode == OFFBOARD
         vitals = Vitals(now, self.flight_t0_s, tm.mode, self.seen_offboard,
                         self.watchdog is not None and self.watchdog.tripped,
-                        tm.last_telemetry_s, tm.connected, c.miss_streak, c.late_streak)
+                        tm.last_telemetry_s, tm.connected, c.miss_streak, c.late_streak,
+                        tm.last_heartbeat_s)
         outcome = flight_check(vitals, self._limits, out.done, out.hold, out.reason)
         if outcome is not None:
             self.end(outcome)

@@ -72,10 +72,10 @@ from onboard.watchdog import Watchdog
 
 log = logging.getLogger(__name__)
 
-__all__ = ["EXIT_ARM", "EXIT_CONFIG", "EXIT_CONNECT", "EXIT_FAILSAFE", "EXIT_INTERNAL",
-           "EXIT_NOT_READY", "EXIT_NO_TRACK", "EXIT_OFFBOARD", "EXIT_OK", "EXIT_PARAMS",
-           "EXIT_TAKEOFF", "EXIT_TAKEOVER", "Counters", "Daemon", "Faults", "FlightAbort",
-           "Outcome", "Setup", "check", "check_vehicle", "load_setup", "realtime_refusal", "run"]
+__all__ = ["EXIT_ARM", "EXIT_CONFIG", "EXIT_CONNECT", "EXIT_FAILSAFE", "EXIT_INTERNAL", "EXIT_NOT_READY",
+           "EXIT_NO_TRACK", "EXIT_OFFBOARD", "EXIT_OK", "EXIT_PARAMS", "EXIT_TAKEOFF", "EXIT_TAKEOVER",
+           "Counters", "Daemon", "Faults", "FlightAbort", "Outcome", "Setup", "check", "check_vehicle",
+           "load_setup", "realtime_refusal", "run"]
 
 T = TypeVar("T")
 
@@ -292,8 +292,7 @@ class Daemon:
                  "home": _feed(v.home_positions(), lambda _home: tm.on_home()),
                  "odometry": _feed(v.odometry_stamps(), tm.on_odometry),
                  "connection": _feed(v.connection_states(), tm.on_connection),
-                 "camera": self.intake.run(),
-                 "control": self.control.run()}
+                 "camera": self.intake.run(), "control": self.control.run()}
         self._streams = [self._tg.create_task(c, name=n) for n, c in tasks.items()]
 
     async def wait_ready(self) -> None:
@@ -368,6 +367,8 @@ class Daemon:
         assert self.flightlog is not None
         self.flightlog.event(self.clock(), "finish", outcome=outcome.value)
         if outcome is Outcome.TAKEOVER:
+            with contextlib.suppress(VehicleError):  # last word zero: MAVSDK re-sends it (F15)
+                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
             log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
                         self.telemetry.mode)
             self._say("operator takeover: stopped commanding")
@@ -452,8 +453,7 @@ async def _leave_offboard(v: Vehicle, tm: TelemetryCache, action: str,
 
 async def _safe_state(v: Vehicle, tm: TelemetryCache, mode_s: float,
                       say: Callable[[str], None]) -> None:
-    """Hold unless already holding, landing, disarmed or never connected (the caller skips an
-    operator takeover)."""
+    """Hold unless holding, landing, disarmed or never connected (the caller skips a takeover)."""
     if v.offboard is None or not tm.armed or tm.mode in (HOLD, LAND):
         return
     try:

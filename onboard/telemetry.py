@@ -11,7 +11,11 @@ calling these methods with a fake clock.
   timestamps are the autopilot's boot time. The yaw stored with a pose is the latest attitude.
 - ``last_telemetry_s`` moves on position, mode and armed samples (the streams that come at a
   steady rate or on change); the link-loss check ages it (F1).
-- ``connected`` is MAVSDK's heartbeat-based state (3 s): it catches heartbeats lost while
+- ``last_heartbeat_s`` moves on mode and armed samples only: MAVSDK hands one of each over per
+  HEARTBEAT (1 Hz on PX4), so its age is the heartbeat's. The daemon ages it against
+  ``failsafe.link_lost_s`` itself (F2): MAVSDK's own ``connected`` (below) waits a fixed 3 s,
+  which with a tick on top would not fit the row's 3 s.
+- ``connected`` is MAVSDK's heartbeat-based state (3 s): the fallback for heartbeats lost while
   telemetry still flows (F2).
 - PX4's boot time: ODOMETRY (30 Hz on PX4's API link) is the one MAVSDK stream that hands over
   the autopilot's own stamp (``time_usec``, boot time). Each sample gives ``daemon clock at
@@ -50,6 +54,7 @@ class TelemetryCache:
         self.home_seen = False
         self.connected = True
         self.last_telemetry_s = -math.inf
+        self.last_heartbeat_s = -math.inf
         self.px4_boot_offset_s: float | None = None  # daemon clock minus PX4 boot time
         self.px4_boot_samples = 0
         self.position_seen = asyncio.Event()
@@ -72,11 +77,13 @@ class TelemetryCache:
         """Returns whether the mode changed (the daemon logs the change)."""
         changed = mode != self.mode
         self.mode = mode
+        self.last_heartbeat_s = self._clock()
         self._fresh()
         return changed
 
     def on_armed(self, armed: bool) -> None:
         self.armed = armed
+        self.last_heartbeat_s = self._clock()
         self._fresh()
 
     def on_home(self) -> None:

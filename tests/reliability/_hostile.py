@@ -25,10 +25,20 @@ def bad_detections(rng: random.Random) -> dict[str, bytes]:
         "far": encode_detection_datagram(4, now, [(0, np.array([0.0, 0.0, 5e3]))]),
         "bad_gate": encode_detection_datagram(5, now, [(7, np.array([0.0, 0.0, 8.0]))]),
         "bad_magic": b"XXXX" + good[4:],
-        "truncated": good[: rng.randrange(1, len(good))],
+        "truncated_header": good[: rng.randrange(1, HEADER.size)],
+        "truncated_payload": good[: rng.randrange(HEADER.size, len(good))],
         "bad_length": good + b"\0" * 4,
         "bad_time": HEADER.pack(b"KFRD", 1, 0, 0, 1, math.nan, 4) + b"\0" * 4,
     }
+
+
+#: The ``WireError.reason`` the parser must give each kind of ``bad_detections`` (F6).
+BAD_DETECTION_REASON = {
+    "nan": "nonfinite", "inf": "nonfinite", "far": "distance", "bad_gate": "gate",
+    "bad_magic": "magic", "truncated_header": "truncated",
+    "truncated_payload": "length",  # the header's payload length no longer matches
+    "bad_length": "length", "bad_time": "time",
+}
 
 
 def outlier(now_s: float, gate: int = 0) -> bytes:

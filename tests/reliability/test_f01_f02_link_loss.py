@@ -1,5 +1,7 @@
-"""F1 (full link loss) and F2 (heartbeats lost, data still flowing), moved here from
-tests/onboard/test_daemon_faults.py and extended with the setpoint checks."""
+"""F1 (full link loss) and F2 (heartbeats lost, data still flowing), at the row's 3 s: detected
+within 3 s of the cut (the product's ``failsafe.link_lost_s`` is 2 s: two missed 1 Hz
+heartbeats, a tick on top, and room for a pause of the host), and never back into offboard
+when the link or the heartbeats return while the daemon is still running."""
 
 from __future__ import annotations
 
@@ -9,10 +11,19 @@ from pathlib import Path
 import pytest
 
 from onboard import daemon
+from onboard.config import FailsafeConfig
 
 from ._flight import assert_setpoints_safe, fly, wait_offboard
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
+
+ROW_DETECTION_S = 3.0  # RELIABILITY.md F1/F2: "detected within 3 s"
+
+
+def test_link_lost_default_leaves_margin() -> None:
+    """Detection is ``link_lost_s`` after the last sample plus a tick (and a heartbeat is up to
+    1 s old at the cut): the default must leave the row's 3 s room for a tick and a host pause."""
+    assert FailsafeConfig().link_lost_s + 0.05 + 0.2 <= ROW_DETECTION_S - 0.5
 
 
 def test_F01_full_link_loss(tmp_path: Path, model_paths, caplog) -> None:
@@ -21,16 +32,20 @@ def test_F01_full_link_loss(tmp_path: Path, model_paths, caplog) -> None:
         time.sleep(0.5)
         marks["cut"] = ctl.status()["time_s"]
         ctl.drop_all(True)
-        time.sleep(5.0)
+        time.sleep(3.0)
         marks["back"] = ctl.status()["time_s"]
         ctl.drop_all(False)  # the link comes back: nobody may resume offboard
-        time.sleep(1.5)
+        time.sleep(2.0)
 
     f = fly(tmp_path, model_paths["pursuit"], seed=8, fault=cut_link)
     assert f.code == daemon.EXIT_FAILSAFE
-    assert f.daemon.exit_reason in ("link_lost", "heartbeat_lost")  # whichever 3 s timer first
+    assert f.daemon.exit_reason in ("link_lost", "heartbeat_lost")  # whichever timer first
     finish = f.events("finish")
-    assert finish[0]["t"] - f.marks["cut"] <= 3.5  # detected within 3 s (+ one tick)
+    assert 0.0 < finish[0]["t"] - f.marks["cut"] <= ROW_DETECTION_S
+    # The daemon was still running when the link came back (it ticked after that), so "never
+    # resumes" is tested against a live daemon, not one that had already exited.
+    ticks = [r["t"] for r in f.records() if r.get("kind") == "tick"]
+    assert max(ticks) > f.marks["back"]
     assert not f.offboard_requests_after(f.marks["cut"])  # never resumed, also after "back"
     # Nothing at all from the policy after the link came back (MAVSDK's re-send stopped too).
     assert not [sp for sp in f.setpoints if sp["t_s"] > f.marks["back"] + 0.2]
@@ -45,15 +60,26 @@ def test_F02_heartbeat_lost_data_flowing(tmp_path: Path, model_paths, caplog) ->
         time.sleep(0.3)
         marks["cut"] = ctl.status()["time_s"]
         ctl.drop_heartbeats(True)
+        time.sleep(ROW_DETECTION_S + 0.5)
+        marks["back"] = ctl.status()["time_s"]
+        ctl.drop_heartbeats(False)  # heartbeats return: the daemon sees the mode again
+        time.sleep(2.0)
 
     f = fly(tmp_path, model_paths["pursuit"], seed=9, fault=drop_heartbeats)
     assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "heartbeat_lost"
     finish = f.events("finish")
-    assert finish[0]["t"] - f.marks["cut"] <= 4.5  # MAVSDK's 3 s heartbeat timeout + a tick
-    assert not f.offboard_requests_after(f.marks["cut"])
-    # The daemon stopped offboard (it can still reach PX4): Hold by command after the cut.
+    assert 0.0 < finish[0]["t"] - f.marks["cut"] <= ROW_DETECTION_S
+    # The daemon stopped offboard (it can still reach PX4): Hold by command after the cut,
+    # within the row's bound too (the command and its ACK use the data that still flows).
     hold = [m for m in f.modes_after(f.marks["cut"]) if m["to"] == "HOLD"]
     assert hold and hold[0]["reason"] == "command"
+    assert hold[0]["t_s"] - f.marks["cut"] <= ROW_DETECTION_S
+    # Heartbeats back while the daemon still runs (it ticked after that): it never asks for
+    # OFFBOARD again and sends no setpoint (MAVSDK's re-send ended with the Hold).
+    ticks = [r["t"] for r in f.records() if r.get("kind") == "tick"]
+    assert max(ticks) > f.marks["back"]
+    assert not f.offboard_requests_after(f.marks["cut"])
+    assert not [sp for sp in f.setpoints if sp["t_s"] > f.marks["back"]]
+    assert f.final_mode == "HOLD"
     assert_setpoints_safe(f.setpoints)
-    assert "autopilot disconnected (no heartbeat)" in caplog.text
     assert "flight ended by failsafe: heartbeat_lost" in caplog.text

@@ -1,17 +1,21 @@
 """F3: the control loop stalls (the event loop blocked for 1 s, the process alive): the watchdog
 thread zeroes the velocity within two control periods, then Hold, while the loop is still stuck.
+Or it raises (an exception in the tick, the process alive): the daemon zeroes the velocity at
+once and ends in Hold, exit 10 ``control_error``.
 
 The daemon runs in this process (``Faults.stall_at_s``, the hook behind ``--fault-stall-at-s``);
 ``tests/onboard/test_daemon_process.py`` runs the same fault through the CLI process."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import pytest
 
 from onboard import daemon
 from onboard.contract import DT_S
+from onboard.control import ControlLoop
 from onboard.daemon import Faults
 
 from tests.onboard._daemon_support import with_product_watchdog
@@ -55,3 +59,37 @@ def test_F03_control_loop_stall(tmp_path: Path, model_paths, caplog) -> None:
     assert not f.offboard_requests_after(last_kick)
     assert_setpoints_safe(f.setpoints)
     assert "watchdog: control loop stale" in caplog.text
+
+
+def test_F03_control_loop_raises(tmp_path: Path, model_paths, monkeypatch, caplog) -> None:
+    """F3's "or raises": the tick raises 1.5 s into the flight and the process stays alive.
+    The daemon, not only the watchdog (5 periods here, so it cannot be what saves the test),
+    zeroes the velocity within two control periods, ends in Hold and says why."""
+    real = ControlLoop.tick
+    raised: list[float] = []
+
+    def tick_that_raises(self: ControlLoop, now: float) -> None:
+        if (self.phase == "fly" and self.flight_t0_s is not None and not raised
+                and now - self.flight_t0_s > 1.5):
+            raised.append(time.monotonic())
+            raise RuntimeError("injected fault in the control tick")
+        real(self, now)
+
+    monkeypatch.setattr(ControlLoop, "tick", tick_that_raises)
+    f = fly(tmp_path, model_paths["pursuit"], seed=6)
+    assert raised, "the fault was never injected"
+    t_raise = raised[0]
+    assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "control_error"
+    assert not f.daemon.watchdog.tripped  # the daemon handled it itself
+    after = [sp for sp in f.setpoints if sp["t_s"] > t_raise]
+    zero = [sp for sp in after if is_zero(sp)]
+    assert zero, "no zero setpoint after the exception"
+    assert zero[0]["t_s"] - t_raise <= 2 * DT_S
+    # MAVSDK's re-send never carries the stale command past the zero: only zeros from then on.
+    assert all(is_zero(sp) for sp in after if sp["t_s"] >= zero[0]["t_s"])
+    hold = [m for m in f.modes_after(t_raise) if m["to"] == "HOLD"]
+    assert hold and hold[0]["reason"] == "command" and hold[0]["t_s"] - t_raise < 1.0
+    assert f.final_mode == "HOLD" and not f.offboard_requests_after(t_raise)
+    assert_setpoints_safe(f.setpoints)
+    assert "control tick raised RuntimeError('injected fault in the control tick')" in caplog.text
+    assert "flight ended by failsafe: control_error" in caplog.text

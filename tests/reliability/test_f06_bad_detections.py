@@ -14,7 +14,7 @@ import pytest
 from onboard import daemon
 
 from ._flight import assert_setpoints_safe, fly, wait_offboard
-from ._hostile import bad_detections, outlier, sender
+from ._hostile import BAD_DETECTION_REASON, bad_detections, outlier, sender
 
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
 
@@ -53,9 +53,17 @@ def test_F06_bad_detections(tmp_path: Path, model_paths) -> None:
     assert c.datagrams_received == (c.frames + c.bad_datagrams + c.datagrams_superseded
                                     + c.datagrams_unparsed)
     assert c.datagrams_unparsed <= 2  # at most one waiting and one mid-parse at the end
-    assert c.bad_datagrams >= 0.5 * n_bad and c.bad_datagrams <= n_bad
-    assert sum(c.bad_by_reason.values()) == c.bad_datagrams
-    assert {"nonfinite", "distance", "gate", "magic"} & set(c.bad_by_reason)
+    # Every bad datagram counted, each under its own reason. (None is superseded: a detection
+    # datagram is parsed on the loop thread before the next one is read, and the injection
+    # ends while the flight still runs, so none is left unparsed either.)
+    expected: dict[str, int] = {}
+    for kind, n in sent.items():
+        if kind != "outlier":
+            reason = BAD_DETECTION_REASON[kind]
+            expected[reason] = expected.get(reason, 0) + n
+    assert len(expected) >= 5, sent  # most kinds were sent (the draw is seeded)
+    assert c.bad_by_reason == expected, (c.bad_by_reason, sent)
+    assert c.bad_datagrams == n_bad
     ticks = [r for r in f.records() if r.get("kind") == "tick"]
     codes = [code for r in ticks for code in r["codes"]]
     assert "gated" in codes  # the outliers were seen and refused by the filter
@@ -63,6 +71,6 @@ def test_F06_bad_detections(tmp_path: Path, model_paths) -> None:
     for r in ticks:  # the filter state stays finite (null = a gate never seen)
         for row in r["est"]:
             assert all(v is None for v in row) or all(math.isfinite(v) for v in row), r["est"]
-    summary = f.daemon.summary(f.code)
-    assert summary["bad_datagrams"] == c.bad_datagrams and summary["bad_by_reason"]
+    summary = f.daemon.summary(f.code)  # what summary.json reports for the flight
+    assert summary["bad_by_reason"] == expected and summary["bad_datagrams"] == n_bad
     assert_setpoints_safe(f.setpoints)
