@@ -36,8 +36,9 @@ def test_F18_signal_mid_flight(tmp_path: Path, model_paths, caplog, sig, action,
     assert later and later[0]["to"] == mode and later[0]["reason"] == "command"
     assert later[0]["t_s"] - t_sig < 1.0
     assert not f.offboard_requests_after(t_sig)
-    if action == "land":
-        assert not f.truth["final"]["armed"]  # it waited for the landing
+    # It waited for the mode: the vehicle ends in it (Land: on the ground, disarmed).
+    assert f.final_mode == mode
+    assert f.truth["final"]["armed"] is (action == "hold")
     records = f.records()
     finish = [r for r in records if r.get("event") == "finish"]
     assert finish and finish[0]["outcome"] == "signal"
