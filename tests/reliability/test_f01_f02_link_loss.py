@@ -1,14 +1,19 @@
 """F1 (full link loss) and F2 (heartbeats lost, data still flowing), at the row's 3 s: detected
 within 3 s of the cut (the product's ``failsafe.link_lost_s`` is 2 s: two missed 1 Hz
 heartbeats, a tick on top, and room for a pause of the host), and never back into offboard
-when the link or the heartbeats return while the daemon is still running."""
+when the link or the heartbeats return while the daemon is still running. Each cut comes right
+after a heartbeat (``right_after_a_heartbeat``), so the bound tests the timeout itself."""
 
 from __future__ import annotations
 
+import contextlib
+import socket
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import common as mavlink
 
 from onboard import daemon
 from onboard.config import FailsafeConfig
@@ -18,6 +23,34 @@ from ._flight import assert_setpoints_safe, fly, wait_offboard
 pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
 
 ROW_DETECTION_S = 3.0  # RELIABILITY.md F1/F2: "detected within 3 s"
+
+
+@contextlib.contextmanager
+def heartbeat_listener() -> Iterator[tuple[socket.socket, list[str]]]:
+    """A socket the mock also streams to (``--gcs-port``), and the mock's extra arguments."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        yield sock, ["--gcs-port", str(sock.getsockname()[1])]
+
+
+def right_after_a_heartbeat(sock: socket.socket, action: Callable[[], None]) -> float:
+    """``action()`` as soon as the next HEARTBEAT arrives; returns when it arrived (the cut's
+    time for the bound: never later than the cut itself). Cut then, the last heartbeat anyone
+    heard is as young as it gets, so detection takes the whole timeout: a 3 s one (MAVSDK's,
+    or the old default) lands past the row's 3 s instead of passing by the heartbeat's phase."""
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    sock.setblocking(False)
+    with contextlib.suppress(BlockingIOError):
+        while True:
+            sock.recv(65536)  # what queued before now
+    sock.settimeout(3.0)
+    while True:
+        for msg in parser.parse_buffer(sock.recv(65536)) or []:
+            if msg.get_type() == "HEARTBEAT":
+                t_s = time.monotonic()  # the mock's clock is this host's monotonic clock
+                action()
+                return t_s
 
 
 def test_link_lost_default_leaves_margin() -> None:
@@ -30,14 +63,14 @@ def test_F01_full_link_loss(tmp_path: Path, model_paths, caplog) -> None:
     def cut_link(_mock, ctl, marks) -> None:
         wait_offboard(ctl)
         time.sleep(0.5)
-        marks["cut"] = ctl.status()["time_s"]
-        ctl.drop_all(True)
+        marks["cut"] = right_after_a_heartbeat(hb, lambda: ctl.drop_all(True))
         time.sleep(3.0)
         marks["back"] = ctl.status()["time_s"]
         ctl.drop_all(False)  # the link comes back: nobody may resume offboard
         time.sleep(2.0)
 
-    f = fly(tmp_path, model_paths["pursuit"], seed=8, fault=cut_link)
+    with heartbeat_listener() as (hb, extra):
+        f = fly(tmp_path, model_paths["pursuit"], seed=8, fault=cut_link, mock_extra=extra)
     assert f.code == daemon.EXIT_FAILSAFE
     assert f.daemon.exit_reason in ("link_lost", "heartbeat_lost")  # whichever timer first
     finish = f.events("finish")
@@ -58,14 +91,14 @@ def test_F02_heartbeat_lost_data_flowing(tmp_path: Path, model_paths, caplog) ->
     def drop_heartbeats(_mock, ctl, marks) -> None:
         wait_offboard(ctl)
         time.sleep(0.3)
-        marks["cut"] = ctl.status()["time_s"]
-        ctl.drop_heartbeats(True)
+        marks["cut"] = right_after_a_heartbeat(hb, lambda: ctl.drop_heartbeats(True))
         time.sleep(ROW_DETECTION_S + 0.5)
         marks["back"] = ctl.status()["time_s"]
         ctl.drop_heartbeats(False)  # heartbeats return: the daemon sees the mode again
         time.sleep(2.0)
 
-    f = fly(tmp_path, model_paths["pursuit"], seed=9, fault=drop_heartbeats)
+    with heartbeat_listener() as (hb, extra):
+        f = fly(tmp_path, model_paths["pursuit"], seed=9, fault=drop_heartbeats, mock_extra=extra)
     assert f.code == daemon.EXIT_FAILSAFE and f.daemon.exit_reason == "heartbeat_lost"
     finish = f.events("finish")
     assert 0.0 < finish[0]["t"] - f.marks["cut"] <= ROW_DETECTION_S

@@ -6,9 +6,9 @@ a trained policy is pinned to the contract's 20 Hz).
 
 The timing bars (setpoint interval p99 deviation at the mock, the tick duration p99) are the
 load benchmark's, ``tests/benchmarks/cpu_load_flight.py``, which prints them per flight; the
-numbers are in docs/safety.md. Here: sustained misses or late ticks lead to Hold, and a stall
-before a tick causes no burst (the rule itself is ``tests/onboard/test_schedule.py``'s, on a
-fake clock)."""
+numbers are in docs/safety.md. Here: every late or missed tick the flight log shows was
+counted, sustained misses or late ticks lead to Hold, and a stall before a tick causes no
+burst (the rule itself is ``tests/onboard/test_schedule.py``'s, on a fake clock)."""
 
 from __future__ import annotations
 
@@ -62,7 +62,23 @@ def _loaded_flight(tmp_path: Path, model: Path, period_s: float = DT_S,
     return f, np.asarray(tick_intervals_ms(f.setpoints, begin["t"] + 0.2, finish["t"]))
 
 
+def assert_lateness_counted(f) -> None:
+    """Every tick the log shows later than a period plus ``limits.late_tick_ms`` after the one
+    before was counted, as a late tick or a missed deadline. (A tick on time for its slot is at
+    most ``late_tick_ms`` past a deadline one period after the previous tick's own deadline, and
+    no tick runs before its deadline; so a longer interval means the slot woke late, or a
+    deadline was missed or skipped.) The counters cover the whole run, so they are at least
+    what the flight's ticks show."""
+    period_ms = f.daemon.period_s * 1e3
+    t = np.asarray([r["t"] for r in f.records() if r.get("kind") == "tick" and r["phase"] == "fly"])
+    long_ = int(np.sum(np.diff(t) * 1e3 > period_ms + f.daemon.cfg.limits.late_tick_ms + 0.01))
+    c = f.daemon.counters
+    assert c.late_ticks + c.deadline_misses >= long_, (
+        f"{long_} long intervals, {c.late_ticks} late ticks + {c.deadline_misses} misses counted")
+
+
 def _done_or_held_and_said_why(f, iv: np.ndarray, caplog, min_intervals: int) -> None:
+    assert_lateness_counted(f)
     if f.code == daemon.EXIT_OK:
         assert f.daemon.exit_reason == "done" and len(iv) > min_intervals
         assert [k for k, _ in f.daemon.gates_passed] == [0, 1]
@@ -124,6 +140,7 @@ def test_F11_sustained_misses_hold(tmp_path: Path, model_paths, monkeypatch, cap
     assert f.daemon.counters.deadline_misses >= min(limit, 10)
     assert f.daemon.counters.late_ticks >= (limit if outcome == "hold:late_ticks" else 1)
     assert not f.daemon.watchdog.tripped
+    assert_lateness_counted(f)
     begin, finish = f.events("begin_flight")[0], f.events("finish")[0]
     # Held within the streak's length (+0.2 s: room for one pause of this VM, up to 175 ms).
     assert finish["t"] - begin["t"] <= 1.0 + (limit + 2) * 0.06 + 0.1 + 0.2
