@@ -43,16 +43,22 @@ class Break:
 
 
 R = "tests/reliability/"
+#: The old default, in both places it lives (the test flights load the bundled TOML).
+LINK_LOST_3_S = (
+    ("onboard/config.py", "    link_lost_s: float = 2.0", "    link_lost_s: float = 3.0"),
+    ("onboard/data/flight.toml", "link_lost_s = 2.0 ", "link_lost_s = 3.0 "),
+)
 BREAKS: tuple[Break, ...] = (
     Break("F1", "heartbeat-age check removed and `link_lost_s` back to 3.0 (the code before)",
           R + "test_f01_f02_link_loss.py::test_F01_full_link_loss",
           (("onboard/checks.py",
             "    if v.last_heartbeat_s is not None and v.now_s - v.last_heartbeat_s > lim.link_lost_s:\n"
             "        return Outcome.HEARTBEAT_LOST\n", ""),
-           ("onboard/config.py", "    link_lost_s: float = 2.0", "    link_lost_s: float = 3.0"))),
-    Break("F1/F2", "`failsafe.link_lost_s` default back to 3.0 (the heartbeat check kept)",
-          R + "test_f01_f02_link_loss.py::test_F01_full_link_loss",
-          (("onboard/config.py", "    link_lost_s: float = 2.0", "    link_lost_s: float = 3.0"),)),
+           *LINK_LOST_3_S)),
+    Break("F1/F2", "`failsafe.link_lost_s` back to 3.0 (the heartbeat check kept)",
+          R + "test_f01_f02_link_loss.py::test_F01_full_link_loss", LINK_LOST_3_S),
+    Break("F1/F2", "`failsafe.link_lost_s` back to 3.0 in the bundled flight.toml only",
+          R + "test_f01_f02_link_loss.py::test_link_lost_default_leaves_margin", LINK_LOST_3_S[1:]),
     Break("F2", "heartbeat-age check removed (only MAVSDK's fixed 3 s `connected` left)",
           R + "test_f01_f02_link_loss.py::test_F02_heartbeat_lost_data_flowing",
           (("onboard/checks.py",

@@ -16,7 +16,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard import daemon
-from onboard.config import FailsafeConfig
+from onboard.config import FailsafeConfig, load_config
 
 from ._flight import assert_setpoints_safe, fly, wait_offboard
 
@@ -54,9 +54,11 @@ def right_after_a_heartbeat(sock: socket.socket, action: Callable[[], None]) -> 
 
 
 def test_link_lost_default_leaves_margin() -> None:
-    """Detection is ``link_lost_s`` after the last sample plus a tick (and a heartbeat is up to
-    1 s old at the cut): the default must leave the row's 3 s room for a tick and a host pause."""
-    assert FailsafeConfig().link_lost_s + 0.05 + 0.2 <= ROW_DETECTION_S - 0.5
+    """Detection is ``link_lost_s`` after the last sample or heartbeat plus a tick: the product's
+    value (the field's default and the bundled flight.toml, which the test flights load) must
+    leave the row's 3 s room for a tick and a pause of the host, with margin."""
+    for link_lost_s in (FailsafeConfig().link_lost_s, load_config(None).failsafe.link_lost_s):
+        assert link_lost_s + 0.05 + 0.2 <= ROW_DETECTION_S - 0.5
 
 
 def test_F01_full_link_loss(tmp_path: Path, model_paths, caplog) -> None:
