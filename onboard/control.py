@@ -15,6 +15,7 @@ Every tick writes one line to the flight log (``flightlog.tick_record``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -90,6 +91,16 @@ class ControlLoop:
         """A check fired: no setpoint from this tick on, and the plan finishes."""
         self.commanding = False
         self.resolve(outcome)
+
+    def hand_over(self) -> None:
+        """Operator takeover (F15): the mode is theirs, and our last word to MAVSDK, which
+        re-sends it, is a zero velocity, so a switch back to Offboard holds position."""
+        if self.vehicle is not None:
+            with contextlib.suppress(VehicleError):
+                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+        log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
+                    self.telemetry.mode)
+        self._say("operator takeover: stopped commanding")
 
     def on_mode(self, mode: str) -> None:
         """The flight-mode stream's handler: a change is logged; OFFBOARD seen while we

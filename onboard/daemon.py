@@ -367,11 +367,7 @@ class Daemon:
         assert self.flightlog is not None
         self.flightlog.event(self.clock(), "finish", outcome=outcome.value)
         if outcome is Outcome.TAKEOVER:
-            with contextlib.suppress(VehicleError):  # last word zero: MAVSDK re-sends it (F15)
-                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
-            log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
-                        self.telemetry.mode)
-            self._say("operator takeover: stopped commanding")
+            self.control.hand_over()  # the mode is the operator's; our last word is zero
             return EXIT_TAKEOVER
         plan = self.cfg.plan
         action = {Outcome.DONE: plan.after_last_gate, Outcome.SIGNAL: plan.on_signal}.get(
