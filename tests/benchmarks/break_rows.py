@@ -107,7 +107,7 @@ BREAKS: tuple[Break, ...] = (
            ("onboard/watchdog.py", "        clock: Callable[[], float] = time.monotonic,",
             "        clock: Callable[[], float] = lambda: datetime.datetime.now().timestamp(),"))),
     Break("F18", "after the confirmed Hold the daemon lands anyway",
-          R + "test_f18_signal.py::test_F18_signal_mid_flight[SIGINT-hold-HOLD]",
+          R + "test_f18_signal.py::test_F18_signal_mid_flight[2-hold-HOLD]",
           (("onboard/daemon.py", "    say(want.lower())\n",
             "    say(want.lower())\n    if want == HOLD:\n        await v.land()\n"),)),
     Break("F20", "the autopilot acts on commands and setpoints for any system or component "
@@ -129,18 +129,24 @@ def copy_repo(dest: Path) -> None:
         shutil.copy2(REPO / rel, dest / rel)
 
 
-def run_test(root: Path, test: str) -> tuple[bool, str]:
-    """(passed, the first assertion line or the summary line)."""
+PYTEST_FAILED = 1  # pytest's exit code for "tests ran, some failed"; 2-5 are errors
+
+
+def run_test(root: Path, test: str) -> tuple[bool | None, str]:
+    """(passed, the first assertion line or the summary line); passed is None when pytest did
+    not run the test to a verdict (a wrong node id, a collection error, a timeout)."""
     env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1"}
     try:
         p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider",
                             test], cwd=root, capture_output=True, text=True, env=env,
                            timeout=TEST_TIMEOUT_S)
     except subprocess.TimeoutExpired:
-        return False, f"timed out after {TEST_TIMEOUT_S} s"
+        return None, f"timed out after {TEST_TIMEOUT_S} s"
     lines = p.stdout.splitlines()
     first_e = next((ln[1:].strip() for ln in lines if ln.startswith("E ")), "")
     summary = lines[-1].strip() if lines else p.stderr.strip()[-200:]
+    if p.returncode not in (0, PYTEST_FAILED):
+        return None, f"pytest exit {p.returncode}: {summary}"
     return p.returncode == 0, first_e or summary
 
 
@@ -179,7 +185,7 @@ def main() -> int:
             short = b.test.removeprefix(R)
             if a.control:
                 ok, why = run_test(tmp, b.test)
-                if not ok:
+                if ok is not True:
                     bad += 1
                     print(f"| {b.row} | (control, unbroken) | `{short}` | **failed unbroken** | "
                           f"{why} |", flush=True)
@@ -194,8 +200,8 @@ def main() -> int:
             finally:
                 for path, text in saved.items():
                     path.write_text(text)
-            bad += passed
-            verdict = "**no: still passed**" if passed else "yes"
+            bad += passed is not False
+            verdict = {True: "**no: still passed**", False: "yes", None: "**error**"}[passed]
             why = why.replace("|", "\\|")[:160]
             print(f"| {b.row} | {b.how} | `{short}` | {verdict} | {why} "
                   f"({time.monotonic() - t0:.0f} s) |", flush=True)
