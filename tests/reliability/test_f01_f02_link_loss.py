@@ -118,3 +118,31 @@ def test_F02_heartbeat_lost_data_flowing(tmp_path: Path, model_paths, caplog) ->
     assert f.final_mode == "HOLD"
     assert_setpoints_safe(f.setpoints)
     assert "flight ended by failsafe: heartbeat_lost" in caplog.text
+
+
+def test_F02_heartbeat_age_is_checked_without_a_vehicle() -> None:
+    """The rule behind F2, on a fake clock: the heartbeat's age is what the mode and armed
+    samples (one per HEARTBEAT) say, positions do not refresh it, and past ``link_lost_s`` the
+    check ends the flight even while telemetry is fresh and MAVSDK still says connected."""
+    from onboard.checks import Limits, Outcome, Vitals, flight_check
+    from onboard.telemetry import TelemetryCache
+    from onboard.vehicle import PoseSample
+
+    now = {"s": 100.0}
+    tm = TelemetryCache(lambda: now["s"])
+    tm.on_mode("OFFBOARD")
+    tm.on_armed(True)
+    now["s"] = 102.5
+    tm.on_position(PoseSample((0.0, 0.0, -2.0), (0.0, 0.0, 0.0)))
+    assert tm.last_heartbeat_s == 100.0 and tm.last_telemetry_s == 102.5
+    lim = Limits(link_lost_s=2.0, max_deadline_misses=10, max_late_ticks=20)
+
+    def vitals(t_s: float) -> Vitals:
+        return Vitals(t_s, 90.0, "OFFBOARD", True, False, tm.last_telemetry_s, True, 0, 0,
+                      tm.last_heartbeat_s)
+
+    assert flight_check(vitals(101.9), lim, False, False, "") is None
+    assert flight_check(vitals(102.1), lim, False, False, "") is Outcome.HEARTBEAT_LOST
+    now["s"] = 102.6
+    tm.on_armed(True)  # the next heartbeat
+    assert flight_check(vitals(102.7), lim, False, False, "") is None
