@@ -6,7 +6,7 @@ away, mode and arm commands) on the daemon's MAVSDK port from before the daemon 
 daemon must bind the configured autopilot (sysid 1) and ignore everything from system 2, or
 the flight would end in a takeover, a geofence breach or a wrong connection. Once in the air,
 system 2 also talks to the autopilot's own port (``FOREIGN_AP``): the autopilot must deny its
-disarm and neither act on nor answer what is aimed elsewhere. An unsigned mode change aimed at
+disarm and neither act on nor answer what is aimed elsewhere. An unsigned mode change (to Hold) aimed at
 the autopilot *is* obeyed (PX4 without signing obeys any system id); what the daemon then does
 is ``test_F20_foreign_mode_change_to_the_autopilot_is_a_takeover``'s."""
 
@@ -218,9 +218,10 @@ def test_F20_F21_foreign_system_and_hostile_datagrams(tmp_path: Path, model_path
 def test_F20_foreign_mode_change_to_the_autopilot_is_a_takeover(tmp_path: Path,
                                                                  model_paths) -> None:
     """Without MAVLink signing the autopilot obeys a mode change from any system (PX4 does; so
-    does the mock): system 2 switches it to POSCTL mid-flight. The daemon cannot tell that from
-    an operator, and must treat it as one: stop commanding, zero as its last word, exit 11 and
-    never ask for a mode again (docs/safety.md: what signing would add)."""
+    does the mock): system 2 switches it to Hold mid-flight (a mode PX4 enters without RC;
+    POSCTL it refuses without manual control). The daemon cannot tell that from an operator,
+    and must treat it as one: stop commanding, zero as its last word, exit 11 and never ask for
+    a mode again (docs/safety.md: what signing would add)."""
     from pymavlink import mavutil
 
     def foreign_mode_change(mock, ctl, marks) -> None:
@@ -231,7 +232,7 @@ def test_F20_foreign_mode_change_to_the_autopilot_is_a_takeover(tmp_path: Path,
         try:
             marks["foreign"] = ctl.status()["time_s"]
             m.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0)
+                                    mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3, 0, 0, 0, 0)
             ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=2.0)
             marks["result"] = -1 if ack is None else ack.result
         finally:
@@ -241,8 +242,8 @@ def test_F20_foreign_mode_change_to_the_autopilot_is_a_takeover(tmp_path: Path,
     assert f.marks["result"] == mavlink.MAV_RESULT_ACCEPTED  # obeyed: no signing
     assert f.code == daemon.EXIT_TAKEOVER and f.daemon.exit_reason == "takeover"
     later = f.modes_after(f.marks["foreign"])
-    assert [m["to"] for m in later] == ["POSCTL"]  # and nothing from the daemon afterwards
-    assert f.final_mode == "POSCTL"
+    assert [m["to"] for m in later] == ["HOLD"]  # and nothing from the daemon afterwards
+    assert f.final_mode == "HOLD"
     finish = f.events("finish")
     assert finish and finish[0]["t"] - f.marks["foreign"] < 1.5
     assert f.setpoints and all(
