@@ -15,6 +15,7 @@ Every tick writes one line to the flight log (``flightlog.tick_record``).
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -91,6 +92,16 @@ class ControlLoop:
         self.commanding = False
         self.resolve(outcome)
 
+    def hand_over(self) -> None:
+        """Operator takeover (F15): the mode is theirs, and our last word to MAVSDK, which
+        re-sends it, is a zero velocity, so a switch back to Offboard holds position."""
+        if self.vehicle is not None:
+            with contextlib.suppress(VehicleError):
+                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+        log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
+                    self.telemetry.mode)
+        self._say("operator takeover: stopped commanding")
+
     def on_mode(self, mode: str) -> None:
         """The flight-mode stream's handler: a change is logged; OFFBOARD seen while we
         command arms the takeover check (a flicker between two ticks counts too)."""
@@ -118,7 +129,24 @@ class ControlLoop:
             interval_s = schedule.ticked(slot, now)
             if interval_s is not None and self.phase == "fly":
                 bounded_append(self.counters.interval_ms, interval_s * 1e3)
-            self.tick(now)
+            try:
+                self.tick(now)
+            except Exception as e:
+                if self.phase != "fly":
+                    raise  # before the flight: the daemon's internal error, nothing to stop
+                self._failed(e)
+                return
+
+    def _failed(self, e: Exception) -> None:
+        """The tick raised mid-flight (F3, "or raises"): zero velocity at once (else MAVSDK's
+        re-send keeps the last command flowing), then the plan's finish holds."""
+        log.error("control tick raised %r: zero velocity, then Hold", e, exc_info=e)
+        if self.commanding and self.vehicle is not None:
+            try:
+                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+            except VehicleError as e2:
+                log.error("zero setpoint not sent: %s", e2)
+        self.end(Outcome.CONTROL_ERROR)
 
     def tick(self, now: float) -> None:
         latest = self.telemetry.poses.latest()
@@ -162,7 +190,8 @@ class ControlLoop:
         self.seen_offboard = self.seen_offboard or tm.mode == OFFBOARD
         vitals = Vitals(now, self.flight_t0_s, tm.mode, self.seen_offboard,
                         self.watchdog is not None and self.watchdog.tripped,
-                        tm.last_telemetry_s, tm.connected, c.miss_streak, c.late_streak)
+                        tm.last_telemetry_s, tm.connected, c.miss_streak, c.late_streak,
+                        tm.last_heartbeat_s)
         outcome = flight_check(vitals, self._limits, out.done, out.hold, out.reason)
         if outcome is not None:
             self.end(outcome)
