@@ -93,3 +93,77 @@ def test_sb3_ppo_learns_on_the_vec_env() -> None:
     assert model.num_timesteps >= 256
     action, _ = model.predict(vec.reset(), deterministic=True)
     assert action.shape == (4, 3)
+
+
+def _per_copy_reset_draws(core, mask: np.ndarray) -> None:
+    """The reset's draws one copy at a time, as GatesCore did before the vectorised reset:
+    sample_gates, sample_starts and VehicleBatch.reset per copy, from its own generator."""
+    from sitl.world import sample_gates, sample_starts
+
+    cfg = core.cfg
+    for i in np.flatnonzero(mask):
+        rng = core.rngs[i]
+        gm = sample_gates(cfg.course, rng, 1, dynamic=core.scenario.gates == "dynamic",
+                          omega_rad_s=cfg.omega_rad_s)
+        start = sample_starts(cfg.course, rng, 1, random=core.scenario.start == "random")
+        one = np.zeros(core.n, dtype=bool)
+        one[i] = True
+        core.gates.assign(one, gm)
+        core.vehicle.reset(one, start, rng if cfg.randomise else None)
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {"gates": "dynamic", "start": "random", "tracker_kind": "pendulum_ekf"},
+        {"gates": "dynamic", "start": "random", "omega_rad_s": 1.8},
+        {"gates": "static", "start": "fixed"},
+        {"gates": "dynamic", "start": "fixed", "randomise": False},
+        {"gates": "static", "start": "random", "dynamics": "kinematic"},
+    ],
+    ids=lambda o: "-".join(str(v) for v in o.values()),
+)
+def test_vectorised_reset_equals_the_per_copy_reset_exactly(options) -> None:
+    """The batched reset (training/envs/sampling.py) against the per-copy sample_gates /
+    sample_starts / VehicleBatch.reset loop it replaced, through many auto-resets: the same
+    observations, rewards, dones, gates and vehicle parameters bit for bit."""
+    n, steps = 24, 250
+    new, old = (GatesVecEnv(n, max_episode_steps=EPISODE_STEPS, **options) for _ in range(2))
+    old.core._draw_episodes = lambda mask, rows: _per_copy_reset_draws(old.core, mask)
+    for vec in (new, old):
+        vec.seed(300)
+    np.testing.assert_array_equal(new.reset(), old.reset())
+    rng = np.random.default_rng(1)
+    dones = 0
+    for _ in range(steps):
+        actions = _actions(new, rng)
+        obs_n, rew_n, done_n, _ = new.step(actions)
+        obs_o, rew_o, done_o, _ = old.step(actions)
+        np.testing.assert_array_equal(obs_n, obs_o)
+        np.testing.assert_array_equal(rew_n, rew_o)
+        np.testing.assert_array_equal(done_n, done_o)
+        dones += int(done_n.sum())
+    for f in ("pivot_m", "rod_length_m", "amplitude_rad", "omega_rad_s", "phase_rad"):
+        np.testing.assert_array_equal(getattr(new.core.gates, f), getattr(old.core.gates, f))
+    for f in ("pos_m", "vel_m_s", "_wn", "_g_fast", "_g_slow", "_tau", "_delay_steps"):
+        np.testing.assert_array_equal(getattr(new.core.vehicle, f), getattr(old.core.vehicle, f))
+    assert dones >= 2 * n  # the comparison went through many resets
+
+
+def test_vectorised_draws_leave_each_generator_where_the_per_copy_draws_do() -> None:
+    """Right after the draws (before the reset's first noise block), each copy's generator is
+    where the per-copy samplers leave it, and the draws are theirs."""
+    from training.envs.sampling import EpisodeSampler
+
+    core = GatesVecEnv(8, gates="dynamic", start="random").core
+    sampler = EpisodeSampler(core.cfg.course, core.scenario, None, True)
+    a = [np.random.default_rng(7 + i) for i in range(8)]
+    core.rngs = [np.random.default_rng(7 + i) for i in range(8)]
+    gm, start, vehicle_rng = sampler.draw(a)
+    _per_copy_reset_draws(core, np.ones(8, dtype=bool))
+    for ra, rb in zip(a, core.rngs, strict=True):
+        assert ra.bit_generator.state == rb.bit_generator.state
+    for f in ("rod_length_m", "amplitude_rad", "omega_rad_s", "phase_rad"):
+        np.testing.assert_array_equal(getattr(gm, f), getattr(core.gates, f))
+    np.testing.assert_array_equal(start, core.vehicle.pos_m)
+    assert vehicle_rng is not None

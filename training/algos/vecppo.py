@@ -111,8 +111,18 @@ class DirectionPolicy(ActorCriticPolicy):
                 nn.init.orthogonal_(self.action_net.weight, gain=self.action_init_gain)
             self.action_net = nn.Sequential(self.action_net, UnitDirection())
             self.optimizer = self.optimizer_class(
-                self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs
+                self.parameters(), lr=lr_schedule(1), **_fast_optimizer_kwargs(
+                    self.optimizer_class, self.optimizer_kwargs)
             )
+
+
+def _fast_optimizer_kwargs(cls: type, kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Adam's fused CPU kernel unless asked otherwise: the per-parameter loop of the default
+    implementation is a fifth of a 512-sample minibatch step at 64x64 (docs/training.md,
+    "Throughput"). The same update to round-off."""
+    if cls is th.optim.Adam and "fused" not in kwargs and "foreach" not in kwargs:
+        return {**kwargs, "fused": True}
+    return kwargs
 
 
 class VecPPO(PPO):
@@ -181,7 +191,7 @@ class VecPPO(PPO):
                 policy.reset_noise(n_envs)  # gSDE: a new exploration matrix (SB3's rule)
             obs_t = th.as_tensor(obs, dtype=th.float32)
             with th.no_grad():
-                actions, values, logp = policy(obs_t)
+                actions, values, logp = self._sample(obs_t)
             new_obs, rewards, dones, infos = env.step(actions.numpy())
             self.num_timesteps += n_envs
             cb.update_locals({"rewards": rewards, "dones": dones, "infos": infos,
@@ -199,6 +209,27 @@ class VecPPO(PPO):
             last_v = policy.predict_values(th.as_tensor(obs, dtype=th.float32)).flatten()
         buf.finish(last_v, th.as_tensor(dones, dtype=th.float32), self.gamma, self.gae_lambda)
         return True
+
+    def _lean(self) -> bool:
+        """Whether the Gaussian's log-prob is computed here (a diagonal Gaussian over a Box with a
+        shared extractor) instead of through SB3's distribution objects."""
+        return (not self.use_sde and isinstance(self.action_space, spaces.Box)
+                and self.policy.share_features_extractor)
+
+    def _sample(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """(actions, values, log-probs) of one rollout step: ``policy(obs)`` for a diagonal
+        Gaussian without SB3's distribution objects (most of an inference's time at 128
+        copies); anything else goes through SB3."""
+        p = self.policy
+        if not self._lean():
+            return p(obs)
+        latent_pi, latent_vf = p.mlp_extractor(p.extract_features(obs))
+        mean = p.action_net(latent_pi)
+        log_std = p.log_std.expand_as(mean)
+        z = th.randn_like(mean)
+        actions = mean + z * th.exp(log_std)
+        logp = (-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi)).sum(dim=1)
+        return actions, p.value_net(latent_vf), logp
 
     def _set_reach_radius(self) -> None:
         """Curriculum over the reach radius: from ``reach_curriculum[0]`` down to the course's
@@ -243,20 +274,21 @@ class VecPPO(PPO):
         clip = float(self.clip_range(self._current_progress_remaining))
         data = buf.flat()
         n = data["obs"].shape[0]
-        stats: dict[str, list[float]] = {"pg": [], "vf": [], "ent": [], "kl": [], "clip": []}
+        stats: list[th.Tensor] = []  # one (pg, vf, ent, kl, clip) row per minibatch
         for _ in range(self.n_epochs):
             perm = th.randperm(n)
             for start in range(0, n, self.batch_size):
                 idx = perm[start : start + self.batch_size]
-                s = self._minibatch_step({k: v[idx] for k, v in data.items()}, clip)
-                for k, v in s.items():
-                    stats[k].append(v)
-            if self.target_kl is not None and np.mean(stats["kl"][-1:]) > 1.5 * self.target_kl:
+                stats.append(self._minibatch_step({k: v[idx] for k, v in data.items()}, clip))
+            if self.target_kl is not None and float(stats[-1][3]) > 1.5 * self.target_kl:
                 break
         self._n_updates += self.n_epochs
-        return {k: float(np.mean(v)) for k, v in stats.items()}
+        # One read at the end: a .item() per loss term and minibatch cost as much as Adam's step.
+        mean = th.stack(stats).mean(dim=0).tolist()
+        return dict(zip(("pg", "vf", "ent", "kl", "clip"), mean, strict=True))
 
-    def _minibatch_step(self, mb: dict[str, th.Tensor], clip: float) -> dict[str, float]:
+    def _minibatch_step(self, mb: dict[str, th.Tensor], clip: float) -> th.Tensor:
+        """One gradient step; returns the detached (pg, vf, ent, kl, clip fraction)."""
         values, logp, entropy = self._evaluate(mb["obs"], mb["actions"])
         adv = mb["advantages"]
         adv = (adv - adv.mean()) / (adv.std() + 1e-8)
@@ -272,10 +304,9 @@ class VecPPO(PPO):
         nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
         opt.step()
         with th.no_grad():
-            kl = ((ratio - 1) - log_ratio).mean().item()
-            clipped = ((ratio - 1).abs() > clip).float().mean().item()
-        return {"pg": pg_loss.item(), "vf": vf_loss.item(), "ent": ent.item(), "kl": kl,
-                "clip": clipped}
+            kl = ((ratio - 1) - log_ratio).mean()
+            clipped = ((ratio - 1).abs() > clip).float().mean()
+            return th.stack([pg_loss, vf_loss, ent, kl, clipped]).detach()
 
     def _evaluate(self, obs: th.Tensor, actions: th.Tensor
                   ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
@@ -283,8 +314,7 @@ class VecPPO(PPO):
         objects (a third of the update's time at 512-sample batches); anything else goes
         through SB3."""
         p = self.policy
-        if (self.use_sde or not isinstance(self.action_space, spaces.Box)
-                or not p.share_features_extractor):
+        if not self._lean():
             return p.evaluate_actions(obs, actions)
         latent_pi, latent_vf = p.mlp_extractor(p.extract_features(obs))
         mean = p.action_net(latent_pi)

@@ -21,9 +21,11 @@ World rules (shared/spec/KFRL.md sections 1-3, with this project's choices):
 
 Randomness. Each copy owns one ``np.random.Generator``. At reset it draws, in this order, the gate
 swing (``sitl.world.sample_gates``), the start (``sample_starts``) and the vehicle randomisation
-(``VehicleBatch.reset``). Detection noise is drawn in blocks of ``sensing.NOISE_BLOCK_STEPS`` steps per
-copy (refilled when used up, discarded at reset), so a step gathers its noise with one fancy index
-over all copies instead of N generator calls (``sensing.NoiseBlocks``).
+(``VehicleBatch.reset``); ``sampling.EpisodeSampler`` draws exactly those numbers for all
+resetting copies at once (one generator call per copy). Detection noise is drawn in blocks of
+``sensing.NOISE_BLOCK_STEPS`` steps per copy (refilled when used up, discarded at reset), so a
+step gathers its noise with one fancy index over all copies instead of N generator calls
+(``sensing.NoiseBlocks``).
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ from onboard.contract import (
 )
 from onboard.course import Course
 from onboard.estimation import BatchedPendulumEKF, BatchedTracker, TrackerConfig
-from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates, sample_starts
+from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates
+from training.envs.sampling import EpisodeSampler
 from training.envs.sensing import NoiseBlocks, RawDetections
 
 logger = logging.getLogger(__name__)
@@ -203,6 +206,7 @@ class GatesCore:
         self._tan_v = course.camera.tan_half_fov_v
         self._range_m = course.camera.range_m
         self._reach_m = course.reach_radius_m
+        self._sampler = EpisodeSampler(course, sc, cfg.omega_rad_s, cfg.randomise)
 
     # ------------------------------------------------------------------------------------------
     # Public state
@@ -247,17 +251,9 @@ class GatesCore:
         """Start new episodes where ``mask`` is true, each from its own generator in ``rngs``.
         Returns the observations of all N copies."""
         mask = np.asarray(mask, dtype=bool)
-        cfg = self.cfg
-        dynamic = self.scenario.gates == "dynamic"
-        random_start = self.scenario.start == "random"
-        for i in np.flatnonzero(mask):
-            rng = self.rngs[i]
-            gm = sample_gates(cfg.course, rng, 1, dynamic=dynamic, omega_rad_s=cfg.omega_rad_s)
-            start = sample_starts(cfg.course, rng, 1, random=random_start)
-            one = np.zeros(self.n, dtype=bool)
-            one[i] = True
-            self.gates.assign(one, gm)
-            self.vehicle.reset(one, start, rng if cfg.randomise else None)
+        rows = np.flatnonzero(mask)
+        if rows.size:
+            self._draw_episodes(mask, rows)
         self._noise.discard(mask)
         self.t_s[mask] = 0.0
         self.steps[mask] = 0
@@ -273,6 +269,13 @@ class GatesCore:
         self._sense(mask, predict=False)
         self.d_prev_m[mask] = np.linalg.norm(self.rel_pos_m[mask, 0], axis=1)
         return self.observation()
+
+    def _draw_episodes(self, mask: np.ndarray, rows: np.ndarray) -> None:
+        """Gates, start and vehicle of the new episodes in ``rows`` (``mask``), all at once, each
+        from its own generator (``sampling.EpisodeSampler``)."""
+        gm, start, vehicle_rng = self._sampler.draw([self.rngs[i] for i in rows])
+        self.gates.assign(mask, gm)
+        self.vehicle.reset(mask, start, vehicle_rng)  # type: ignore[arg-type]
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Advance every copy by ``DT_S`` with contract actions (N, act_dim) or (N,) discrete."""
