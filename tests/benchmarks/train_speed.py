@@ -10,11 +10,20 @@ training episode. Each algorithm trains with its recipe (``ALGO_ARGS``), which s
 DAgger warm start from the scripted oracle (training/pretrain.py); the warm start's time is
 included in the wall time, and the held-out evaluation runs once before the first RL step too.
 ``--dagger-steps 0`` times the same algorithms from scratch.
+
+    nice -n 10 .venv/bin/python -m tests.benchmarks.train_speed --from-scratch \
+        [--algos vecppo ppo sac] [--budget 3e6] [--seed 0]
+
+times every algorithm from scratch with its registry defaults (issue 11): env-steps/s of the
+learning loop alone (wall, and per CPU second, which a shared machine's load does not change),
+wall time from the start (model construction included, evaluations excluded) to 95 % and 97 %
+held-out success, and the final model's held-out success on ``--final-episodes`` episodes.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import time
 from typing import Any
@@ -22,6 +31,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from onboard.contract import Scenario
+from training.algos.registry import ALGOS, algo_class
 from training.evaluate import EVAL_SEED_BASE, run_episodes, summarise
 from training.report import read_episodes
 from training.thesis_results import thesis_row
@@ -143,60 +153,112 @@ def main() -> None:
 # --------------------------------------------------------------------------- --from-scratch
 # Issue 11: every algorithm from scratch (no DAgger, no oracle), the fast trainer beside SB3's.
 
-#: From-scratch settings per algorithm: the fast trainer with its defaults
-#: (training/algos/vecppo.py), SB3 PPO and SAC with the thesis' hyperparameters at 16 / 8 envs;
-#: all on the pendulum-EKF observation (the bundled policy's).
-FROM_SCRATCH_ARGS: dict[str, dict[str, Any]] = {
-    "vecppo": {"n_envs": 128, "tracker_kind": "pendulum_ekf"},
-    "ppo": {"n_envs": 16, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
-    "sac": {"n_envs": 8, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
-}
+#: What every algorithm is timed on: the registry's own defaults (hyperparameters, network,
+#: ``--n-envs``) on the pendulum-EKF observation (the bundled policy's), PX4-like randomised
+#: vehicle; nothing per algorithm, so the rows follow training/algos/hparams.py and the registry.
+FROM_SCRATCH_ENV = {"tracker_kind": "pendulum_ekf"}
+FROM_SCRATCH_ALGOS = ("vecppo", "ppo", "sac")
+#: Held-out success levels whose first wall time is reported.
+TARGETS = (0.95, 0.97)
+
+
+class TrainingClock(StopAtSuccess):
+    """``StopAtSuccess`` that also clocks the learning loop alone: wall and CPU seconds from the
+    first to the last environment step, evaluations excluded, for env-steps/s."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.loop_wall_s = self.loop_cpu_s = 0.0
+
+    def _mark(self) -> None:
+        self._wall0, self._cpu0 = time.perf_counter(), time.process_time()
+
+    def _add(self) -> None:
+        self.loop_wall_s += time.perf_counter() - self._wall0
+        self.loop_cpu_s += time.process_time() - self._cpu0
+
+    def _evaluate(self) -> bool:
+        if hasattr(self, "_wall0"):
+            self._add()
+        keep_going = super()._evaluate()
+        self._mark()
+        return keep_going
+
+    def _on_training_start(self) -> None:
+        self._keep_going = True  # from scratch: nothing to evaluate before the first step
+        self._mark()
+
+    def _on_training_end(self) -> None:
+        self._add()
+
+
+def _from_scratch_row(algo: str, args: argparse.Namespace, out: str) -> dict[str, Any]:
+    cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
+                      n_envs=args.n_envs, progress_bar=False, tensorboard=False,
+                      seed=(args.seed,), hparam=tuple(args.hparam), **FROM_SCRATCH_ENV)
+    env_kwargs = env_kwargs_for(cfg.resolved_scenario(), cfg.observation, cfg.dynamics,
+                                cfg.randomise, cfg.tracker_kind)
+    t0 = time.perf_counter()
+    cb = TrainingClock(args.eval_every, args.eval_episodes, args.stop_at, env_kwargs, t0)
+    res = train_one(cfg, args.seed, extra_callbacks=[cb])
+    # The final model on the full held-out set (the last in-training evaluation had fewer).
+    model = algo_class(algo).load(str(res.run_dir / "model.zip"), device="cpu")
+    ep = run_episodes(lambda obs: model.predict(obs, deterministic=True)[0],
+                      Scenario.from_name(SCENARIO), env_kwargs, args.final_episodes,
+                      EVAL_SEED_BASE)
+    hits = {t: next((h for h in cb.history if h[2] >= t), None) for t in TARGETS}
+    return {"algo": algo, "n_envs": cfg.n_envs, "steps": res.total_timesteps,
+            "sps": res.total_timesteps / max(cb.loop_wall_s, 1e-9),
+            "sps_cpu": res.total_timesteps / max(cb.loop_cpu_s, 1e-9), "hits": hits,
+            "final": summarise(ep, 2)["success_rate"], "history": cb.history}
 
 
 def from_scratch(args: argparse.Namespace) -> None:
     """Env-steps/s, wall time to 95 % and 97 % held-out success and the final held-out success
     of each algorithm, trained from scratch in this one process, one after the other."""
-    rows = []
+    load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as out:
+        rows = []
         for algo in args.algos:
             print(f"{algo} (from scratch):", flush=True)
-            cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
-                              progress_bar=False, tensorboard=False, seed=(args.seed,),
-                              **FROM_SCRATCH_ARGS[algo])
-            env_kwargs = {"gates": "dynamic", "start": "random", "observation": "kf",
-                          "dynamics": "px4", "randomise": True, "tracker_kind": "pendulum_ekf"}
-            t0 = time.perf_counter()
-            cb = StopAtSuccess(args.eval_every, args.eval_episodes, 0.97, env_kwargs, t0)
-            res = train_one(cfg, args.seed, extra_callbacks=[cb])
-            train_s = cb.history[-1][1] if cb.history else res.wall_time_s
-
-            def first(target: float, hist: list[tuple[int, float, float]] = cb.history) -> str:
-                hit = next((h for h in hist if h[2] >= target), None)
-                return f"{hit[1]:.0f} s ({hit[0]} steps)" if hit else "not reached"
-
-            final = cb.history[-1][2] if cb.history else float("nan")
-            rows.append((algo, res.total_timesteps / max(train_s, 1e-9), first(0.95),
-                         first(0.97), final, res.total_timesteps))
+            rows.append(_from_scratch_row(algo, args, out))
+    load1 = os.getloadavg()
     print()
-    print("| algo | env-steps/s (training only) | wall to 95 % | wall to 97 % | final held-out "
-          "| steps |")
-    print("|---|---|---|---|---|---|")
-    for algo, sps, t95, t97, final, steps in rows:
-        print(f"| {algo} | {sps:.0f} | {t95} | {t97} | {final:.3f} | {steps} |")
+    print(f"3D RSP_DG from scratch, seed {args.seed}, pendulum-EKF observation; held-out "
+          f"evaluation every {args.eval_every} steps on {args.eval_episodes} episodes (stops at "
+          f"{args.stop_at:.2f}), final on {args.final_episodes}; load average "
+          f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end, {os.cpu_count()} cores")
+    print()
+    print("| algo | copies | env-steps/s (wall) | env-steps per CPU-s | wall to 95 % | "
+          "wall to 97 % | final held-out | steps |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        got = [f"{h[1]:.0f} s ({h[0]} steps)" if h else "not reached" for h in r["hits"].values()]
+        print(f"| {r['algo']} | {r['n_envs']} | {r['sps']:.0f} | {r['sps_cpu']:.0f} | "
+              f"{got[0]} | {got[1]} | {r['final']:.3f} | {r['steps']} |")
+
+
+def from_scratch_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description="from-scratch training speed (issue 11)")
+    p.add_argument("--from-scratch", action="store_true")
+    p.add_argument("--algos", nargs="+", default=list(FROM_SCRATCH_ALGOS), choices=ALGOS,
+                   help="registry algorithms, each with its registry defaults")
+    p.add_argument("--budget", type=float, default=3e6, help="max environment steps per algo")
+    p.add_argument("--eval-every", type=int, default=250_000)
+    p.add_argument("--eval-episodes", type=int, default=200)
+    p.add_argument("--final-episodes", type=int, default=1000)
+    p.add_argument("--stop-at", type=float, default=0.99,
+                   help="stop an algorithm once an evaluation reaches this success")
+    p.add_argument("--n-envs", type=int, default=0, help="0: each algorithm's registry default")
+    p.add_argument("--hparam", nargs="*", default=[], help="key=JSON overrides for every algo")
+    p.add_argument("--seed", type=int, default=0)
+    return p.parse_args(argv)
 
 
 if __name__ == "__main__":
     import sys
 
     if "--from-scratch" in sys.argv:
-        p = argparse.ArgumentParser(description="from-scratch training speed (issue 11)")
-        p.add_argument("--from-scratch", action="store_true")
-        p.add_argument("--algos", nargs="+", default=["vecppo", "ppo", "sac"],
-                       choices=sorted(FROM_SCRATCH_ARGS))
-        p.add_argument("--budget", type=float, default=3e6)
-        p.add_argument("--eval-every", type=int, default=200_000)
-        p.add_argument("--eval-episodes", type=int, default=200)
-        p.add_argument("--seed", type=int, default=0)
-        from_scratch(p.parse_args())
+        from_scratch(from_scratch_args())
     else:
         main()

@@ -110,3 +110,26 @@ def test_vecppo_learns_fsp_sg_from_scratch(tmp_path):
     assert len(first) == 500 and np.mean(first) <= 0.05
     res = run_eval(EvalConfig(source=str(run_dir), episodes=200))
     assert res["metrics"]["success_rate"] >= 0.8, res["markdown"]
+
+
+def test_lean_rollout_sample_matches_sb3_distribution():
+    """The rollout's lean sampling (vecppo._sample): log-probs and values as SB3's own
+    distribution and value head give for the same actions, actions spread by the policy's std
+    around its unit-vector mean, and the fused Adam that DirectionPolicy builds."""
+    from training.algos.vecppo import DEFAULT_HPARAMS, DirectionPolicy, VecPPO
+    from training.envs import GatesVecEnv
+
+    env = GatesVecEnv(num_envs=4, gates="dynamic", start="random")
+    hp = {k: v for k, v in DEFAULT_HPARAMS.items() if k not in ("n_steps", "batch_size")}
+    model = VecPPO(DirectionPolicy, env, n_steps=8, batch_size=32, seed=0, device="cpu", **hp)
+    obs = th.as_tensor(np.random.default_rng(1).uniform(-1, 1, (4000, 5)), dtype=th.float32)
+    with th.no_grad():
+        actions, values, logp = model._sample(obs)
+        dist = model.policy.get_distribution(obs)
+        th.testing.assert_close(logp, dist.log_prob(actions), rtol=1e-5, atol=1e-5)
+        th.testing.assert_close(values, model.policy.predict_values(obs))
+        mean = dist.distribution.mean
+    std = float(th.exp(model.policy.log_std).mean())
+    z = (actions - mean) / std
+    assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
+    assert model.policy.optimizer.defaults["fused"] is True

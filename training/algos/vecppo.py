@@ -274,6 +274,7 @@ class VecPPO(PPO):
         clip = float(self.clip_range(self._current_progress_remaining))
         data = buf.flat()
         n = data["obs"].shape[0]
+        self._params = list(policy.parameters())
         stats: list[th.Tensor] = []  # one (pg, vf, ent, kl, clip) row per minibatch
         for _ in range(self.n_epochs):
             perm = th.randperm(n)
@@ -301,7 +302,9 @@ class VecPPO(PPO):
         opt = self.policy.optimizer
         opt.zero_grad()
         loss.backward()
-        nn.utils.clip_grad_norm_(self.policy.parameters(), self.max_grad_norm)
+        # The parameter list, not policy.parameters(): walking the module tree every minibatch
+        # cost as much as the clipping itself.
+        nn.utils.clip_grad_norm_(self._params, self.max_grad_norm)
         opt.step()
         with th.no_grad():
             kl = ((ratio - 1) - log_ratio).mean()
