@@ -247,6 +247,9 @@ class BatchedTracker(BatchedTrackStatus):
         zs = np.where(finite[:, None], z, 0.0)
         init = finite & ~self.initialized
         live = finite & self.initialized
+        if not live.any():  # e.g. a vector env's reset frame: only fresh tracks can start
+            none = np.zeros(self.n, dtype=bool)
+            return self._conclude(codes, init, (none, none, none), zs, r_var)
         y = zs - self.p
         s = self.ppp + r_var[:, None]
         masks = self._gate(live, np.sum(y * y / s, axis=1), self.cfg.gate)

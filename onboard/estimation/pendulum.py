@@ -312,6 +312,9 @@ class BatchedPendulumEKF(BatchedTrackStatus):
         zyz = np.where(finite[:, None], z[:, 1:], 0.0)
         init = finite & ~self.initialized
         live = finite & self.initialized
+        if not live.any():  # e.g. a vector env's reset frame: only fresh tracks can start
+            none = np.zeros(n, dtype=bool)
+            return self._conclude(codes, init, (none, none, none), zyz, r_var)
 
         x, p = self.x, self.P
         th, length = x[:, 0], x[:, 3]

@@ -192,8 +192,9 @@ class TrainingClock(StopAtSuccess):
         self._add()
 
 
-def _from_scratch_row(algo: str, args: argparse.Namespace, out: str) -> dict[str, Any]:
-    cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(args.budget), out=out,
+def _from_scratch_row(algo: str, budget: float, args: argparse.Namespace, out: str
+                      ) -> dict[str, Any]:
+    cfg = TrainConfig(algo=algo, scenario=SCENARIO, steps=int(budget), out=out,
                       n_envs=args.n_envs, progress_bar=False, tensorboard=False,
                       seed=(args.seed,), hparam=tuple(args.hparam), **FROM_SCRATCH_ENV)
     env_kwargs = env_kwargs_for(cfg.resolved_scenario(), cfg.observation, cfg.dynamics,
@@ -219,9 +220,12 @@ def from_scratch(args: argparse.Namespace) -> None:
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as out:
         rows = []
-        for algo in args.algos:
+        budgets = args.budget * len(args.algos) if len(args.budget) == 1 else args.budget
+        if len(budgets) != len(args.algos):
+            raise SystemExit("--budget: one value, or one per algorithm")
+        for algo, budget in zip(args.algos, budgets, strict=True):
             print(f"{algo} (from scratch):", flush=True)
-            rows.append(_from_scratch_row(algo, args, out))
+            rows.append(_from_scratch_row(algo, budget, args, out))
     load1 = os.getloadavg()
     print()
     print(f"3D RSP_DG from scratch, seed {args.seed}, pendulum-EKF observation; held-out "
@@ -243,14 +247,16 @@ def from_scratch_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--from-scratch", action="store_true")
     p.add_argument("--algos", nargs="+", default=list(FROM_SCRATCH_ALGOS), choices=ALGOS,
                    help="registry algorithms, each with its registry defaults")
-    p.add_argument("--budget", type=float, default=3e6, help="max environment steps per algo")
+    p.add_argument("--budget", type=float, nargs="+", default=[3e6],
+                   help="max environment steps: one for all, or one per algorithm")
     p.add_argument("--eval-every", type=int, default=250_000)
     p.add_argument("--eval-episodes", type=int, default=200)
     p.add_argument("--final-episodes", type=int, default=1000)
     p.add_argument("--stop-at", type=float, default=0.99,
                    help="stop an algorithm once an evaluation reaches this success")
     p.add_argument("--n-envs", type=int, default=0, help="0: each algorithm's registry default")
-    p.add_argument("--hparam", nargs="*", default=[], help="key=JSON overrides for every algo")
+    p.add_argument("--hparam", nargs="*", default=[],
+                   help="key=JSON overrides for every algorithm (exploring defaults)")
     p.add_argument("--seed", type=int, default=0)
     return p.parse_args(argv)
 
