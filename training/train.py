@@ -72,7 +72,7 @@ class TrainConfig:
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
     n_envs: int = 0
-    """number of vectorised environment copies (0: the algorithm's default, 1; vecppo 128)"""
+    """number of vectorised environment copies (0: the algorithm's default, 1; vecppo 512)"""
     observation: str = "kf"
     """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
     dynamics: str = "px4"

@@ -100,9 +100,8 @@ def test_vecppo_learns_fsp_sg_from_scratch(tmp_path):
     """From scratch (no oracle, no warm start) on 3D FSP_SG with the default PX4-like,
     randomised vehicle: ~0 training success in the first episodes, >= 0.8 on held-out episodes
     after a fixed budget, through model.zip and kfrl-eval."""
-    # lr 1e-3 (the default is 3e-4): the faster learning rate fits the CI budget on this easy case
     argv = ["--algo", "vecppo", "--scenario", "3d-FSP_SG-continuous", "--steps", "600000",
-            "--out", str(tmp_path), "--seed", "0", "--hparam", "learning_rate=1e-3", *TINY]
+            "--out", str(tmp_path), "--seed", "0", *TINY]
     assert train_main(argv) == 0
     (run_dir,) = list(tmp_path.iterdir())
     with (run_dir / "episodes.csv").open() as f:

@@ -65,10 +65,10 @@ class DirectionFeatures(BaseFeaturesExtractor):
 #: The fast trainer's defaults (SB3 PPO keyword names, plus ``reward_scale``). Chosen by the
 #: runs in docs/training.md; ``--hparam`` overrides win.
 DEFAULT_HPARAMS: dict[str, Any] = {
-    "n_steps": 16,
-    "batch_size": 512,
-    "n_epochs": 10,
-    "learning_rate": 3e-4,  # 1e-3 learns sooner but unlearned RSP_DG seed 0 after 1 M steps
+    "n_steps": 16,  # 8 (at 512 copies) learned nothing in 1.5 M steps
+    "batch_size": 2048,
+    "n_epochs": 4,  # with the batch: a third of the update's cost of 10 epochs of 512
+    "learning_rate": 6e-4,  # 1e-3 at 512-sample batches unlearned RSP_DG seed 0 after 1 M steps
     "gamma": 0.99,
     "gae_lambda": 0.95,
     "clip_range": 0.2,
@@ -80,8 +80,9 @@ DEFAULT_HPARAMS: dict[str, Any] = {
     "policy_kwargs": {"net_arch": [64, 64], "log_std_init": 0.0,
                       "features_extractor_class": DirectionFeatures},
 }
-#: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower.
-DEFAULT_N_ENVS = 128
+#: Copies the fast trainer is meant for (``--n-envs``); fewer work, just slower (a step's numpy
+#: and torch calls cost per call, not per copy, up to a few hundred copies).
+DEFAULT_N_ENVS = 512
 
 
 class UnitDirection(nn.Module):
