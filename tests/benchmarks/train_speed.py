@@ -230,7 +230,7 @@ def from_scratch(args: argparse.Namespace) -> None:
     print()
     print(f"3D RSP_DG from scratch, seed {args.seed}, pendulum-EKF observation; held-out "
           f"evaluation every {args.eval_every} steps on {args.eval_episodes} episodes (stops at "
-          f"{args.stop_at:.2f}), final on {args.final_episodes}; load average "
+          f"{args.stop_at:.3f}), final on {args.final_episodes}; load average "
           f"{load0[0]:.1f} at the start, {load1[0]:.1f} at the end, {os.cpu_count()} cores")
     print()
     print("| algo | copies | env-steps/s (wall) | env-steps per CPU-s | wall to 95 % | "
