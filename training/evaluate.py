@@ -8,7 +8,13 @@ no evaluation episode is a training episode's start; a run whose seeds would ove
 
 An ONNX file is flown through ``onboard.policy.OnnxPolicy``, the runtime the daemon flies,
 one observation at a time; a checkpoint through SB3's deterministic ``predict`` on the batch
-(with its VecNormalize statistics when the run has them).
+(with its VecNormalize statistics when the run has them). The source ``oracle`` is the scripted
+oracle (``training.envs.oracle``), which reads the true gate swing from the world: the yardstick
+the policies are compared with.
+
+A run trained with ``omega_range_rad_s`` (faster swings than the course's) is evaluated on the
+course's own ω range: the option is a training-side choice, like a curriculum; the ω sweep is
+where the faster swings are measured.
 """
 
 from __future__ import annotations
@@ -29,8 +35,12 @@ from onboard.contract import Scenario
 log = logging.getLogger(__name__)
 
 EVAL_SEED_BASE = 1_000_000
-#: The thesis sweeps 0.45-0.90 rad/s; we go on to 1.35 to see where a policy breaks.
-OMEGA_SWEEP_RAD_S = tuple(round(0.45 + 0.15 * i, 2) for i in range(7))
+#: The thesis sweeps 0.45-0.90 rad/s; we go on to 2.2, the swing of UZH's pendulum gate.
+OMEGA_SWEEP_RAD_S = (0.45, 0.6, 0.75, 0.9, 1.2, 1.5, 1.8, 2.0, 2.2)
+#: ``kfrl-eval oracle``: the scripted oracle instead of a trained policy.
+ORACLE_SOURCE = "oracle"
+#: Env options that only shape training; a held-out evaluation runs without them.
+TRAINING_ONLY_OPTIONS = ("omega_range_rad_s",)
 #: Copies stepped at once: bounds memory, and keeps a batch-1 ONNX loop's latency per step low.
 CHUNK = 500
 
@@ -46,21 +56,26 @@ class EvalConfig:
     """kfrl-eval: held-out evaluation of a run directory or an exported ONNX policy."""
 
     source: str = ""
-    """a run directory (config.json + model.zip) or an exported policy.onnx"""
+    """a run directory (config.json + model.zip), an exported policy.onnx, or oracle (the
+    scripted oracle, which sees the true gate state)"""
     episodes: int = 1000
     """held-out episodes (seeds seed_base .. seed_base + episodes - 1)"""
     seed_base: int = EVAL_SEED_BASE
     """first held-out seed; must not overlap the run's training seeds"""
     omega_sweep: bool = False
-    """also evaluate with every gate's swing fixed at each ω in 0.45..1.35 rad/s"""
+    """also evaluate with every gate's swing fixed at each ω in 0.45..2.2 rad/s"""
     omega_episodes: int = 200
     """episodes per ω of the sweep"""
+    omega_grid: tuple[float, ...] = ()
+    """the sweep's ω values in rad/s (default 0.45 0.6 0.75 0.9 1.2 1.5 1.8 2.0 2.2)"""
     observation: str = ""
     """override the observation kind (default: the run's, or kf for an ONNX file)"""
     dynamics: str = ""
     """override the vehicle model (default: the run's, or px4)"""
     randomise: bool = True
-    """domain-randomise the vehicle (for an ONNX file; a run uses its own setting)"""
+    """domain-randomise the vehicle (for an ONNX file or the oracle; a run uses its own)"""
+    scenario: str = "3d-RSP_DG-continuous"
+    """the oracle's scenario (a run or an ONNX file has its own)"""
     onnx: bool = False
     """for a run directory: evaluate RUN_DIR/policy.onnx through OnnxPolicy instead of model.zip"""
     json_out: str = ""
@@ -77,6 +92,8 @@ class EvalConfig:
             raise EvalError(f"omega_episodes: must be in [1, 1e5], got {self.omega_episodes}")
         if self.seed_base < 0:
             raise EvalError(f"seed_base: must be >= 0, got {self.seed_base}")
+        if not all(math.isfinite(w) and 0.0 <= w <= 10.0 for w in self.omega_grid):
+            raise EvalError(f"omega_grid: every ω must be in [0, 10] rad/s, got {self.omega_grid}")
 
 
 @dataclass
@@ -86,7 +103,7 @@ class Target:
     actor: Actor
     scenario: Scenario
     env_kwargs: dict[str, Any]
-    kind: str  # "onnx" or "sb3"
+    kind: str  # "onnx", "sb3" or "oracle"
     path: Path
     run_dir: Path | None
     train_seeds: tuple[int, int] | None  # [first, last] training seed of the vec env's copies
@@ -128,17 +145,51 @@ def sb3_actor(run_dir: Path, conf: dict[str, Any]) -> Actor:
     return act
 
 
+class OracleActor:
+    """The scripted oracle as an actor: ``run_episodes`` binds it to each world it builds (the
+    oracle reads the world's truth, not the observation)."""
+
+    def __init__(self) -> None:
+        self.world: Any = None
+
+    def bind(self, world: Any) -> None:
+        self.world = world
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        from training.envs.oracle import oracle_actions
+
+        return oracle_actions(self.world)
+
+
+def oracle_target(cfg: EvalConfig) -> Target:
+    from onboard.contract import ContractError
+    from training import envs
+
+    try:
+        sc = Scenario.from_name(cfg.scenario)
+    except ContractError as e:
+        raise EvalError(f"scenario: {e}") from None
+    # The oracle ignores the observation; the pendulum EKF is what a policy would fly on.
+    tracker = "pendulum_ekf" if sc.dims == "3d" and sc.gates == "dynamic" else "cv"
+    kw = envs.env_kwargs(sc, observation="kf", dynamics="px4", randomise=cfg.randomise,
+                         tracker_kind=tracker)
+    return Target(OracleActor(), sc, kw, "oracle", Path(ORACLE_SOURCE), None, None)
+
+
 def load_target(cfg: EvalConfig) -> Target:
     from training import envs
 
     src = Path(cfg.source)
-    if src.is_dir():
+    if cfg.source == ORACLE_SOURCE and not src.exists():
+        target = oracle_target(cfg)
+    elif src.is_dir():
         conf_path = src / "config.json"
         if not conf_path.is_file():
             raise EvalError(f"source: {src} has no config.json")
         conf = json.loads(conf_path.read_text())
         sc = Scenario.from_name(conf["scenario"])
-        env_kwargs = dict(conf["env_kwargs"])
+        env_kwargs = {k: v for k, v in conf["env_kwargs"].items()
+                      if k not in TRAINING_ONLY_OPTIONS}
         seed, n_envs = int(conf["seed"]), int(conf.get("n_envs", 1))
         if cfg.onnx:
             actor, _ = onnx_actor(src / "policy.onnx", sc)
@@ -154,7 +205,8 @@ def load_target(cfg: EvalConfig) -> Target:
                                      tracker_kind=getattr(actor, "tracker_kind", "cv"))
         target = Target(actor, sc, env_kwargs, "onnx", src, None, None)
     else:
-        raise EvalError(f"source: {src} is neither a run directory nor an .onnx file")
+        raise EvalError(f"source: {src} is neither a run directory, an .onnx file nor "
+                        f"{ORACLE_SOURCE!r}")
     if cfg.observation:
         target.env_kwargs["observation"] = cfg.observation
     if cfg.dynamics:
@@ -173,15 +225,19 @@ def check_disjoint(train_seeds: tuple[int, int] | None, seed_base: int, episodes
 
 def run_episodes(actor: Actor, scenario: Scenario, env_kwargs: dict[str, Any], episodes: int,
                  seed_base: int, omega_rad_s: float | None = None) -> dict[str, np.ndarray]:
-    """Per-episode arrays: score, steps, success, gates_passed, collision (name or "")."""
+    """Per-episode arrays: score, steps, success, gates_passed, collision (name or ""), the
+    miss distance at each gate reached (NaN where not reached) and the distance to the target's
+    true centre when the episode ended."""
     from training.envs import GatesVecEnv
 
     out: dict[str, list[Any]] = {k: [] for k in ("score", "steps", "success", "gates_passed",
-                                                 "collision")}
+                                                 "collision", "miss_m", "final_distance_m")}
     for start in range(0, episodes, CHUNK):
         n = min(CHUNK, episodes - start)
         venv = GatesVecEnv(num_envs=n, dims=scenario.dims, omega_rad_s=omega_rad_s, **env_kwargs)
         venv.seed(seed_base + start)
+        if hasattr(actor, "bind"):
+            actor.bind(venv)
         obs = venv.reset()
         live = np.ones(n, dtype=bool)
         score = np.zeros(n)
@@ -203,6 +259,9 @@ def run_episodes(actor: Actor, scenario: Scenario, env_kwargs: dict[str, Any], e
             out["success"].append(bool(info.get("success", False)))
             out["gates_passed"].append(int(info.get("gates_passed", 0)))
             out["collision"].append(info.get("collision") or "")
+            miss = list(info.get("miss_distance_m", []))
+            out["miss_m"].append(miss + [math.nan] * (venv.core.n_gates - len(miss)))
+            out["final_distance_m"].append(float(info.get("distance_to_true_centre_m", math.nan)))
     return {k: np.asarray(v) for k, v in out.items()}
 
 
@@ -222,9 +281,21 @@ def summarise(ep: dict[str, np.ndarray], n_gates: int) -> dict[str, Any]:
         "mean_score": float(np.mean(ep["score"])),
         "gate_pass_rates": [float(np.mean(ep["gates_passed"] >= g + 1)) for g in range(n_gates)],
         "collisions": collisions,
+        # How close the reached gates were passed, and how far off the centre the failed
+        # episodes ended: the failure mode behind a success rate.
+        "miss_m_median": _nan_stat(np.nanmedian, ep["miss_m"]),
+        "miss_m_p95": _nan_stat(lambda a: np.nanpercentile(a, 95), ep["miss_m"]),
+        "failed_final_distance_m_median": _nan_stat(
+            np.nanmedian, ep["final_distance_m"][~ep["success"].astype(bool)]),
         # 95 % Wilson interval: 1000 episodes at 99 % success are 97.8-99.5 %, say so.
         "success_ci95": list(wilson_interval(int(np.sum(ep["success"])), n)),
     }
+
+
+def _nan_stat(fn: Callable[[np.ndarray], Any], a: np.ndarray) -> float | None:
+    """``fn`` over the finite entries of ``a``, None (JSON null) when there are none."""
+    a = np.asarray(a, dtype=np.float64)
+    return float(fn(a)) if np.isfinite(a).any() else None
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -252,19 +323,38 @@ def to_markdown(res: dict[str, Any]) -> str:
         f"| avg reward per step | {m['avg_reward_per_step']:.4f} |",
         f"| success x avg reward | {m['success_x_avg_reward']:.4f} |",
         f"| mean episode length (steps) | {m['mean_episode_steps']:.1f} |",
+        f"| miss distance p50 / p95 (m) | {_metres(m['miss_m_median'])} / "
+        f"{_metres(m['miss_m_p95'])} |",
     ]
     lines += [f"| gate {g + 1} pass rate | {r:.3f} |" for g, r in enumerate(m["gate_pass_rates"])]
     lines += [f"| collisions: {k} | {v} |" for k, v in sorted(m["collisions"].items())]
     if res.get("omega_sweep"):
-        lines += ["", "### Gate speed sweep", "", "| ω (rad/s) | success | mean steps |",
-                  "|---|---|---|"]
+        lines += ["", "### Gate speed sweep", "",
+                  "| ω (rad/s) | success | mean steps | miss p50 / p95 (m) | failures |",
+                  "|---|---|---|---|---|"]
         lines += [f"| {row['omega_rad_s']:.2f} | {row['success_rate']:.3f} | "
-                  f"{row['mean_episode_steps']:.1f} |" for row in res["omega_sweep"]]
+                  f"{row['mean_episode_steps']:.1f} | {_metres(row['miss_m_median'])} / "
+                  f"{_metres(row['miss_m_p95'])} | {_failures(row)} |"
+                  for row in res["omega_sweep"]]
     return "\n".join(lines) + "\n"
 
 
+def _metres(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def _failures(row: dict[str, Any]) -> str:
+    """Collision kinds and time-outs of a sweep row, e.g. ``fov 3, passed_off_centre 2``."""
+    kinds = dict(row["collisions"])
+    timeouts = row["episodes"] - round(row["success_rate"] * row["episodes"]) - sum(kinds.values())
+    if timeouts:
+        kinds["time limit"] = timeouts
+    return ", ".join(f"{k} {v}" for k, v in sorted(kinds.items())) or "-"
+
+
 def evaluate(target: Target, episodes: int, seed_base: int, omega_sweep: bool = False,
-             omega_episodes: int = 200) -> dict[str, Any]:
+             omega_episodes: int = 200,
+             omega_grid: tuple[float, ...] = OMEGA_SWEEP_RAD_S) -> dict[str, Any]:
     check_disjoint(target.train_seeds, seed_base, episodes)
     from onboard.course import load_course
 
@@ -278,7 +368,7 @@ def evaluate(target: Target, episodes: int, seed_base: int, omega_sweep: bool = 
         if target.scenario.gates != "dynamic":
             raise EvalError("omega_sweep: the scenario has static gates")
         rows = []
-        for omega in OMEGA_SWEEP_RAD_S:
+        for omega in omega_grid:
             e = run_episodes(target.actor, target.scenario, target.env_kwargs, omega_episodes,
                              seed_base, omega_rad_s=omega)
             rows.append({"omega_rad_s": omega, **summarise(e, n_gates)})
@@ -289,7 +379,8 @@ def evaluate(target: Target, episodes: int, seed_base: int, omega_sweep: bool = 
 def run_eval(cfg: EvalConfig) -> dict[str, Any]:
     """Evaluate, write JSON + Markdown, return the results (with the Markdown under "markdown")."""
     target = load_target(cfg)
-    res = evaluate(target, cfg.episodes, cfg.seed_base, cfg.omega_sweep, cfg.omega_episodes)
+    res = evaluate(target, cfg.episodes, cfg.seed_base, cfg.omega_sweep, cfg.omega_episodes,
+                   cfg.omega_grid or OMEGA_SWEEP_RAD_S)
     md = to_markdown(res)
     if cfg.json_out:
         json_path = Path(cfg.json_out)

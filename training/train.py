@@ -81,6 +81,9 @@ class TrainConfig:
     """domain-randomise the vehicle response per episode (px4 dynamics only)"""
     tracker_kind: str = "cv"
     """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only)"""
+    omega_range_rad_s: tuple[float, ...] = ()
+    """train on gate swings drawn from this ω range LO HI (rad/s) instead of the course's
+    (e.g. 0.45 2.2); held-out evaluation stays on the course's range"""
     net_arch: tuple[int, ...] = ()
     """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
     hparam: tuple[str, ...] = ()
@@ -135,6 +138,11 @@ class TrainConfig:
             raise TrainError(f"tracker_kind: must be cv or pendulum_ekf, got {self.tracker_kind!r}")
         if not self.seed:
             raise TrainError("seed: give at least one seed")
+        if self.omega_range_rad_s and not (len(self.omega_range_rad_s) == 2
+                                           and 0.0 <= self.omega_range_rad_s[0]
+                                           <= self.omega_range_rad_s[1] <= 10.0):
+            raise TrainError(f"omega_range_rad_s: expected LO HI with 0 <= LO <= HI <= 10, got "
+                             f"{self.omega_range_rad_s}")
         if any(n <= 0 for n in self.net_arch):
             raise TrainError(f"net_arch: layer sizes must be > 0, got {self.net_arch}")
         if self.checkpoint_every < 0:
@@ -266,10 +274,14 @@ def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int)
 
 
 def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool,
-                   tracker_kind: str = "cv") -> dict[str, Any]:
+                   tracker_kind: str = "cv",
+                   omega_range_rad_s: Sequence[float] = ()) -> dict[str, Any]:
     """A run's ``kfrl/Gates*-v0`` keyword arguments (config.json's ``env_kwargs``)."""
-    # tracker_kind "cv" is the env default: left out so older run configs stay identical.
-    extra = {"tracker_kind": tracker_kind} if tracker_kind != "cv" else {}
+    # tracker_kind "cv" and no ω range are the env defaults: left out so older run configs stay
+    # identical.
+    extra: dict[str, Any] = {"tracker_kind": tracker_kind} if tracker_kind != "cv" else {}
+    if omega_range_rad_s:
+        extra["omega_range_rad_s"] = list(omega_range_rad_s)
     return env_kwargs(sc, observation=observation, dynamics=dynamics, randomise=randomise,
                       **extra)
 
@@ -341,7 +353,7 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "seed": seed,
         "env_id": env_id_for(sc),
         "env_kwargs": env_kwargs_for(sc, cfg.observation, cfg.dynamics, cfg.randomise,
-                                     cfg.tracker_kind),
+                                     cfg.tracker_kind, cfg.omega_range_rad_s),
         "observation": cfg.observation,
         "n_envs": cfg.n_envs,
         "budget": {"steps": cfg.steps, "episodes": cfg.episodes_budget(),

@@ -67,9 +67,10 @@ def test_eval_run_directory_writes_json_and_markdown(tiny_run, capsys):
     assert res["kind"] == "sb3" and m["episodes"] == 8
     assert 0.0 <= m["success_rate"] <= 1.0 and m["mean_episode_steps"] >= 1
     assert [row["omega_rad_s"] for row in res["omega_sweep"]] == list(OMEGA_SWEEP_RAD_S)
-    assert OMEGA_SWEEP_RAD_S[0] == 0.45 and OMEGA_SWEEP_RAD_S[-1] == 1.35
+    assert OMEGA_SWEEP_RAD_S[0] == 0.45 and OMEGA_SWEEP_RAD_S[-1] == 2.2
+    assert {0.9, 1.8} <= set(OMEGA_SWEEP_RAD_S)
     md = (tiny_run / "eval.md").read_text()
-    assert "success rate" in md and "1.35" in md
+    assert "success rate" in md and "| 2.20 |" in md
     assert "success rate" in capsys.readouterr().out
 
 
@@ -86,6 +87,36 @@ def test_exported_onnx_flies_like_the_checkpoint(tiny_run, tmp_path):
     assert onnx["metrics"]["success_rate"] == sb3["metrics"]["success_rate"]
 
 
+def test_the_oracle_is_a_source_and_falls_off_at_fast_swings(tmp_path, capsys):
+    out = tmp_path / "oracle.json"
+    assert eval_main(["oracle", "--episodes", "20", "--omega-sweep", "--omega-grid", "0.6",
+                      "2.2", "--omega-episodes", "60", "--json-out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["kind"] == "oracle" and res["scenario"] == SCENARIO
+    assert res["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
+    slow, fast = res["omega_sweep"]
+    assert (slow["omega_rad_s"], fast["omega_rad_s"]) == (0.6, 2.2)
+    # It sees the true swing and flies at it: perfect when slow, losing the gate when fast.
+    assert res["metrics"]["success_rate"] >= 0.95 and slow["success_rate"] >= 0.95
+    assert fast["success_rate"] < 0.85 and fast["collisions"].get("fov", 0) > 0
+    assert fast["failed_final_distance_m_median"] > 0.4
+    assert "| 2.20 |" in capsys.readouterr().out
+    with pytest.raises(EvalError, match="scenario"):
+        load_target(EvalConfig(source="oracle", scenario="3d-XX-continuous"))
+
+
+def test_held_out_evaluation_drops_the_training_omega_range(tiny_run, tmp_path):
+    conf = json.loads((tiny_run / "config.json").read_text())
+    wide = tmp_path / "wide"
+    wide.mkdir()
+    (wide / "model.zip").write_bytes((tiny_run / "model.zip").read_bytes())
+    conf["env_kwargs"]["omega_range_rad_s"] = [0.45, 2.2]
+    (wide / "config.json").write_text(json.dumps(conf))
+    target = load_target(EvalConfig(source=str(wide)))
+    assert "omega_range_rad_s" not in target.env_kwargs
+    assert target.env_kwargs == load_target(EvalConfig(source=str(tiny_run))).env_kwargs
+
+
 def test_held_out_seeds_must_not_overlap_training_seeds(tiny_run):
     with pytest.raises(EvalError, match="seed_base"):
         check_disjoint((0, 15), 10, 100)
@@ -99,6 +130,8 @@ def test_bad_sources_are_refused(tmp_path):
         load_target(EvalConfig(source=str(tmp_path / "missing")))
     with pytest.raises(EvalError, match="episodes"):
         EvalConfig(source="x", episodes=0)
+    with pytest.raises(EvalError, match="omega_grid"):
+        EvalConfig(source="x", omega_grid=(0.5, 11.0))
     assert eval_main([str(tmp_path)]) == 2
 
 

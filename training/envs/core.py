@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -80,6 +80,10 @@ class EnvConfig:
     detection_noise_per_m: float = 0.01
     detection_dropout: float = 0.05
     omega_rad_s: float | None = None  # fixes every gate's swing speed (sweeps)
+    # Training on faster swings than the course's: every gate's ω is drawn from this [lo, hi]
+    # instead of the course's range (``course`` then holds the widened copy, so the reset's
+    # sampling draws from it with the same random numbers). ``omega_rad_s`` still wins.
+    omega_range_rad_s: tuple[float, float] | None = None
     max_episode_steps: int = MAX_EPISODE_STEPS
     tracker: TrackerConfig | None = None  # None: CV defaults with the detection noise above
     # "pendulum_ekf" runs the pendulum EKF (course pivots known) for 3D swinging gates; static
@@ -108,6 +112,10 @@ class EnvConfig:
             math.isfinite(self.omega_rad_s) and 0.0 <= self.omega_rad_s <= 10.0
         ):
             raise ValueError(f"omega_rad_s: must be None or in [0, 10], got {self.omega_rad_s}")
+        if self.omega_range_rad_s is not None:
+            object.__setattr__(self, "omega_range_rad_s", _check_omega_range(self.omega_range_rad_s))
+            object.__setattr__(self, "course", _with_omega_range(self.course,
+                                                                 self.omega_range_rad_s))
         if self.tracker is not None and self.tracker.dims != self.scenario.n_dims:
             raise ValueError(
                 f"tracker.dims: must be {self.scenario.n_dims} for a {self.scenario.dims} "
@@ -117,6 +125,23 @@ class EnvConfig:
             raise ValueError(
                 f"max_episode_steps: must be in [1, 1000000], got {self.max_episode_steps}"
             )
+
+
+def _check_omega_range(value: object) -> tuple[float, float]:
+    """``[lo, hi]`` (a list from config.json or a tuple) with 0 <= lo <= hi <= 10 rad/s."""
+    try:
+        lo, hi = (float(v) for v in value)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ValueError(f"omega_range_rad_s: must be None or [lo, hi], got {value!r}") from None
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi <= 10.0):
+        raise ValueError(f"omega_range_rad_s: must satisfy 0 <= lo <= hi <= 10, got {value!r}")
+    return (lo, hi)
+
+
+def _with_omega_range(course: Course, omega_range_rad_s: tuple[float, float]) -> Course:
+    """``course`` with every gate's ω range replaced (what the gates are sampled from)."""
+    gates = tuple(replace(g, omega_rad_s=omega_range_rad_s) for g in course.gates)
+    return replace(course, gates=gates)
 
 
 def uses_pendulum_ekf(cfg: EnvConfig) -> bool:
