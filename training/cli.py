@@ -85,9 +85,13 @@ def build_parser(cls: type, prog: str, positional: Sequence[str] = ()) -> argpar
 
 
 def parse_into(cls: type, argv: Sequence[str] | None, prog: str,
-               positional: Sequence[str] = ()) -> Any:
-    """Parse ``argv`` into a ``cls`` instance; a config error exits 2 with the message."""
+               positional: Sequence[str] = (),
+               setup: Callable[[argparse.ArgumentParser], None] | None = None) -> Any:
+    """Parse ``argv`` into a ``cls`` instance; a config error exits 2 with the message.
+    ``setup`` may add arguments or change the defaults before parsing."""
     p = build_parser(cls, prog, positional)
+    if setup is not None:
+        setup(p)
     ns = p.parse_args(argv)
     values = {}
     for f in dataclasses.fields(cls):
@@ -107,11 +111,38 @@ def _setup_logging(verbose: bool = False) -> None:
 # --------------------------------------------------------------------------- commands
 
 
+_FROM_MANIFEST_HELP = ("train with the config an exported policy's manifest records (kfrl-export; "
+                       "its one seed, run id <run_id>_repro); flags given as well override it")
+
+
+def _from_manifest_setup(argv: Sequence[str]) -> Callable[[argparse.ArgumentParser], None]:
+    """The train parser's ``--from-manifest``: documented in ``--help``; given, the manifest's
+    training config becomes the defaults (``ProvenanceError`` for a manifest without one)."""
+    from training.provenance import train_args_from_manifest
+
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--from-manifest", type=Path)
+    manifest = pre.parse_known_args(argv)[0].from_manifest
+    defaults = train_args_from_manifest(manifest) if manifest is not None else {}
+
+    def setup(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--from-manifest", type=Path, metavar="MANIFEST_JSON",
+                       help=_FROM_MANIFEST_HELP)
+        p.set_defaults(**defaults)
+
+    return setup
+
+
 def train_main(argv: Sequence[str] | None = None) -> int:
+    from training.provenance import ProvenanceError
     from training.train import TrainConfig, train
 
     _setup_logging(verbose=True)
-    cfg = parse_into(TrainConfig, argv, "kfrl-train")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    code, setup = _guarded("kfrl-train", ProvenanceError, lambda: _from_manifest_setup(argv))
+    if code != 0:
+        return code
+    cfg = parse_into(TrainConfig, argv, "kfrl-train", setup=setup)
     for r in train(cfg):
         print(f"{r.run_id}: {r.total_timesteps} steps, {r.n_episodes} episodes, "
               f"training success {r.success_rate:.3f}, {r.wall_time_s:.1f} s -> {r.run_dir}")

@@ -20,7 +20,9 @@ the graphs are in ``training.export_graph``).
 
 The contract (``onboard.contract.metadata``), algorithm, tracker settings, run id and exporter
 version go into ``metadata_props``; the manifest (``onboard.policy.write_manifest``) adds the
-sha256, size and the parity results. Parity: torch vs onnxruntime on uniform random observations
+sha256, size and the parity results, and ``training.provenance`` the training record (the run's
+whole config.json, seeds, git state, wall time, versions) that ``kfrl-train --from-manifest``
+reads back. Parity: torch vs onnxruntime on uniform random observations
 and on observations from the run's environment; a mismatch deletes the output and exits 1, and
 so does (with exit 2) an environment that cannot be built: an export is never reported ok on
 random observations alone (``--n-env-obs 0`` skips that part on purpose, and the manifest says
@@ -61,7 +63,7 @@ from onboard.policy import (
     build_manifest,
     write_manifest,
 )
-from training import envs
+from training import envs, provenance
 from training.algos.registry import ALGO_SPECS, spec
 from training.export_graph import ExportError, ObsStats, build_module
 
@@ -90,6 +92,8 @@ class ExportConfig:
     #: the env the run trained on (config.json), used for the environment part of parity
     env_id: str | None = None
     env_kwargs: dict[str, Any] | None = None
+    #: the run's whole config.json (None for a bare checkpoint): the manifest's training record
+    run_config: dict[str, Any] | None = None
     dynamic_batch: bool = False
     #: uniform random observations in the observation Box for the parity check
     n_random_obs: int = 10_000
@@ -233,6 +237,7 @@ def resolve_source(
         vecnormalize=_find_vecnormalize(model_zip, run_dir, cfg, vecnormalize),
         env_id=cfg.get("env_id") if scenario is None else None,
         env_kwargs=env_kwargs if isinstance(env_kwargs, dict) and scenario is None else None,
+        run_config=cfg or None,
         **kw,
     )
 
@@ -425,7 +430,8 @@ def export(cfg: ExportConfig) -> dict[str, Any]:
         with contextlib.suppress(FileNotFoundError):
             cfg.output.unlink()
         raise
-    write_manifest(cfg.output, meta, report)
+    provenance.add_to_manifest(write_manifest(cfg.output, meta, report), cfg.run_config,
+                               cfg.model_zip)
     return report
 
 

@@ -37,6 +37,7 @@ from onboard.contract import ContractError, Scenario
 from training.algos.registry import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, spec
 from training.envs import ENV_IDS, GatesVecEnv, env_kwargs
 from training.episodes import EpisodeLogger
+from training.provenance import git_state
 
 log = logging.getLogger(__name__)
 
@@ -363,6 +364,7 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "hparams_source": source,
         "contract": contract.CONSTANTS.as_dict(),
         "train_args": _json_safe(asdict(cfg)),
+        "git": git_state(),  # the checkout trained from (kfrl-export copies it to the manifest)
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "stable_baselines3": stable_baselines3.__version__,
                      "gymnasium": gymnasium.__version__, "numpy": np.__version__},
