@@ -113,13 +113,17 @@ def test_flags_override_the_manifest(exported, tmp_path):
 
 
 def test_a_manifest_without_a_training_config_is_refused(tmp_path, capsys):
-    # The bundled policy was exported before the manifest recorded its training run.
-    bundled = REPO_ROOT / "onboard" / "data" / "policy.onnx.manifest.json"
-    assert "training" not in json.loads(bundled.read_text())
-    assert train_main(["--from-manifest", str(bundled), "--out", str(tmp_path)]) == 2
+    # A manifest as kfrl-export wrote them before the training record (the bundled policy's).
+    bundled = json.loads((REPO_ROOT / "onboard" / "data" / "policy.onnx.manifest.json")
+                         .read_text())
+    bundled.pop("training", None)
+    old = tmp_path / "old.manifest.json"
+    old.write_text(json.dumps(bundled))
+    out = tmp_path / "runs"
+    assert train_main(["--from-manifest", str(old), "--out", str(out)]) == 2
     err = capsys.readouterr().err
     assert "kfrl-train:" in err and "no training config" in err
-    assert not any(tmp_path.iterdir())  # nothing was trained
+    assert not out.exists()  # nothing was trained
     with pytest.raises(ProvenanceError, match="cannot read"):
         train_args_from_manifest(tmp_path / "missing.json")
     odd = tmp_path / "odd.json"
