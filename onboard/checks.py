@@ -6,7 +6,7 @@ first check that fires decides (the order is the priority):
 1. the watchdog tripped (F3; it already sent zero velocity and Hold from its own thread);
 2. the mode left OFFBOARD after we saw it there: the operator took over (F15), we stop
    commanding and leave the mode alone; or OFFBOARD never showed within 3 s of the acked
-   ``start()`` (heartbeats come at 1 Hz, plus one on each change);
+   ``start()`` (PX4 sends HEARTBEAT as a constant 1 Hz stream, so a change shows within 1 s);
 3. no telemetry for ``failsafe.link_lost_s`` (F1), no heartbeat for as long, or MAVSDK lost
    the heartbeat (F2);
 4. ``limits.max_deadline_misses`` missed deadlines in a row, or ``limits.max_late_ticks`` late

@@ -42,6 +42,7 @@ from gymnasium import spaces
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 class DirectionFeatures(BaseFeaturesExtractor):
@@ -134,7 +135,7 @@ class VecPPO(PPO):
 
     def __init__(self, *args: Any, reward_scale: float = 1.0, progress_weight: float = 0.0,
                  reach_curriculum: tuple[float, float] | list[float] | None = None,
-                 **kwargs: Any) -> None:
+                 anneal_lr: bool = False, **kwargs: Any) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
         if not (np.isfinite(progress_weight) and progress_weight >= 0.0):
@@ -149,6 +150,12 @@ class VecPPO(PPO):
                                  f"got {reach_curriculum}")
             reach_curriculum = (r0, frac)
         self.reach_curriculum = reach_curriculum
+        self.anneal_lr = bool(anneal_lr)
+        lr = kwargs.get("learning_rate", 3e-4)
+        if self.anneal_lr and not callable(lr):
+            # Linear to zero over the budget (CleanRL's default): a constant rate keeps moving
+            # a policy that has already learnt, and RSP_DG seeds drifted off after 1 M steps.
+            kwargs["learning_rate"] = LinearSchedule(float(lr), 0.0, 1.0)
         super().__init__(*args, **kwargs)
 
     def learn(  # type: ignore[override]
