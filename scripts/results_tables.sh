@@ -23,7 +23,7 @@ BIN=${BIN:-.venv/bin}
 EPISODES=1000
 HELD_OUT=1000
 
-WARM2D="--net-arch 64 64 --dagger-steps 300000 --no-tensorboard"
+WARM2D="--hparams thesis --net-arch 64 64 --dagger-steps 300000 --no-tensorboard"
 WARM="$WARM2D --tracker-kind pendulum_ekf"
 OFF_POLICY="--actor-warmup-steps 10000 --hparam learning_rate=3e-4 learning_starts=0
   gradient_steps=2 batch_size=256 buffer_size=300000"

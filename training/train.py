@@ -34,6 +34,7 @@ import numpy as np
 
 from onboard import contract
 from onboard.contract import ContractError, Scenario
+from training.algos.recipe import ProgressShaping, ScoreLogger, split_shaping
 from training.algos.registry import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, spec
 from training.envs import ENV_IDS, GatesVecEnv, env_kwargs
 from training.episodes import EpisodeLogger
@@ -72,15 +73,20 @@ class TrainConfig:
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
     n_envs: int = 0
-    """number of vectorised environment copies (0: the algorithm's default, 1; vecppo 128)"""
+    """number of vectorised environment copies (0: the hyperparameter set's: 3D recipe 32,
+    PPO's 128; thesis 1; vecppo 128)"""
+    hparams: str = "default"
+    """hyperparameter set: default (the from-scratch recipe for ppo/sac/td3/ddpg in 3D, the
+    registry's own otherwise) or thesis (the thesis' listings, 1 copy, 1000 episodes)"""
     observation: str = "kf"
     """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
     dynamics: str = "px4"
     """vehicle model: px4 (PX4-like velocity response) or kinematic (the thesis)"""
     randomise: bool = True
     """domain-randomise the vehicle response per episode (px4 dynamics only)"""
-    tracker_kind: str = "cv"
-    """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only)"""
+    tracker_kind: str = ""
+    """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only); empty:
+    the hyperparameter set's (pendulum_ekf for the 3D recipe on dynamic gates, else cv)"""
     net_arch: tuple[int, ...] = ()
     """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
     hparam: tuple[str, ...] = ()
@@ -123,8 +129,7 @@ class TrainConfig:
             raise TrainError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         if self.steps < 0 or self.episodes < 0:
             raise TrainError(f"steps/episodes: must be >= 0, got {self.steps}/{self.episodes}")
-        if self.n_envs == 0:  # frozen: the algorithm's default is set once, here
-            object.__setattr__(self, "n_envs", spec(self.algo).n_envs)
+        self._apply_hparam_set()
         if not 1 <= self.n_envs <= 1024:
             raise TrainError(f"n_envs: must be in [1, 1024], got {self.n_envs}")
         if self.observation not in OBSERVATIONS:
@@ -151,6 +156,22 @@ class TrainConfig:
             kinds = " or ".join(spec(self.algo).actions)
             need = "discrete actions (2D)" if kinds == "discrete" else f"{kinds} actions"
             raise TrainError(f"algo: {self.algo} needs {need}, scenario is {sc.name}")
+
+    def _apply_hparam_set(self) -> None:
+        """The hyperparameter set's copies, budget and tracker where not given (the dataclass is
+        frozen: they are set once, here)."""
+        sc = self.resolved_scenario()
+        try:
+            hset = spec(self.algo).hparam_set(sc.dims, self.hparams)
+        except ValueError as e:
+            raise TrainError(str(e)) from None
+        if self.n_envs == 0:
+            object.__setattr__(self, "n_envs", hset.n_envs)
+        if self.steps == 0 and self.episodes == 0 and hset.steps:
+            object.__setattr__(self, "steps", hset.steps)
+        if not self.tracker_kind:
+            swinging = sc.dims == "3d" and sc.gates == "dynamic"
+            object.__setattr__(self, "tracker_kind", hset.tracker_kind if swinging else "cv")
 
     def _check_fine_tuning(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -218,20 +239,20 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- pieces
 
 
-def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int
-                    ) -> tuple[dict[str, Any], str]:
-    """(the registry's constructor kwargs, where they came from). The thesis' kwargs hold live
-    objects (schedules, action noise, torch classes): they go to the constructor as they are, and
-    to config.json through :func:`_json_safe`."""
-    algo_spec = spec(algo)
-    return dict(algo_spec.hparams(dims, total_timesteps, n_envs)), algo_spec.hparams_source
+def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int,
+                    choice: str = "default") -> tuple[dict[str, Any], str]:
+    """(the registry's constructor kwargs for the ``choice`` set, where they came from). They
+    hold live objects (schedules, action noise, torch classes): they go to the constructor as
+    they are, and to config.json through :func:`_json_safe`."""
+    hset = spec(algo).hparam_set(dims, choice)
+    return dict(hset.fn(dims, total_timesteps, n_envs)), hset.source
 
 
 def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
     """The constructor kwargs of a run: the registry's, then --net-arch, then --hparam
     overrides (``policy_kwargs`` merged key by key), then fitted to the budget."""
     sc = cfg.resolved_scenario()
-    hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs)
+    hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs, cfg.hparams)
     overrides = parse_overrides(cfg.hparam)
     pk = dict(hp.get("policy_kwargs") or {})
     if cfg.net_arch:
@@ -349,6 +370,7 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "normalize": cfg.normalize,
         "hparams": _json_safe(hp),
         "hparams_source": source,
+        "policy": _json_safe(spec(cfg.algo).hparam_set(sc.dims, cfg.hparams).policy),
         "contract": contract.CONSTANTS.as_dict(),
         "train_args": _json_safe(asdict(cfg)),
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
@@ -389,11 +411,15 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
     _write_config(run_dir, conf)
     sc = Scenario.from_name(conf["scenario"])
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
+    algo_spec = spec(cfg.algo)
+    hset = algo_spec.hparam_set(sc.dims, cfg.hparams)
+    if hset.shaping:  # the recipe's reward_scale / progress_weight: a wrapper, not kwargs
+        hp, shaping = split_shaping(hp)
+        venv = ProgressShaping(venv, **shaping)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    algo_spec = spec(cfg.algo)
     model = algo_spec.cls(
-        algo_spec.policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
+        hset.policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )
@@ -426,7 +452,7 @@ def fit(run: Run, extra_callbacks: Sequence[Any] = ()) -> tuple[EpisodeLogger, f
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     cfg = run.cfg
-    episodes = EpisodeLogger(run.run_dir / "episodes.csv", run.seed,
+    episodes = ScoreLogger(run.run_dir / "episodes.csv", run.seed,
                              max_episodes=0 if cfg.steps else cfg.episodes_budget())
     callbacks: list[Any] = [episodes, *extra_callbacks]
     if cfg.checkpoint_every:

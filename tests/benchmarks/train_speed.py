@@ -33,13 +33,13 @@ SCENARIO = "3d-RSP_DG-continuous"
 #: networks, pendulum-EKF observation, DAgger warm start; SAC holds its actor for 10k steps and
 #: keeps a behaviour-cloning term, training/pretrain.py says why).
 ALGO_ARGS: dict[str, dict[str, Any]] = {
-    "ppo": {"n_envs": 16, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf",
-            "dagger_steps": 300_000, "hparam": (
+    "ppo": {"hparams": "thesis", "n_envs": 16, "net_arch": (64, 64),
+            "tracker_kind": "pendulum_ekf", "dagger_steps": 300_000, "hparam": (
         "n_steps=256", "batch_size=1024", "n_epochs=10", "learning_rate=1e-4", "clip_range=0.1",
         "gae_lambda=0.95", "ent_coef=0.0", "target_kl=0.02", "clip_range_vf=null",
         'policy_kwargs={"log_std_init": -1.5}')},
-    "sac": {"n_envs": 8, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf",
-            "dagger_steps": 300_000, "actor_warmup_steps": 10_000, "bc_weight": 1000.0, "hparam": (
+    "sac": {"hparams": "thesis", "n_envs": 8, "net_arch": (64, 64),
+            "tracker_kind": "pendulum_ekf", "dagger_steps": 300_000, "actor_warmup_steps": 10_000, "bc_weight": 1000.0, "hparam": (
         "learning_rate=3e-4", "buffer_size=300000", "batch_size=256", "gradient_steps=2",
         "learning_starts=0", "ent_coef=0.0005")},
 }
@@ -144,12 +144,12 @@ def main() -> None:
 # Issue 11: every algorithm from scratch (no DAgger, no oracle), the fast trainer beside SB3's.
 
 #: From-scratch settings per algorithm: the fast trainer with its defaults
-#: (training/algos/vecppo.py), SB3 PPO and SAC with the thesis' hyperparameters at 16 / 8 envs;
-#: all on the pendulum-EKF observation (the bundled policy's).
+#: (training/algos/vecppo.py), SB3 PPO and SAC with kfrl-train's defaults (the from-scratch
+#: recipe, training/algos/recipe.py); all on the pendulum-EKF observation (the bundled policy's).
 FROM_SCRATCH_ARGS: dict[str, dict[str, Any]] = {
     "vecppo": {"n_envs": 128, "tracker_kind": "pendulum_ekf"},
-    "ppo": {"n_envs": 16, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
-    "sac": {"n_envs": 8, "net_arch": (64, 64), "tracker_kind": "pendulum_ekf"},
+    "ppo": {},
+    "sac": {},
 }
 
 

@@ -78,7 +78,8 @@ def test_dagger_warm_start_imitates_the_oracle(tmp_path):
 
     cfg = TrainConfig(algo="ppo", scenario="3d-RSP_SG-continuous", steps=64, n_envs=2,
                       out=str(tmp_path), net_arch=(32, 32), progress_bar=False,
-                      tensorboard=False, dagger_steps=20_000, dagger_rounds=4)
+                      tensorboard=False, dagger_steps=20_000, dagger_rounds=4,
+                      hparams="thesis")  # the warm-start campaign's (MlpPolicy)
     res = train_one(cfg, seed=0)
     assert len(res.config["dagger"]["rounds"]) == 4
     model = algo_class("ppo").load(str(res.run_dir / "model_dagger.zip"), device="cpu")
@@ -130,7 +131,47 @@ def test_several_seeds_give_one_run_directory_each():
 
 
 def test_n_envs_defaults_to_the_algorithms_own() -> None:
-    """No --n-envs: one copy for the SB3 algorithms, 128 for the fast trainer; a given one wins."""
-    assert TrainConfig(algo="sac").n_envs == 1
+    """No --n-envs: the hyperparameter set's copies (the 3D recipe's 32 for SAC, 128 for PPO
+    and the fast trainer; one under the thesis' hparams and in 2D); a given one wins."""
+    assert TrainConfig(algo="sac").n_envs == 32
+    assert TrainConfig(algo="ppo").n_envs == 128
+    assert TrainConfig(algo="sac", hparams="thesis").n_envs == 1
+    assert TrainConfig(algo="ppo", scenario="2d-RSP_DG-discrete").n_envs == 1
     assert TrainConfig(algo="vecppo").n_envs == 128
     assert TrainConfig(algo="vecppo", n_envs=16).n_envs == 16
+    with pytest.raises(TrainError, match="vecppo has no thesis hyperparameters"):
+        TrainConfig(algo="vecppo", hparams="thesis")
+    with pytest.raises(TrainError, match="hparams: must be one of"):
+        TrainConfig(algo="sac", hparams="tuned")
+
+
+@pytest.mark.parametrize(("algo", "policy", "n_envs", "steps"), [
+    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 600_000),
+    ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000),
+])
+def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps):
+    """``kfrl-train --algo sac|ppo --scenario 3d-RSP_DG-continuous`` with no other flags trains
+    the recipe: its kwargs, policy, copies, budget, shaping and tracker (a tiny run's
+    config.json; only the budget is cut)."""
+    from training.algos.hparams import RECIPE_SHAPING, recipe_hparams
+
+    scenario = "3d-RSP_DG-continuous"
+    cfg = TrainConfig(algo=algo, scenario=scenario)
+    assert (cfg.n_envs, cfg.steps, cfg.tracker_kind) == (n_envs, steps, "pendulum_ekf")
+    tiny = ["--hparam", "learning_starts=100"] if algo == "sac" else []
+    assert train_main(["--algo", algo, "--scenario", scenario, "--steps", "300",
+                       "--out", str(tmp_path), "--no-progress-bar", *tiny]) == 0
+    (run_dir,) = list(tmp_path.iterdir())
+    conf = json.loads((run_dir / "config.json").read_text())
+    assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
+    assert conf["policy"] == policy and conf["n_envs"] == n_envs
+    assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
+    want = recipe_hparams(algo, "3d")
+    for key in ("learning_rate", "gamma", "batch_size", *RECIPE_SHAPING):
+        assert conf["hparams"][key] == want[key], key
+    assert conf["hparams"]["policy_kwargs"]["features_extractor_class"] == (
+        "training.algos.vecppo.DirectionFeatures")
+    assert (run_dir / "tb").is_dir()  # TensorBoard on by default
+    thesis = TrainConfig(algo=algo, scenario=scenario, hparams="thesis")
+    assert (thesis.n_envs, thesis.steps, thesis.tracker_kind) == (1, 0, "cv")
+    assert thesis.budget_steps() == 1000 * 1000  # the thesis' 1000 episodes

@@ -21,6 +21,12 @@ Which listing backs which entry:
 | per  | 4.3          | (discrete)   |
 
 The discrete algorithms have no 3D entry: the contract makes 3D continuous only.
+
+``recipe_hparams(algo, dims)`` is the from-scratch recipe for PPO, SAC, TD3 and DDPG in 3D
+(docs/training.md, "SB3 algorithms from scratch"): what ``kfrl-train`` uses unless
+``--hparams thesis``. Its ``reward_scale`` and ``progress_weight`` configure the
+``training.algos.recipe.ProgressShaping`` wrapper, not the constructor; the policy classes that
+go with it are the registry's.
 """
 
 from __future__ import annotations
@@ -261,6 +267,56 @@ def _value_based(algo: str, total_timesteps: int) -> dict[str, Any]:
         kwargs["replay_buffer_class"] = PrioritizedReplayBuffer
         kwargs["replay_buffer_kwargs"] = {"alpha": 0.6, "beta0": 0.1}
     return kwargs
+
+
+#: The algorithms with a from-scratch recipe (3D only: where it was measured).
+RECIPE_ALGOS: tuple[str, ...] = ("ppo", "sac", "td3", "ddpg")
+#: The recipe's shaping (``ProgressShaping``): rewards x 0.1, progress x (1 + 3) on live steps.
+RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
+
+
+def _recipe_ppo() -> dict[str, Any]:
+    # vecppo's measured defaults (training.algos.vecppo.DEFAULT_HPARAMS) over 128 copies.
+    from training.algos.recipe import DirectionFeatures
+
+    return {
+        "n_steps": 16, "batch_size": 512, "n_epochs": 10, "learning_rate": 3e-4,
+        "gamma": 0.99, "gae_lambda": 0.95, "clip_range": 0.2, "ent_coef": 0.0,
+        "vf_coef": 0.5, "max_grad_norm": 0.5, **RECIPE_SHAPING,
+        "policy_kwargs": {"net_arch": [64, 64], "log_std_init": 0.0,
+                          "features_extractor_class": DirectionFeatures},
+    }
+
+
+def _recipe_off_policy(algo: str) -> dict[str, Any]:
+    from training.algos.recipe import DirectionFeatures
+
+    kwargs: dict[str, Any] = {
+        "learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256,
+        "learning_starts": 10_000, "tau": 0.005, "gamma": 0.99,
+        # per step of all copies: 2 updates per 32 env steps (the registry's 32 copies)
+        "train_freq": 1, "gradient_steps": 2, **RECIPE_SHAPING,
+        "policy_kwargs": {"net_arch": [64, 64], "features_extractor_class": DirectionFeatures},
+    }
+    if algo == "sac":
+        kwargs |= {"ent_coef": "auto_0.1", "target_entropy": "auto"}
+    else:
+        kwargs["action_noise"] = NormalActionNoise(mean=np.zeros(3), sigma=0.2 * np.ones(3))
+    if algo == "td3":
+        kwargs |= {"policy_delay": 2, "target_policy_noise": 0.2, "target_noise_clip": 0.5}
+    return kwargs
+
+
+def recipe_hparams(algo: str, dims: str, *, total_timesteps: int = DEFAULT_TOTAL_TIMESTEPS,
+                   n_envs: int = 1) -> dict[str, Any]:
+    """The from-scratch recipe's kwargs for ``algo`` (``RECIPE_ALGOS``) in 3D, plus
+    ``RECIPE_SHAPING``; a fresh dict every call. The budget and copies do not change it."""
+    algo, dims = algo.lower(), dims.lower()
+    if algo not in RECIPE_ALGOS:
+        raise ValueError(f"algo: the recipe covers {RECIPE_ALGOS}, got {algo!r}")
+    if dims != "3d":
+        raise ValueError(f"dims: the recipe is 3D only, got {dims!r}")
+    return _recipe_ppo() if algo == "ppo" else _recipe_off_policy(algo)
 
 
 def thesis_hparams(

@@ -1,16 +1,21 @@
 """The algorithm registry: one :class:`AlgoSpec` per algorithm, read by train, export, evaluate
 and sweep (and by nothing else that names algorithms).
 
-| name | class | actions | export head | hyperparameters |
-|---|---|---|---|---|
-| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 |
-| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + Fujimoto's TD3 terms |
-| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 |
-| ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 |
+| name | class | actions | export head | thesis hyperparameters | default in 3D |
+|---|---|---|---|---|---|
+| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies |
+| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + Fujimoto's TD3 terms | recipe, 32 copies |
+| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies |
+| ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies |
 | dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network |
 | d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 |
 | per | ``training.algos.PERDQN`` | discrete | ``q`` | listing 4.3 |
 | vecppo | ``training.algos.VecPPO`` | continuous | ``on_policy`` | ``vecppo.DEFAULT_HPARAMS`` |
+
+"recipe" is the from-scratch recipe (``hparams.recipe_hparams`` with the ``recipe`` policy
+classes and the ``ProgressShaping`` wrapper; docs/training.md, "SB3 algorithms from scratch"):
+``kfrl-train``'s default where an algorithm has one for the scenario's dims, the thesis' listing
+otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``).
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
@@ -36,7 +41,8 @@ from stable_baselines3 import DDPG, DQN, PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from training.algos.dqn_family import D3QN, PERDQN
-from training.algos.hparams import thesis_hparams
+from training.algos.hparams import recipe_hparams, thesis_hparams
+from training.algos.recipe import DirectionPolicy, DirectionSACPolicy, DirectionTD3Policy
 from training.algos.vecppo import DEFAULT_HPARAMS as VECPPO_HPARAMS
 from training.algos.vecppo import DEFAULT_N_ENVS
 from training.algos.vecppo import VecPPO
@@ -46,6 +52,30 @@ ExportHead = Literal["actor", "sac_actor", "on_policy", "q"]
 EXPORT_HEADS: tuple[ExportHead, ...] = ("actor", "sac_actor", "on_policy", "q")
 #: (dims "2d"/"3d", total_timesteps, n_envs) -> the class' constructor kwargs
 HparamsFn = Callable[[str, int, int], dict[str, Any]]
+HparamChoice = Literal["default", "thesis"]
+HPARAM_CHOICES: tuple[HparamChoice, ...] = ("default", "thesis")
+THESIS_SOURCE = "training.algos.hparams.thesis_hparams"
+RECIPE_SOURCE = "training.algos.hparams.recipe_hparams"
+
+
+@dataclass(frozen=True)
+class HparamSet:
+    """One way to configure a run of an algorithm: constructor kwargs, policy, copies, budget."""
+
+    #: (dims, total_timesteps, n_envs) -> constructor kwargs
+    fn: HparamsFn
+    #: recorded as a run's ``hparams_source``
+    source: str
+    policy: str | type = "MlpPolicy"
+    #: environment copies when ``kfrl-train --n-envs`` is not given
+    n_envs: int = 1
+    #: budget in environment steps when neither ``--steps`` nor ``--episodes`` is given
+    #: (0: the thesis' 1000 episodes)
+    steps: int = 0
+    #: ``reward_scale`` / ``progress_weight`` in the kwargs go to ``recipe.ProgressShaping``
+    shaping: bool = False
+    #: tracker behind the kf observation where the gates swing in 3D
+    tracker_kind: str = "cv"
 
 
 @dataclass(frozen=True)
@@ -60,13 +90,15 @@ class AlgoSpec:
     #: rollout-based (PPO: a tiny budget shrinks ``n_steps``) or replay-based (the buffer shrinks)
     on_policy: bool = False
     #: where ``hparams`` comes from, recorded as a run's ``hparams_source``
-    hparams_source: str = "training.algos.hparams.thesis_hparams"
+    hparams_source: str = THESIS_SOURCE
     #: the policy argument of the constructor (an SB3 alias or an ``ActorCriticPolicy`` class)
     policy: str | type = "MlpPolicy"
     #: other spellings accepted by ``spec`` (kfrl-export's ``--algo perdqn``)
     aliases: tuple[str, ...] = ()
     #: environment copies when ``kfrl-train --n-envs`` is not given
     n_envs: int = 1
+    #: the from-scratch recipe: the default in 3D where given (``hparam_set``)
+    recipe: HparamSet | None = None
 
     def __post_init__(self) -> None:
         if not self.actions or any(a not in ("continuous", "discrete") for a in self.actions):
@@ -78,6 +110,19 @@ class AlgoSpec:
     def trains_on(self, actions: str) -> bool:
         return actions in self.actions
 
+    def hparam_set(self, dims: str, choice: str = "default") -> HparamSet:
+        """``default``: the recipe in 3D if the algorithm has one, else ``hparams``; ``thesis``:
+        the thesis' listing (``ValueError`` for an algorithm without one, such as vecppo)."""
+        own = HparamSet(self.hparams, self.hparams_source, self.policy, self.n_envs)
+        if choice == "thesis":
+            if self.hparams_source != THESIS_SOURCE:
+                raise ValueError(f"hparams: {self.name} has no thesis hyperparameters")
+            return own
+        if choice != "default":
+            raise ValueError(f"hparams: must be one of {', '.join(HPARAM_CHOICES)}, got "
+                             f"{choice!r}")
+        return self.recipe if self.recipe is not None and dims == "3d" else own
+
 
 def _thesis(name: str) -> HparamsFn:
     def hparams(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
@@ -86,15 +131,31 @@ def _thesis(name: str) -> HparamsFn:
     return hparams
 
 
+def _recipe(name: str) -> HparamsFn:
+    def hparams(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
+        return recipe_hparams(name, dims, total_timesteps=total_timesteps, n_envs=n_envs)
+
+    return hparams
+
+
+def _recipe_set(name: str, policy: type, n_envs: int, steps: int) -> HparamSet:
+    return HparamSet(_recipe(name), RECIPE_SOURCE, policy, n_envs, steps, shaping=True,
+                     tracker_kind="pendulum_ekf")
+
+
 def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
     return copy.deepcopy(VECPPO_HPARAMS)
 
 
 _SPECS: tuple[AlgoSpec, ...] = (
-    AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg")),
-    AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3")),
-    AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac")),
-    AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True),
+    AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg"),
+             recipe=_recipe_set("ddpg", DirectionTD3Policy, 32, 600_000)),
+    AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3"),
+             recipe=_recipe_set("td3", DirectionTD3Policy, 32, 600_000)),
+    AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac"),
+             recipe=_recipe_set("sac", DirectionSACPolicy, 32, 600_000)),
+    AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True,
+             recipe=_recipe_set("ppo", DirectionPolicy, 128, 1_000_000)),
     AlgoSpec("dqn", DQN, ("discrete",), "q", _thesis("dqn")),
     AlgoSpec("d3qn", D3QN, ("discrete",), "q", _thesis("d3qn")),
     AlgoSpec("per", PERDQN, ("discrete",), "q", _thesis("per"),

@@ -1,0 +1,129 @@
+"""The from-scratch recipe's SB3 pieces (training/algos/recipe.py): the shaping wrapper keeps the
+terminals and the logged scores, the unit-direction actors, and a recipe run that exports with
+the parity check passing and the projection inside the exported actor."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3 import SAC, TD3
+
+from onboard.contract import Scenario
+from onboard.policy import OnnxPolicy, manifest_path_for
+from training import export
+from training.algos.recipe import (
+    MEAN_RADIUS,
+    RAW_REWARD_KEY,
+    DirectionFeatures,
+    DirectionSACPolicy,
+    DirectionTD3Policy,
+    ProgressShaping,
+    split_shaping,
+)
+from training.cli import train_main
+from training.envs import GatesVecEnv
+
+torch.set_num_threads(1)
+RSP_DG = "3d-RSP_DG-continuous"
+QUIET = ["--no-progress-bar", "--no-tensorboard"]
+
+
+def _stepped(venv: ProgressShaping, n_steps: int, seed: int = 0):
+    """(raw, shaped, ended, truncated) per step and copy: half the copies fly one fixed
+    direction each (they leave the FOV or the world box), half dither (the time limit)."""
+    rng = np.random.default_rng(seed)
+    venv.reset()
+    n = venv.num_envs
+    fixed = rng.normal(size=(n, 3))
+    rows = []
+    for _ in range(n_steps):
+        a = np.where(np.arange(n)[:, None] < n // 2, fixed, rng.normal(size=(n, 3)))
+        _obs, shaped, dones, infos = venv.step(a)
+        raw = np.array([i[RAW_REWARD_KEY] for i in infos])
+        trunc = np.array([i.get("TimeLimit.truncated", False) for i in infos])
+        rows.append((raw, shaped, dones & ~trunc, dones & trunc))
+    return [np.array(col) for col in zip(*rows, strict=True)]
+
+
+def test_shaping_weights_progress_on_live_steps_and_keeps_the_terminals() -> None:
+    base = GatesVecEnv(num_envs=8, dims="3d", gates="dynamic", start="random",
+                       max_episode_steps=100)
+    base.seed(5)
+    raw, shaped, ended, truncated = _stepped(ProgressShaping(base, 0.1, 3.0), 400)
+    assert ended.any() and truncated.any(), "the run must see both kinds of episode end"
+    assert set(np.abs(raw[ended]).round(6)) <= {30.0}  # only the +-30 steps end an episode
+    np.testing.assert_allclose(shaped[ended], 0.1 * raw[ended], rtol=1e-6)
+    live = ~ended
+    np.testing.assert_allclose(shaped[live], 0.1 * 4.0 * raw[live], rtol=1e-5, atol=1e-7)
+    assert np.abs(raw[live]).max() > 1e-3  # progress rewards are not all zero
+
+
+def test_shaping_refuses_bad_weights_and_split_takes_its_keys() -> None:
+    base = GatesVecEnv(num_envs=1, dims="3d")
+    for bad in ({"reward_scale": 0.0}, {"progress_weight": -1.0},
+                {"reward_scale": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            ProgressShaping(base, **bad)
+    hp, shaping = split_shaping({"reward_scale": 0.1, "progress_weight": 3, "gamma": 0.99})
+    assert hp == {"gamma": 0.99} and shaping == {"reward_scale": 0.1, "progress_weight": 3.0}
+
+
+def test_episodes_csv_scores_the_envs_own_rewards(tmp_path) -> None:
+    """The same first rollout with and without shaping: the logged scores are identical (the
+    policy acts the same before its first update; only the learner's rewards differ)."""
+    scores = []
+    for name, extra in (("shaped", []), ("plain", ["reward_scale=1", "progress_weight=0"])):
+        argv = ["--algo", "ppo", "--scenario", RSP_DG, "--steps", "1600", "--n-envs", "4",
+                "--out", str(tmp_path), "--run-id", name, *QUIET,
+                "--hparam", "n_steps=400", *extra]
+        assert train_main(argv) == 0
+        with (tmp_path / name / "episodes.csv").open() as f:
+            scores.append([(r["score"], r["steps"]) for r in csv.DictReader(f)])
+    assert scores[0], "some episode must finish within the first rollout"
+    assert scores[0] == scores[1]
+    assert any(abs(float(s)) > 25.0 for s, _ in scores[0])  # a +-30 terminal, unscaled
+
+
+def _obs(n: int, seed: int = 0) -> torch.Tensor:
+    return torch.as_tensor(np.random.default_rng(seed).uniform(-1, 1, (n, 5)),
+                           dtype=torch.float32)
+
+
+def test_sac_and_td3_actors_aim_a_unit_direction() -> None:
+    env = GatesVecEnv(num_envs=1, dims="3d")
+    pk = {"net_arch": [16, 16], "features_extractor_class": DirectionFeatures}
+    sac = SAC(DirectionSACPolicy, env, policy_kwargs=dict(pk), device="cpu", seed=0)
+    mean, _log_std, _ = sac.actor.get_action_dist_params(_obs(64))
+    np.testing.assert_allclose(mean.norm(dim=1).detach().numpy(), MEAN_RADIUS, rtol=1e-4)
+    td3 = TD3(DirectionTD3Policy, env, policy_kwargs=dict(pk), device="cpu", seed=0)
+    for actor in (td3.actor, td3.actor_target):
+        pre_tanh = torch.atanh(actor(_obs(64)))
+        np.testing.assert_allclose(pre_tanh.norm(dim=1).detach().numpy(), MEAN_RADIUS,
+                                   rtol=1e-4)
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ppo"])
+def test_a_recipe_run_exports_and_passes_the_parity_check(tmp_path, algo) -> None:
+    tiny = (["--hparam", "learning_starts=200", "batch_size=32"] if algo != "ppo"
+            else ["--hparam", "n_steps=32", "batch_size=64", "n_epochs=2"])
+    argv = ["--algo", algo, "--scenario", RSP_DG, "--steps", "600", "--n-envs", "4",
+            "--out", str(tmp_path), "--run-id", "run", *QUIET, *tiny]
+    assert train_main(argv) == 0
+    run_dir = tmp_path / "run"
+    conf = json.loads((run_dir / "config.json").read_text())
+    assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
+    out = tmp_path / "policy.onnx"
+    assert export.main([str(run_dir), "-o", str(out), "--n-random-obs", "500",
+                        "--n-env-obs", "200"]) == 0
+    manifest = json.loads(manifest_path_for(out).read_text())
+    assert manifest["parity"]["ok"] is True and manifest["parity"]["env"]["ok"] is True
+    # The exported actor takes the contract observation and carries the unit projection.
+    policy = OnnxPolicy(out, expected_scenario=Scenario.from_name(RSP_DG))
+    actions = np.array([policy.act(o) for o in _obs(100, seed=3).numpy()])
+    radius = np.linalg.norm(actions if algo == "ppo" else np.arctanh(actions), axis=1)
+    np.testing.assert_allclose(radius, 1.0 if algo == "ppo" else MEAN_RADIUS, rtol=1e-4)
+    assert np.ptp(actions, axis=0).max() > 1e-2  # not one constant action
