@@ -39,7 +39,8 @@ ALGO_ARGS: dict[str, dict[str, Any]] = {
         "gae_lambda=0.95", "ent_coef=0.0", "target_kl=0.02", "clip_range_vf=null",
         'policy_kwargs={"log_std_init": -1.5}')},
     "sac": {"hparams": "thesis", "n_envs": 8, "net_arch": (64, 64),
-            "tracker_kind": "pendulum_ekf", "dagger_steps": 300_000, "actor_warmup_steps": 10_000, "bc_weight": 1000.0, "hparam": (
+            "tracker_kind": "pendulum_ekf", "dagger_steps": 300_000, "actor_warmup_steps": 10_000,
+            "bc_weight": 1000.0, "hparam": (
         "learning_rate=3e-4", "buffer_size=300000", "batch_size=256", "gradient_steps=2",
         "learning_starts=0", "ent_coef=0.0005")},
 }
