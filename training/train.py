@@ -34,7 +34,7 @@ import numpy as np
 
 from onboard import contract
 from onboard.contract import ContractError, Scenario
-from training.algos.recipe import ProgressShaping, ScoreLogger, split_shaping
+from training.algos.recipe import ScoreLogger, shaped
 from training.algos.registry import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, spec
 from training.envs import ENV_IDS, GatesVecEnv, env_kwargs
 from training.episodes import EpisodeLogger
@@ -73,8 +73,7 @@ class TrainConfig:
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
     n_envs: int = 0
-    """number of vectorised environment copies (0: the hyperparameter set's: 3D recipe 32,
-    PPO's 128; thesis 1; vecppo 128)"""
+    """vectorised environment copies (0: the hparams set's: 3D recipe 32, PPO 128; thesis 1)"""
     hparams: str = "default"
     """hyperparameter set: default (the from-scratch recipe for ppo/sac/td3/ddpg in 3D, the
     registry's own otherwise) or thesis (the thesis' listings, 1 copy, 1000 episodes)"""
@@ -85,8 +84,8 @@ class TrainConfig:
     randomise: bool = True
     """domain-randomise the vehicle response per episode (px4 dynamics only)"""
     tracker_kind: str = ""
-    """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only); empty:
-    the hyperparameter set's (pendulum_ekf for the 3D recipe on dynamic gates, else cv)"""
+    """kf observation's tracker: cv or pendulum_ekf (3D dynamic gates only); empty: the hparams
+    set's (pendulum_ekf for the 3D recipe on dynamic gates, else cv)"""
     net_arch: tuple[int, ...] = ()
     """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
     hparam: tuple[str, ...] = ()
@@ -158,20 +157,14 @@ class TrainConfig:
             raise TrainError(f"algo: {self.algo} needs {need}, scenario is {sc.name}")
 
     def _apply_hparam_set(self) -> None:
-        """The hyperparameter set's copies, budget and tracker where not given (the dataclass is
-        frozen: they are set once, here)."""
-        sc = self.resolved_scenario()
+        """The hparams set's copies, budget and tracker where not given (frozen: set once)."""
         try:
-            hset = spec(self.algo).hparam_set(sc.dims, self.hparams)
+            defaults = spec(self.algo).run_defaults(self.resolved_scenario(), self.hparams)
         except ValueError as e:
             raise TrainError(str(e)) from None
-        if self.n_envs == 0:
-            object.__setattr__(self, "n_envs", hset.n_envs)
-        if self.steps == 0 and self.episodes == 0 and hset.steps:
-            object.__setattr__(self, "steps", hset.steps)
-        if not self.tracker_kind:
-            swinging = sc.dims == "3d" and sc.gates == "dynamic"
-            object.__setattr__(self, "tracker_kind", hset.tracker_kind if swinging else "cv")
+        for name, value in defaults.items():
+            if not getattr(self, name) and not (name == "steps" and self.episodes):
+                object.__setattr__(self, name, value)
 
     def _check_fine_tuning(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -414,8 +407,7 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
     algo_spec = spec(cfg.algo)
     hset = algo_spec.hparam_set(sc.dims, cfg.hparams)
     if hset.shaping:  # the recipe's reward_scale / progress_weight: a wrapper, not kwargs
-        hp, shaping = split_shaping(hp)
-        venv = ProgressShaping(venv, **shaping)
+        venv, hp = shaped(venv, hp)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
     model = algo_spec.cls(

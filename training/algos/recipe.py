@@ -48,6 +48,7 @@ __all__ = [
     "DirectionTD3Policy",
     "ProgressShaping",
     "ScoreLogger",
+    "shaped",
     "split_shaping",
 ]
 
@@ -94,6 +95,13 @@ def split_shaping(hp: dict[str, Any]) -> tuple[dict[str, Any], dict[str, float]]
     """(constructor kwargs, ``ProgressShaping`` kwargs): ``SHAPING_KEYS`` move to the second."""
     hp = dict(hp)
     return hp, {k: float(hp.pop(k)) for k in SHAPING_KEYS if k in hp}
+
+
+def shaped(venv: VecEnv, hp: dict[str, Any]) -> tuple[ProgressShaping, dict[str, Any]]:
+    """``venv`` in a ``ProgressShaping`` configured by ``hp``'s ``SHAPING_KEYS``, and the rest
+    of ``hp`` (the constructor's kwargs)."""
+    hp, shaping = split_shaping(hp)
+    return ProgressShaping(venv, **shaping), hp
 
 
 class ScoreLogger(EpisodeLogger):

@@ -40,6 +40,7 @@ from typing import Any, Literal
 from stable_baselines3 import DDPG, DQN, PPO, SAC, TD3
 from stable_baselines3.common.base_class import BaseAlgorithm
 
+from onboard.contract import Scenario
 from training.algos.dqn_family import D3QN, PERDQN
 from training.algos.hparams import recipe_hparams, thesis_hparams
 from training.algos.recipe import DirectionPolicy, DirectionSACPolicy, DirectionTD3Policy
@@ -122,6 +123,14 @@ class AlgoSpec:
             raise ValueError(f"hparams: must be one of {', '.join(HPARAM_CHOICES)}, got "
                              f"{choice!r}")
         return self.recipe if self.recipe is not None and dims == "3d" else own
+
+    def run_defaults(self, sc: Scenario, choice: str = "default") -> dict[str, Any]:
+        """What ``kfrl-train`` fills in when not given, under the ``choice`` set: copies, budget
+        in steps (0: the thesis' 1000 episodes) and the kf observation's tracker."""
+        hset = self.hparam_set(sc.dims, choice)
+        swinging = sc.dims == "3d" and sc.gates == "dynamic"
+        return {"n_envs": hset.n_envs, "steps": hset.steps,
+                "tracker_kind": hset.tracker_kind if swinging else "cv"}
 
 
 def _thesis(name: str) -> HparamsFn:
