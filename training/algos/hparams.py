@@ -271,8 +271,12 @@ def _value_based(algo: str, total_timesteps: int) -> dict[str, Any]:
 
 #: The algorithms with a from-scratch recipe (3D only: where it was measured).
 RECIPE_ALGOS: tuple[str, ...] = ("ppo", "sac", "td3", "ddpg")
-#: The recipe's shaping (``ProgressShaping``): rewards x 0.1, progress x (1 + 3) on live steps.
+#: The recipe's shaping (``ProgressShaping``): progress x (1 + 3) on live steps, rewards x 0.1
+#: for PPO (vecppo's: the value loss shares PPO's gradient). The off-policy algorithms keep the
+#: env's scale: SAC's entropy bonus is paid on every step an episode lives, and at x 0.1 it
+#: outweighed the +-3 terminals, so SAC learnt to loiter in front of a gate until the time limit.
 RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
+RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0}
 
 
 def _recipe_ppo() -> dict[str, Any]:
@@ -295,7 +299,7 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
         "learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256,
         "learning_starts": 10_000, "tau": 0.005, "gamma": 0.99,
         # per step of all copies: 2 updates per 32 env steps (the registry's 32 copies)
-        "train_freq": 1, "gradient_steps": 2, **RECIPE_SHAPING,
+        "train_freq": 1, "gradient_steps": 2, **RECIPE_SHAPING_OFF_POLICY,
         "policy_kwargs": {"net_arch": [64, 64], "features_extractor_class": DirectionFeatures},
     }
     if algo == "sac":
@@ -309,8 +313,8 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
 
 def recipe_hparams(algo: str, dims: str, *, total_timesteps: int = DEFAULT_TOTAL_TIMESTEPS,
                    n_envs: int = 1) -> dict[str, Any]:
-    """The from-scratch recipe's kwargs for ``algo`` (``RECIPE_ALGOS``) in 3D, plus
-    ``RECIPE_SHAPING``; a fresh dict every call. The budget and copies do not change it."""
+    """The from-scratch recipe's kwargs for ``algo`` (``RECIPE_ALGOS``) in 3D, plus its
+    ``ProgressShaping`` weights; a fresh dict every call. The budget and copies do not change it."""
     algo, dims = algo.lower(), dims.lower()
     if algo not in RECIPE_ALGOS:
         raise ValueError(f"algo: the recipe covers {RECIPE_ALGOS}, got {algo!r}")
