@@ -53,19 +53,22 @@ def test_shaping_weights_progress_on_live_steps_and_keeps_the_terminals() -> Non
     base = GatesVecEnv(num_envs=8, dims="3d", gates="dynamic", start="random",
                        max_episode_steps=100)
     base.seed(5)
-    raw, shaped, ended, truncated = _stepped(ProgressShaping(base, 0.1, 3.0), 400)
+    raw, shaped, ended, truncated = _stepped(ProgressShaping(base, 0.1, 3.0, 0.5), 400)
     assert ended.any() and truncated.any(), "the run must see both kinds of episode end"
     assert set(np.abs(raw[ended]).round(6)) <= {30.0}  # only the +-30 steps end an episode
     np.testing.assert_allclose(shaped[ended], 0.1 * raw[ended], rtol=1e-6)
     live = ~ended
-    np.testing.assert_allclose(shaped[live], 0.1 * 4.0 * raw[live], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(shaped[live], 0.1 * (4.0 * raw[live] - 0.5), rtol=1e-5,
+                               atol=1e-7)
+    np.testing.assert_allclose(shaped[truncated], 0.1 * (4.0 * raw[truncated] - 0.5), rtol=1e-5,
+                               atol=1e-7)  # a time limit is not a terminal: shaped as live
     assert np.abs(raw[live]).max() > 1e-3  # progress rewards are not all zero
 
 
 def test_shaping_refuses_bad_weights_and_split_takes_its_keys() -> None:
     base = GatesVecEnv(num_envs=1, dims="3d")
     for bad in ({"reward_scale": 0.0}, {"progress_weight": -1.0},
-                {"reward_scale": float("nan")}):
+                {"reward_scale": float("nan")}, {"step_cost": -0.1}):
         with pytest.raises(ValueError, match=next(iter(bad))):
             ProgressShaping(base, **bad)
     hp, shaping = split_shaping({"reward_scale": 0.1, "progress_weight": 3, "gamma": 0.99})

@@ -274,9 +274,12 @@ RECIPE_ALGOS: tuple[str, ...] = ("ppo", "sac", "td3", "ddpg")
 #: The recipe's shaping (``ProgressShaping``): progress x (1 + 3) on live steps, rewards x 0.1
 #: for PPO (vecppo's: the value loss shares PPO's gradient). The off-policy algorithms keep the
 #: env's scale: SAC's entropy bonus is paid on every step an episode lives, and at x 0.1 it
-#: outweighed the +-3 terminals, so SAC learnt to loiter in front of a gate until the time limit.
+#: outweighed the +-3 terminals.
 RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
-RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0}
+#: They also pay 0.2 per live step: with the potential alone, hovering in front of a gate is
+#: worth 0 and a failed approach -30, and SAC hovered to the time limit (docs/training.md).
+RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0,
+                                               "step_cost": 0.2}
 
 
 def _recipe_ppo() -> dict[str, Any]:

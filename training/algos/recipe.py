@@ -16,10 +16,11 @@ fixes, carried from the fast trainer (``training.algos.vecppo``) to SB3's own al
   deterministic actor's tanh. The projection sits inside the actor's ``mu``, so the export
   heads (``training.export_graph``) see it unchanged.
 * ``ProgressShaping``, a VecEnv wrapper: potential-based shaping (phi = -``progress_weight`` x
-  the distance left along the gates; the env's own progress reward is ``d_prev - d``) on
-  non-terminal steps only, the +-30 terminal steps unchanged, then every reward times
-  ``reward_scale``. The unshaped reward stays in ``info[RAW_REWARD_KEY]``, which
-  ``ScoreLogger`` writes to episodes.csv, so scores and success rates stay the thesis' numbers.
+  the distance left along the gates; the env's own progress reward is ``d_prev - d``) and a
+  constant ``step_cost`` (off-policy only: against hovering) on non-terminal steps only, the
+  +-30 terminal steps unchanged, then every reward times ``reward_scale``. The unshaped reward
+  stays in ``info[RAW_REWARD_KEY]``, which ``ScoreLogger`` writes to episodes.csv, so scores
+  and success rates stay the thesis' numbers.
   Held-out evaluation builds its own, unwrapped envs: the task is unchanged.
 """
 
@@ -55,27 +56,32 @@ __all__ = [
 #: the info key holding the env's own (unshaped, unscaled) reward of the step
 RAW_REWARD_KEY = "kfrl_raw_reward"
 #: hparams that configure ``ProgressShaping`` instead of the algorithm's constructor
-SHAPING_KEYS = ("reward_scale", "progress_weight")
+SHAPING_KEYS = ("reward_scale", "progress_weight", "step_cost")
 #: radius of the pre-squash mean: tanh(1) = 0.76, off the saturated tails
 MEAN_RADIUS = 1.0
 
 
 class ProgressShaping(VecEnvWrapper):
-    """``reward_scale`` x (r + ``progress_weight`` x r) on steps that did not end the episode in a
-    collision or a success (time-limit truncations count as not ended), ``reward_scale`` x r on
-    those that did. The env's non-terminal r is the progress ``d_prev - d`` along the gates in
-    order, so the bonus is potential-based (gamma taken as 1, as vecppo)."""
+    """``reward_scale`` x (r + ``progress_weight`` x r - ``step_cost``) on steps that did not end
+    the episode in a collision or a success (time-limit truncations count as not ended),
+    ``reward_scale`` x r on those that did. The env's non-terminal r is the progress
+    ``d_prev - d`` along the gates in order, so the bonus is potential-based (gamma taken as 1,
+    as vecppo). ``step_cost`` is not: it makes hovering in front of a gate until the time limit
+    (worth 0 under the potential) cost ``step_cost / (1 - gamma)``."""
 
-    def __init__(self, venv: VecEnv, reward_scale: float = 1.0,
-                 progress_weight: float = 0.0) -> None:
+    def __init__(self, venv: VecEnv, reward_scale: float = 1.0, progress_weight: float = 0.0,
+                 step_cost: float = 0.0) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
         if not (np.isfinite(progress_weight) and progress_weight >= 0.0):
             raise ValueError(f"progress_weight: must be a finite number >= 0, got "
                              f"{progress_weight}")
+        if not (np.isfinite(step_cost) and step_cost >= 0.0):
+            raise ValueError(f"step_cost: must be a finite number >= 0, got {step_cost}")
         super().__init__(venv)
         self.reward_scale = float(reward_scale)
         self.progress_weight = float(progress_weight)
+        self.step_cost = float(step_cost)
 
     def reset(self) -> Any:
         return self.venv.reset()
@@ -85,7 +91,7 @@ class ProgressShaping(VecEnvWrapper):
         raw = np.asarray(rewards, dtype=np.float64)
         ended = np.array([bool(d) and not info.get("TimeLimit.truncated", False)
                           for d, info in zip(dones, infos, strict=True)])
-        shaped = raw + np.where(ended, 0.0, self.progress_weight * raw)
+        shaped = raw + np.where(ended, 0.0, self.progress_weight * raw - self.step_cost)
         for info, r in zip(infos, raw, strict=True):
             info[RAW_REWARD_KEY] = float(r)
         return obs, (self.reward_scale * shaped).astype(np.float32), dones, infos
