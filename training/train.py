@@ -19,7 +19,6 @@ statistics, the final config.json and the ``done`` marker).
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import math
@@ -34,6 +33,8 @@ import numpy as np
 
 from onboard import contract
 from onboard.contract import ContractError, Scenario
+from training.algos.fitting import fit_to_budget, json_safe, materialise
+from training.algos.recipe import ScoreLogger, shaped
 from training.algos.registry import ALGOS, CONTINUOUS_ALGOS, DISCRETE_ALGOS, spec
 from training.envs import ENV_IDS, GatesVecEnv, env_kwargs
 from training.episodes import EpisodeLogger
@@ -73,15 +74,20 @@ class TrainConfig:
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
     n_envs: int = 0
-    """number of vectorised environment copies (0: the algorithm's default, 1; vecppo 512)"""
+    """vectorised environment copies (0: the hparams set's: 3D recipe 32, PPO 128, vecppo 512;
+    thesis 1)"""
+    hparams: str = "default"
+    """hyperparameter set: default (the from-scratch recipe for ppo/sac/td3/ddpg in 3D, the
+    registry's own otherwise) or thesis (the thesis' listings, 1 copy, 1000 episodes)"""
     observation: str = "kf"
     """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
     dynamics: str = "px4"
     """vehicle model: px4 (PX4-like velocity response) or kinematic (the thesis)"""
     randomise: bool = True
     """domain-randomise the vehicle response per episode (px4 dynamics only)"""
-    tracker_kind: str = "cv"
-    """tracker behind the kf observation: cv or pendulum_ekf (3D dynamic gates only)"""
+    tracker_kind: str = ""
+    """kf observation's tracker: cv or pendulum_ekf (3D dynamic gates only); empty: the hparams
+    set's (pendulum_ekf for the 3D recipe on dynamic gates, else cv)"""
     omega_range_rad_s: tuple[float, ...] = ()
     """train on gate swings drawn from this ω range LO HI (rad/s) instead of the course's
     (e.g. 0.45 2.2); held-out evaluation stays on the course's range"""
@@ -127,8 +133,7 @@ class TrainConfig:
             raise TrainError(f"algo: must be one of {', '.join(ALGOS)}, got {self.algo!r}")
         if self.steps < 0 or self.episodes < 0:
             raise TrainError(f"steps/episodes: must be >= 0, got {self.steps}/{self.episodes}")
-        if self.n_envs == 0:  # frozen: the algorithm's default is set once, here
-            object.__setattr__(self, "n_envs", spec(self.algo).n_envs)
+        self._apply_hparam_set()
         if not 1 <= self.n_envs <= 1024:
             raise TrainError(f"n_envs: must be in [1, 1024], got {self.n_envs}")
         if self.observation not in OBSERVATIONS:
@@ -160,6 +165,16 @@ class TrainConfig:
             kinds = " or ".join(spec(self.algo).actions)
             need = "discrete actions (2D)" if kinds == "discrete" else f"{kinds} actions"
             raise TrainError(f"algo: {self.algo} needs {need}, scenario is {sc.name}")
+
+    def _apply_hparam_set(self) -> None:
+        """The hparams set's copies, budget and tracker where not given (frozen: set once)."""
+        try:
+            defaults = spec(self.algo).run_defaults(self.resolved_scenario(), self.hparams)
+        except ValueError as e:
+            raise TrainError(str(e)) from None
+        for name, value in defaults.items():
+            if not getattr(self, name) and not (name == "steps" and self.episodes):
+                object.__setattr__(self, name, value)
 
     def _check_fine_tuning(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -227,20 +242,20 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- pieces
 
 
-def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int
-                    ) -> tuple[dict[str, Any], str]:
-    """(the registry's constructor kwargs, where they came from). The thesis' kwargs hold live
-    objects (schedules, action noise, torch classes): they go to the constructor as they are, and
-    to config.json through :func:`_json_safe`."""
-    algo_spec = spec(algo)
-    return dict(algo_spec.hparams(dims, total_timesteps, n_envs)), algo_spec.hparams_source
+def resolve_hparams(algo: str, dims: str, total_timesteps: int, n_envs: int,
+                    choice: str = "default") -> tuple[dict[str, Any], str]:
+    """(the registry's constructor kwargs for the ``choice`` set, where they came from). They
+    hold live objects (schedules, action noise, torch classes): they go to the constructor as
+    they are, and to config.json through :func:`training.algos.fitting.json_safe`."""
+    hset = spec(algo).hparam_set(dims, choice)
+    return dict(hset.fn(dims, total_timesteps, n_envs)), hset.source
 
 
 def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
     """The constructor kwargs of a run: the registry's, then --net-arch, then --hparam
     overrides (``policy_kwargs`` merged key by key), then fitted to the budget."""
     sc = cfg.resolved_scenario()
-    hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs)
+    hp, source = resolve_hparams(cfg.algo, sc.dims, cfg.budget_steps(), cfg.n_envs, cfg.hparams)
     overrides = parse_overrides(cfg.hparam)
     pk = dict(hp.get("policy_kwargs") or {})
     if cfg.net_arch:
@@ -249,29 +264,7 @@ def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
     if pk:
         hp["policy_kwargs"] = pk
     hp.update(overrides)
-    return _materialise(fit_to_budget(cfg.algo, hp, cfg.n_envs, cfg.budget_steps())), source
-
-
-def fit_to_budget(algo: str, hp: dict[str, Any], n_envs: int, budget_steps: int) -> dict[str, Any]:
-    """Shrink what would overrun a tiny budget (a PPO rollout larger than the whole run, a replay
-    buffer larger than every transition the run will ever see)."""
-    hp = dict(hp)
-    if spec(algo).on_policy:
-        n_steps = int(hp.get("n_steps", 2048))
-        cap = max(8, budget_steps // n_envs)
-        if n_steps > cap:
-            log.info("%s n_steps %d -> %d (budget %d steps over %d envs)", algo, n_steps, cap,
-                     budget_steps, n_envs)
-            hp["n_steps"] = cap
-        rollout = int(hp.get("n_steps", 2048)) * n_envs
-        if int(hp.get("batch_size", 64)) > rollout:
-            hp["batch_size"] = rollout
-    else:
-        buf = int(hp.get("buffer_size", 1_000_000))
-        hp["buffer_size"] = max(1000, min(buf, budget_steps + n_envs))
-        if int(hp.get("learning_starts", 100)) >= budget_steps:
-            hp["learning_starts"] = max(0, budget_steps // 4)
-    return hp
+    return materialise(fit_to_budget(cfg.algo, hp, cfg.n_envs, cfg.budget_steps())), source
 
 
 def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool,
@@ -296,31 +289,6 @@ def make_vec_env(sc: Scenario, options: dict[str, Any], n_envs: int, seed: int) 
     venv = GatesVecEnv(num_envs=n_envs, dims=sc.dims, **options)
     venv.seed(seed)
     return venv
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, float | int | str | bool) or obj is None:
-        return obj
-    if isinstance(obj, type):
-        return f"{obj.__module__}.{obj.__qualname__}"
-    return repr(obj)
-
-
-def _materialise(hp: dict[str, Any]) -> dict[str, Any]:
-    """JSON-level hparams -> SB3 objects (activation names to torch classes)."""
-    hp = copy.deepcopy(hp)
-    pk = hp.get("policy_kwargs")
-    if isinstance(pk, dict) and isinstance(pk.get("activation_fn"), str):
-        from torch import nn
-
-        name = pk["activation_fn"].rsplit(".", 1)[-1]
-        pk["activation_fn"] = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU}.get(
-            name.lower(), getattr(nn, name, nn.ReLU))
-    return hp
 
 
 # --------------------------------------------------------------------------- driver
@@ -360,10 +328,11 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "budget": {"steps": cfg.steps, "episodes": cfg.episodes_budget(),
                    "max_steps": cfg.budget_steps()},
         "normalize": cfg.normalize,
-        "hparams": _json_safe(hp),
+        "hparams": json_safe(hp),
         "hparams_source": source,
+        "policy": json_safe(spec(cfg.algo).hparam_set(sc.dims, cfg.hparams).policy),
         "contract": contract.CONSTANTS.as_dict(),
-        "train_args": _json_safe(asdict(cfg)),
+        "train_args": json_safe(asdict(cfg)),
         "git": git_state(),  # the checkout trained from (kfrl-export copies it to the manifest)
         "versions": {"python": platform.python_version(), "torch": torch.__version__,
                      "stable_baselines3": stable_baselines3.__version__,
@@ -403,11 +372,14 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
     _write_config(run_dir, conf)
     sc = Scenario.from_name(conf["scenario"])
     venv = make_vec_env(sc, conf["env_kwargs"], cfg.n_envs, seed)
+    algo_spec = spec(cfg.algo)
+    hset = algo_spec.hparam_set(sc.dims, cfg.hparams)
+    if hset.shaping:  # the recipe's reward_scale / progress_weight: a wrapper, not kwargs
+        venv, hp = shaped(venv, hp)
     if cfg.normalize:
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
-    algo_spec = spec(cfg.algo)
     model = algo_spec.cls(
-        algo_spec.policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
+        hset.policy, venv, seed=seed, device="cpu", verbose=cfg.verbose,
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )
@@ -440,7 +412,7 @@ def fit(run: Run, extra_callbacks: Sequence[Any] = ()) -> tuple[EpisodeLogger, f
     from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
 
     cfg = run.cfg
-    episodes = EpisodeLogger(run.run_dir / "episodes.csv", run.seed,
+    episodes = ScoreLogger(run.run_dir / "episodes.csv", run.seed,
                              max_episodes=0 if cfg.steps else cfg.episodes_budget())
     callbacks: list[Any] = [episodes, *extra_callbacks]
     if cfg.checkpoint_every:

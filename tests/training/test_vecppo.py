@@ -132,3 +132,28 @@ def test_lean_rollout_sample_matches_sb3_distribution():
     z = (actions - mean) / std
     assert abs(float(z.mean())) < 0.05 and abs(float(z.std()) - 1.0) < 0.05
     assert model.policy.optimizer.defaults["fused"] is True
+
+
+def test_anneal_lr_runs_the_rate_linearly_to_zero_over_the_budget():
+    """``anneal_lr`` (a default): the optimiser's rate starts at ``learning_rate`` and falls
+    linearly with the budget's progress; without it the rate stays."""
+    from training.algos.vecppo import DirectionPolicy, VecPPO
+    from training.envs import GatesVecEnv
+
+    env = GatesVecEnv(num_envs=4)
+    model = VecPPO(DirectionPolicy, env, n_steps=8, batch_size=32, seed=0, device="cpu",
+                   learning_rate=1e-3, anneal_lr=True)
+    assert [model.lr_schedule(p) for p in (1.0, 0.5, 0.0)] == pytest.approx([1e-3, 5e-4, 0.0])
+    seen, update = [], model._update
+
+    def recording_update(buf):
+        stats = update(buf)  # sets the rate for this update first
+        seen.append(model.policy.optimizer.param_groups[0]["lr"])
+        return stats
+
+    model._update = recording_update
+    model.learn(total_timesteps=96)  # three rollouts of 32: progress remaining 2/3, 1/3, 0
+    assert seen == pytest.approx([2e-3 / 3, 1e-3 / 3, 0.0])
+    plain = VecPPO(DirectionPolicy, env, n_steps=8, batch_size=32, seed=0, device="cpu",
+                   learning_rate=1e-3)
+    assert plain.lr_schedule(0.0) == pytest.approx(1e-3)

@@ -70,6 +70,9 @@ DEFAULT_HPARAMS: dict[str, Any] = {
     "batch_size": 2048,
     "n_epochs": 4,  # with the batch: a third of the update's cost of 10 epochs of 512
     "learning_rate": 6e-4,  # 1e-3 at 512-sample batches unlearned RSP_DG seed 0 after 1 M steps
+    # ... and a constant 6e-4 drifted: RSP_DG 1.5 M steps 0.961 / 0.980 / 0.990 held-out (seeds
+    # 0-2); linear to zero over 3 M (the registry's budget): 0.994 / 1.000 / 0.986
+    "anneal_lr": True,
     "gamma": 0.99,
     "gae_lambda": 0.95,
     "clip_range": 0.2,
