@@ -45,15 +45,7 @@ def test_default_course_is_the_thesis_two_gates() -> None:
 
 
 def _mutate(path: list, value: object) -> dict:
-    doc = copy.deepcopy(_default_doc())
-    node = doc
-    for key in path[:-1]:
-        node = node[key]
-    if value is KeyError:
-        del node[path[-1]]
-    else:
-        node[path[-1]] = value
-    return doc
+    return _mutated(_default_doc(), path, value)
 
 
 @pytest.mark.parametrize(
@@ -117,6 +109,7 @@ def _bundled_doc(name: str) -> dict:
 
 
 def _mutated(doc: dict, path: list, value: object) -> dict:
+    """A copy of ``doc`` with ``path`` set to ``value`` (``KeyError``: the key removed)."""
     doc = copy.deepcopy(doc)
     node = doc
     for key in path[:-1]:
