@@ -77,7 +77,10 @@ BREAKS: tuple[Break, ...] = (
           (("onboard/daemon.py", "await _bounded(self.wait_for_track(), t.track_wait_s,",
             "await _bounded(self.wait_for_track(), t.track_wait_s / 4,"),)),
     Break("F11", "deadline misses and late ticks not counted (their streaks, and so the Holds, kept)",
-          R + "test_f11_cpu_overload.py::test_F11_cpu_overload",
+          # The sustained-misses flight: every tick is late there, so the count is never vacuous
+          # (in test_F11_cpu_overload a quiet host may produce no long interval at all).
+          R + "test_f11_cpu_overload.py::test_F11_sustained_misses_hold"
+              "[None-hold:deadline_misses-max_deadline_misses]",
           (("onboard/schedule.py", "        c.deadline_misses += 1\n", ""),
            ("onboard/schedule.py", "            c.late_ticks += 1\n", ""))),
     Break("F12", "the CLI drops `--force` (`force=False` into the daemon)",
