@@ -15,7 +15,6 @@ Every tick writes one line to the flight log (``flightlog.tick_record``).
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import time
 from collections.abc import Callable
@@ -95,9 +94,7 @@ class ControlLoop:
     def hand_over(self) -> None:
         """Operator takeover (F15): the mode is theirs, and our last word to MAVSDK, which
         re-sends it, is a zero velocity, so a switch back to Offboard holds position."""
-        if self.vehicle is not None:
-            with contextlib.suppress(VehicleError):
-                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+        self._send_zero("takeover")
         log.warning("operator takeover (mode %s): stopped commanding, not touching the mode",
                     self.telemetry.mode)
         self._say("operator takeover: stopped commanding")
@@ -141,12 +138,19 @@ class ControlLoop:
         """The tick raised mid-flight (F3, "or raises"): zero velocity at once (else MAVSDK's
         re-send keeps the last command flowing), then the plan's finish holds."""
         log.error("control tick raised %r: zero velocity, then Hold", e, exc_info=e)
-        if self.commanding and self.vehicle is not None:
-            try:
-                self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
-            except VehicleError as e2:
-                log.error("zero setpoint not sent: %s", e2)
+        if self.commanding:
+            self._send_zero("control error")
         self.end(Outcome.CONTROL_ERROR)
+
+    def _send_zero(self, why: str) -> None:
+        """One zero velocity to MAVSDK, which re-sends our last setpoint at 20 Hz until told
+        otherwise; a failure is logged, never raised (the caller is already ending the flight)."""
+        if self.vehicle is None:
+            return
+        try:
+            self.vehicle.set_velocity_ned_now((0.0, 0.0, 0.0))
+        except VehicleError as e:
+            log.error("%s: zero setpoint not sent: %s", why, e)
 
     def tick(self, now: float) -> None:
         latest = self.telemetry.poses.latest()
