@@ -85,7 +85,6 @@ def test_F13_offboard_rejected(tmp_path: Path, model_paths, caplog) -> None:
         while attempts_failed() < 1 and time.monotonic() < t_end:
             time.sleep(0.005)
         ctl.set_mode("POSCTL")  # out of Hold while the daemon retries
-        marks["between"] = ctl.status()["time_s"]
         while attempts_failed() < retries and time.monotonic() < t_end:
             time.sleep(0.005)
         ctl.nack(MAV_CMD_DO_SET_MODE, False)  # the daemon waits 0.2 s before it gives up
@@ -97,9 +96,13 @@ def test_F13_offboard_rejected(tmp_path: Path, model_paths, caplog) -> None:
     assert f.daemon.cfg.plan.offboard_retries == retries
     assert f"after {retries} attempts" in f.daemon.exit_reason
     assert caplog.text.count("offboard start attempt") == retries  # bounded
-    # The mode between (take-off, or the Hold it ended in, left behind), then Hold by our
-    # command after the last refusal: the clean exit is the daemon's.
-    assert [m["to"] for m in f.modes_after(f.marks["between"] - 0.05)] == ["POSCTL", "HOLD"]
+    # From the operator's switch on: the mode between, then Hold by our command after the last
+    # refusal, and nothing else: the clean exit is the daemon's. (Counted from the operator's
+    # change itself, not from a time window: the take-off's own Hold may land just before it.)
+    changes = f.truth["mode_changes"]
+    between = [i for i, m in enumerate(changes) if m["reason"] == "operator"]
+    assert len(between) == 1 and changes[between[0]]["to"] == "POSCTL"
+    assert [m["to"] for m in changes[between[0]:]] == ["POSCTL", "HOLD"]
     final_hold = f.modes_after(f.marks["last_refusal"])
     assert final_hold and final_hold[-1]["to"] == "HOLD" and final_hold[-1]["reason"] == "command"
     assert f.truth["final"]["mode"] == "HOLD" and f.truth["final"]["armed"]
