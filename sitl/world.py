@@ -3,12 +3,15 @@
 Torch-free and batched: every array has a leading dimension N (N = 1 for the mock), so the
 vectorised training env and the mocked PX4 run exactly the same code.
 
-Gates. A dynamic gate is an inverted pendulum swinging in the y-z plane about its pivot::
+Gates. A dynamic gate is an inverted pendulum swinging in its own plane about its pivot::
 
-    c(t) = pivot + L (0, sin θ, -cos θ),    θ(t) = Θ sin(ω t + φ)
+    c(t) = pivot + R(heading, tilt) (0, L sin θ, -L cos θ),    θ(t) = Θ sin(ω t + φ)
 
-with L, Θ, φ, ω drawn per episode from the course's ranges. A static gate has Θ = 0 and the middle
-of the rod-length range. The 2D world keeps the y part only (z of the drone is never changed there).
+with L, Θ, φ, ω drawn per episode from the course's ranges (``onboard/gateframe.py``). For a
+gate facing north (schema v1, heading = tilt = 0) this is ``pivot + L (0, sin θ, -cos θ)``, the
+y-z plane, computed by that formula directly so v1 worlds stay bit for bit what they were. A
+static gate has Θ = 0 and the middle of the rod-length range (a v2 ``centre_m`` gate: rod 0). The
+2D world keeps the y part only (z of the drone is never changed there).
 
 Vehicle. ``dynamics="kinematic"`` is the thesis' model: the velocity equals the command.
 ``dynamics="px4"`` reproduces the real PX4 SIH velocity step response measured in offboard
@@ -26,6 +29,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from onboard import gateframe
 from onboard.course import Course
 
 GRAVITY_M_S2 = 9.80665
@@ -37,17 +41,34 @@ GRAVITY_M_S2 = 9.80665
 
 @dataclass
 class GateMotions:
-    """Swing parameters of G gates in N worlds, arrays of shape (N, G) ((N, G, 3) for pivots)."""
+    """Swing parameters of G gates in N worlds, arrays of shape (N, G) ((N, G, 3) for pivots).
+
+    ``heading_rad`` and ``tilt_rad`` (default zero: v1's gates facing north) orient each gate's
+    plane; ``oriented`` is false while they are all zero, and the v1 formulas are used then."""
 
     pivot_m: np.ndarray
     rod_length_m: np.ndarray
     amplitude_rad: np.ndarray
     omega_rad_s: np.ndarray
     phase_rad: np.ndarray
+    heading_rad: np.ndarray | None = None
+    tilt_rad: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        shape = self.rod_length_m.shape
+        if self.heading_rad is None:
+            self.heading_rad = np.zeros(shape)
+        if self.tilt_rad is None:
+            self.tilt_rad = np.zeros(shape)
 
     @property
     def n(self) -> int:
         return int(self.rod_length_m.shape[0])
+
+    @property
+    def oriented(self) -> bool:
+        """Any gate not facing north upright (checked per call: ``assign`` may change it)."""
+        return bool(np.any(self.heading_rad) or np.any(self.tilt_rad))
 
     def angle_rad(self, t_s: np.ndarray | float) -> np.ndarray:
         t = np.asarray(t_s, dtype=np.float64).reshape(-1, 1)
@@ -56,6 +77,9 @@ class GateMotions:
     def centres_m(self, t_s: np.ndarray | float) -> np.ndarray:
         """Gate centres (N, G, 3) at times ``t_s`` (scalar or (N,))."""
         th = self.angle_rad(t_s)
+        if self.oriented:
+            return gateframe.swing_centre_m(self.pivot_m, self.heading_rad, self.tilt_rad,
+                                            self.rod_length_m, th)
         out = self.pivot_m.copy()
         out[..., 1] += self.rod_length_m * np.sin(th)
         out[..., 2] -= self.rod_length_m * np.cos(th)
@@ -64,6 +88,10 @@ class GateMotions:
     def velocities_m_s(self, t_s: np.ndarray | float) -> np.ndarray:
         """Gate centre velocities (N, G, 3)."""
         t = np.asarray(t_s, dtype=np.float64).reshape(-1, 1)
+        if self.oriented:
+            return gateframe.swing_velocity_m_s(self.heading_rad, self.tilt_rad,
+                                                self.rod_length_m, self.amplitude_rad,
+                                                self.omega_rad_s, self.phase_rad, t)
         phase = self.omega_rad_s * t + self.phase_rad
         th = self.amplitude_rad * np.sin(phase)
         th_dot = self.amplitude_rad * self.omega_rad_s * np.cos(phase)
@@ -71,6 +99,11 @@ class GateMotions:
         out[..., 1] = self.rod_length_m * np.cos(th) * th_dot
         out[..., 2] = self.rod_length_m * np.sin(th) * th_dot
         return out
+
+    def rotations(self, t_s: np.ndarray | float) -> np.ndarray:
+        """Gate-to-world rotations (N, G, 3, 3) at times ``t_s``, the swing included: what the
+        markers turn with (``gateframe.rotation``; heading = tilt = 0 gives v1's Rx(θ))."""
+        return gateframe.rotation(self.heading_rad, self.tilt_rad, self.angle_rad(t_s))
 
     def select(self, idx: np.ndarray) -> GateMotions:
         return GateMotions(*(getattr(self, f)[idx] for f in _GATE_FIELDS))
@@ -81,7 +114,8 @@ class GateMotions:
             getattr(self, f)[mask] = getattr(other, f)
 
 
-_GATE_FIELDS = ("pivot_m", "rod_length_m", "amplitude_rad", "omega_rad_s", "phase_rad")
+_GATE_FIELDS = ("pivot_m", "rod_length_m", "amplitude_rad", "omega_rad_s", "phase_rad",
+                "heading_rad", "tilt_rad")
 
 
 def sample_gates(
@@ -111,7 +145,9 @@ def sample_gates(
         amp = np.zeros((n, g))
         omega = np.zeros((n, g))
         phase = np.zeros((n, g))
-    return GateMotions(pivot, rod, amp, omega, phase)
+    heading = np.broadcast_to(np.array([gt.heading_rad for gt in course.gates]), (n, g)).copy()
+    tilt = np.broadcast_to(np.array([gt.tilt_rad for gt in course.gates]), (n, g)).copy()
+    return GateMotions(pivot, rod, amp, omega, phase, heading, tilt)
 
 
 def sample_starts(

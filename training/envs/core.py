@@ -463,6 +463,8 @@ def _one_gate_per_row(gm: GateMotions) -> GateMotions:
         gm.amplitude_rad.reshape(m, 1),
         gm.omega_rad_s.reshape(m, 1),
         gm.phase_rad.reshape(m, 1),
+        gm.heading_rad.reshape(m, 1),
+        gm.tilt_rad.reshape(m, 1),
     )
 
 
