@@ -9,16 +9,17 @@ camera sits at ``course.camera.mount_xyz_m`` in the body frame (FRD), rotated by
 right, y down, z forward; with zero mount rotation optical z = body x, optical x = body y,
 optical y = body z.
 
-A gate's face lies in its local y-z plane (normal along course x), origin at the gate centre. A
-swinging gate is rotated about the course x axis by its swing angle θ, which maps the gate's "up"
-(0, 0, -1) onto the rod direction (0, sin θ, -cos θ) of ``sitl.world``. Markers face the
-approaching drone (-x) and rotate with the gate. ``size_m`` is the side of the black marker
-square (ArUco's convention); the white quiet border is drawn around it.
+Gates at any pose (course schema v2, ``onboard.gateframe``). A gate's face lies in its own y-z
+plane, origin at the gate centre, x along its normal; the gate-to-course rotation is
+``Rz(heading) Ry(tilt) Rx(θ)`` with the swing θ (``GateMotions.rotations``; heading = tilt = 0
+is v1's ``Rx(θ)``, which maps the gate's "up" (0, 0, -1) onto the rod direction (0, sin θ, -cos θ)
+of ``sitl.world``). Markers are on the front face only: they face the approaching drone (gate
+-x), turn with the gate, and are not drawn (nor detected, on the pixel-free path, when the
+rotations are given) from behind the gate's plane, where a real detector would see no marker.
+``size_m`` is the side of the black marker square (ArUco's convention); the white quiet border
+is drawn around it.
 
-Datagrams (docs/datagrams.md is the reference; ``onboard.wire`` parses them, a test checks both
-agree): little-endian, a 24-byte header ``<4sBBHIdI`` = magic, version, flags, reserved, frame
-id, capture time (host monotonic s), payload length. Frames carry one JPEG; detections carry a
-count and per gate its index and centre in the camera optical frame (float32 m) and a 1-sigma.
+Datagrams: ``sitl.datagrams`` (layout and encoders), re-exported here where they used to live.
 
 ``sitl`` may not import ``onboard.detection`` or ``onboard.wire``: the small frame algebra here
 is duplicated on purpose, and the tests compare it with the onboard helpers.
@@ -28,27 +29,30 @@ from __future__ import annotations
 
 import logging
 import math
-import struct
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from onboard import gateframe
 from onboard.course import Course
+from sitl.datagrams import (  # noqa: F401  (the datagram side, re-exported: its old home)
+    DET_COUNT,
+    DET_FLAG_SIGMA,
+    DET_ITEM,
+    DETECTION_MAGIC,
+    FRAME_MAGIC,
+    HEADER,
+    MAX_DETECTIONS,
+    MAX_JPEG_BYTES,
+    WIRE_VERSION,
+    CameraError,
+    encode_detection_datagram,
+    encode_frame_datagram,
+    encode_jpeg,
+)
 
 log = logging.getLogger(__name__)
-
-# --- datagram layout (keep in step with docs/datagrams.md and onboard/wire.py) ---------------
-FRAME_MAGIC = b"KFRF"
-DETECTION_MAGIC = b"KFRD"
-WIRE_VERSION = 1
-HEADER = struct.Struct("<4sBBHIdI")  # magic, version, flags, reserved, frame id, time, length
-DET_COUNT = struct.Struct("<HH")  # count, reserved
-DET_ITEM = struct.Struct("<BBHffff")  # gate, flags, reserved, x, y, z, sigma
-DET_FLAG_SIGMA = 0x01  # the sigma field is meaningful
-MAX_JPEG_BYTES = 60_000  # fits one UDP datagram with the header, with room to spare
-MAX_DETECTIONS = 16
 
 # Nearest distance along the optical axis a marker corner may have: closer than this the
 # pinhole projection explodes, and a real lens would be out of focus anyway.
@@ -57,10 +61,6 @@ _NEAR_M = 0.05
 # than its image with bilinear sampling aliases, and a small marker then loses its bits.
 _MIP_PX_PER_BIT = (1, 2, 4, 8, 16, 32)
 _QUIET_BITS = 1  # white border around each marker, in marker bits
-
-
-class CameraError(ValueError):
-    """Bad camera options or render inputs; the message names the field."""
 
 
 @dataclass(frozen=True)
@@ -119,8 +119,15 @@ def rpy_matrix(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
 
 
 def gate_rotation(angle_rad: float) -> np.ndarray:
-    """Gate-to-course rotation of a gate swung by ``angle_rad`` about the course x axis."""
+    """Gate-to-course rotation of a v1 gate (facing north) swung by ``angle_rad`` about the
+    course x axis."""
     return _rot_x(angle_rad)
+
+
+def _front_facing(origin_m: np.ndarray, centre_m: np.ndarray, R_gate: np.ndarray) -> bool:
+    """Whether a camera at ``origin_m`` is in front of the gate's plane (gate x < 0), where its
+    markers face it."""
+    return float(np.dot(origin_m - centre_m, R_gate[:, 0])) < 0.0
 
 
 class GateCamera:
@@ -148,6 +155,8 @@ class GateCamera:
         self._rng = np.random.default_rng(self.options.seed)
         self._textures: dict[tuple[str, int], list[np.ndarray]] = {}
         self._gate_points = [self._gate_marker_points(i) for i in range(len(course.gates))]
+        self._heading_rad = np.array([g.heading_rad for g in course.gates])
+        self._tilt_rad = np.array([g.tilt_rad for g in course.gates])
         self._noise_bank: np.ndarray | None = None
 
     # --- geometry ------------------------------------------------------------------------------
@@ -277,11 +286,15 @@ class GateCamera:
         grey: bool = False,
         roll_rad: float = 0.0,
         pitch_rad: float = 0.0,
+        gate_rotations: np.ndarray | None = None,
     ) -> np.ndarray:
         """The camera image (H, W, 3) uint8 BGR for a vehicle at ``vehicle_pos_m`` (NED) with
-        yaw ``vehicle_yaw_rad`` (roll = pitch = 0), gates at ``gate_centres_m`` (G, 3) NED swung
-        by ``gate_angles_rad`` (G,). ``grey=True``: the (H, W) uint8 grey image the BGR one is
-        made from (the scene is grey; the BGR copy is for callers that want colour images)."""
+        yaw ``vehicle_yaw_rad`` (roll = pitch = 0 unless given), gates at ``gate_centres_m``
+        (G, 3) NED swung by ``gate_angles_rad`` (G,) in their own planes. ``gate_rotations``
+        (G, 3, 3): the gates' gate-to-course rotations, swing included
+        (``GateMotions.rotations``); None computes them from the course's headings and tilts
+        and the angles. ``grey=True``: the (H, W) uint8 grey image the BGR one is made from (the
+        scene is grey; the BGR copy is for callers that want colour images)."""
         centres = np.asarray(gate_centres_m, dtype=np.float64).reshape(-1, 3)
         angles = np.asarray(gate_angles_rad, dtype=np.float64).reshape(-1)
         if centres.shape[0] != len(self.course.gates) or angles.shape[0] != centres.shape[0]:
@@ -289,9 +302,10 @@ class GateCamera:
                 f"gate_centres_m/gate_angles_rad: need {len(self.course.gates)} gates, got "
                 f"{centres.shape[0]} centres and {angles.shape[0]} angles"
             )
+        rotations = self._rotations(angles, gate_rotations)
         if not (
             np.all(np.isfinite(centres))
-            and np.all(np.isfinite(angles))
+            and np.all(np.isfinite(rotations))
             and np.all(np.isfinite(vehicle_pos_m))
             and math.isfinite(vehicle_yaw_rad)
             and math.isfinite(roll_rad)
@@ -305,10 +319,12 @@ class GateCamera:
         order = np.argsort(-np.linalg.norm(centres - origin, axis=1))
         for gi in order:
             gate = self.course.gates[gi]
-            R_gate = gate_rotation(float(angles[gi]))
+            R_gate = rotations[gi]
+            self._draw_frame(img, int(gi), R_gate, centres[gi], R, origin)
+            if not _front_facing(origin, centres[gi], R_gate):
+                continue  # the markers' backs: nothing a detector could read
             corners = self._gate_points[gi] @ R_gate.T + centres[gi]  # (M, 4, 3) NED
             opt = (corners - origin) @ R.T
-            self._draw_frame(img, int(gi), R_gate, centres[gi], R, origin)
             for k, mid in enumerate(gate.markers.ids):
                 q = opt[k]
                 # Behind, too close or beyond range: skipped whole (no partial clipping needed
@@ -328,6 +344,18 @@ class GateCamera:
                 self._warp_marker(img, tex, px)
         img = self._degrade(img)
         return img if grey else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+
+    def _rotations(self, angles_rad: np.ndarray, given: np.ndarray | None) -> np.ndarray:
+        """(G, 3, 3) gate-to-course rotations: ``given``, or the course's poses swung by the
+        angles."""
+        if given is None:
+            return gateframe.rotation(self._heading_rad, self._tilt_rad, angles_rad)
+        rot = np.asarray(given, dtype=np.float64)
+        if rot.shape != (len(self.course.gates), 3, 3):
+            raise CameraError(
+                f"gate_rotations: need shape ({len(self.course.gates)}, 3, 3), got {rot.shape}"
+            )
+        return rot
 
     def _degrade(self, img: np.ndarray) -> np.ndarray:
         o = self.options
@@ -357,11 +385,12 @@ class GateCamera:
         gate_angles_rad: np.ndarray,
         roll_rad: float = 0.0,
         pitch_rad: float = 0.0,
+        gate_rotations: np.ndarray | None = None,
     ) -> bytes:
         """:meth:`render`, JPEG-encoded to at most ``MAX_JPEG_BYTES``."""
         # A grey scene encodes to the same picture with a third of the work.
         grey = self.render(vehicle_pos_m, vehicle_yaw_rad, gate_centres_m, gate_angles_rad, True,
-                           roll_rad, pitch_rad)
+                           roll_rad, pitch_rad, gate_rotations)
         return encode_jpeg(grey, self.options.jpeg_quality)
 
     # --- the pixel-free path --------------------------------------------------------------------
@@ -377,10 +406,13 @@ class GateCamera:
         dropout: float | None = None,
         roll_rad: float = 0.0,
         pitch_rad: float = 0.0,
+        gate_rotations: np.ndarray | None = None,
     ) -> list[tuple[int, np.ndarray]]:
         """Noisy gate centres in the camera optical frame (m) for every gate inside the field of
         view and range, each dropped with probability ``dropout``. The noise is isotropic with
-        sigma = noise_m + noise_per_m * range. ``None`` takes the course's values."""
+        sigma = noise_m + noise_per_m * range. ``None`` takes the course's values.
+        ``gate_rotations`` (G, 3, 3), when given, hides a gate seen from behind its plane (its
+        markers face the other way), as in the rendered frames."""
         c = self.course
         noise_m = c.detection_noise_m if noise_m is None else noise_m
         noise_per_m = c.detection_noise_per_m if noise_per_m is None else noise_per_m
@@ -392,9 +424,15 @@ class GateCamera:
             roll_rad,
             pitch_rad,
         )
+        centres = np.asarray(gate_centres_m, dtype=np.float64).reshape(-1, 3)
+        origin = None
+        if gate_rotations is not None:
+            _, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad, roll_rad, pitch_rad)
         out: list[tuple[int, np.ndarray]] = []
         for gi, p in enumerate(opt):
             if not self.in_view(p):
+                continue
+            if origin is not None and not _front_facing(origin, centres[gi], gate_rotations[gi]):
                 continue
             # Draw both numbers for every visible gate so the stream of random numbers does not
             # depend on which gates were dropped.
@@ -419,60 +457,3 @@ class GateCamera:
 def _marker_bits(dictionary: str) -> int:
     """Side of a marker in bits, black border included (DICT_4X4_* -> 6)."""
     return int(dictionary.split("_")[1].split("X")[0]) + 2
-
-
-# ---------------------------------------------------------------------------------------------
-# Encoding
-
-
-def encode_jpeg(image: np.ndarray, quality: int = 80, max_bytes: int = MAX_JPEG_BYTES) -> bytes:
-    """JPEG bytes no larger than ``max_bytes``, lowering the quality in steps if needed."""
-    q = int(quality)
-    while True:
-        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, q])
-        if not ok:
-            raise CameraError("jpeg: OpenCV could not encode the image")
-        if buf.size <= max_bytes:
-            return buf.tobytes()
-        if q <= 10:
-            raise CameraError(f"jpeg: {buf.size} bytes at quality {q}, limit {max_bytes}")
-        log.debug("jpeg %d bytes at quality %d, lowering", buf.size, q)
-        q = max(10, q - 15)
-
-
-def _header(magic: bytes, frame_id: int, capture_time_s: float, payload_len: int) -> bytes:
-    if not 0 <= frame_id < 2**32:
-        raise CameraError(f"frame_id: must be in [0, 2^32), got {frame_id}")
-    if not math.isfinite(capture_time_s):
-        raise CameraError(f"capture_time_s: must be finite, got {capture_time_s}")
-    return HEADER.pack(magic, WIRE_VERSION, 0, 0, frame_id, float(capture_time_s), payload_len)
-
-
-def encode_frame_datagram(frame_id: int, capture_time_s: float, jpeg_bytes: bytes) -> bytes:
-    """One camera frame: header + JPEG (at most ``MAX_JPEG_BYTES``)."""
-    if len(jpeg_bytes) > MAX_JPEG_BYTES:
-        raise CameraError(f"jpeg_bytes: {len(jpeg_bytes)} bytes, limit {MAX_JPEG_BYTES}")
-    return _header(FRAME_MAGIC, frame_id, capture_time_s, len(jpeg_bytes)) + bytes(jpeg_bytes)
-
-
-def encode_detection_datagram(
-    frame_id: int,
-    capture_time_s: float,
-    dets: Sequence[tuple[int, np.ndarray] | tuple[int, np.ndarray, float | None]],
-) -> bytes:
-    """Gate detections of one frame: ``(gate index, centre (3,) optical m)`` pairs, optionally
-    with a 1-sigma in m as a third element."""
-    if len(dets) > MAX_DETECTIONS:
-        raise CameraError(f"dets: at most {MAX_DETECTIONS} detections, got {len(dets)}")
-    parts = [DET_COUNT.pack(len(dets), 0)]
-    for det in dets:
-        gi, p = int(det[0]), np.asarray(det[1], dtype=np.float64).reshape(3)
-        sigma = det[2] if len(det) > 2 else None  # type: ignore[misc]
-        if not 0 <= gi < 256:
-            raise CameraError(f"dets: gate index {gi} outside [0, 255]")
-        flags = 0 if sigma is None else DET_FLAG_SIGMA
-        parts.append(
-            DET_ITEM.pack(gi, flags, 0, p[0], p[1], p[2], 0.0 if sigma is None else float(sigma))
-        )
-    payload = b"".join(parts)
-    return _header(DETECTION_MAGIC, frame_id, capture_time_s, len(payload)) + payload

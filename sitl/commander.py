@@ -270,15 +270,17 @@ class Commander:
         self.failsafes(t_s)
         f = self.flight
         cmd = yaw_rate = None
+        offboard = False
         if f.armed:
             cmd = self.ground.limit(self._mode_command(t_s), self.mode, self.setpoint, t_s)
-            sp = self.setpoint
-            if self.mode == "OFFBOARD" and sp is not None and math.isnan(sp.yaw_rad) \
-                    and not math.isnan(sp.yaw_rate_rad_s):
+            # PX4 feeds an offboard yaw rate forward with or without a yaw (sitl.flight_model)
+            sp = self.flown
+            offboard = self.mode == "OFFBOARD" and sp is not None
+            if offboard and not math.isnan(sp.yaw_rate_rad_s):
                 yaw_rate = sp.yaw_rate_rad_s
         else:
             self.ground.disarmed(t_s)  # the next arm spools up again
-        _lifted_off, touched_down = f.step(cmd, yaw_rate)
+        _lifted_off, touched_down = f.step(cmd, yaw_rate, offboard)
         if touched_down:
             self.truth.event(t_s, "touchdown", f"at {np.round(f.position_m, 2).tolist()}")
         self._detect_land(t_s, cmd)

@@ -3,13 +3,25 @@ limits from the parameters) for one vehicle, plus what the autopilot adds around
 
 - Ground contact at z = 0 (NED: z < 0 is up), a landed state, and free fall under gravity
   when disarmed in the air.
-- Yaw with a rate limit (MPC_YAWRAUTO_MAX), a P loop on the yaw target or an offboard yaw rate.
+- Yaw. In offboard, as PX4's attitude controller flies a trajectory setpoint's yaw (below);
+  in the other modes a P loop on the yaw target limited by MPC_YAWRAUTO_MAX (the auto flight
+  tasks' heading smoothing; their target is the yaw at the mode switch, so they never turn).
 - Attitude: roll and pitch are the tilt that produces the horizontal acceleration, low-passed.
 - Small P position loops for Hold / Takeoff / Land / RTL and for offboard position setpoints,
   and the operator's centred sticks in the manual modes (``coast_command``);
   velocity setpoints go straight into the velocity response (what PX4's offboard velocity
   control does). Acceleration-only setpoints are not modelled (zero velocity).
 - The ``drift`` fault: the reported (estimated) position walks away from the truth.
+
+Offboard yaw, as PX4 flies it (docs/sitl.md has the files). ``mavlink_receiver.cpp`` puts the
+setpoint's yaw and yaw rate into the trajectory setpoint (NaN where ignored), and offboard sends it
+straight to the position controller: no flight task, so MPC_YAWRAUTO_MAX does not apply (it limits
+the auto tasks and goto setpoints only). ``PositionControl.cpp`` replaces a NaN yaw by the current
+heading (no turn, no heading hold) and a NaN yaw rate by 0, and hands both to the attitude
+controller as ``yaw_body`` and the feed-forward ``yaw_sp_move_rate``. ``AttitudeControl.cpp``: the
+yaw error is scaled by MC_YAW_WEIGHT and the gain divided by it, so the yaw rate is
+``(MC_YAW_P / w) 2 sin(w e / 2) + feed-forward`` (= MC_YAW_P e for small e), clamped to
+MC_YAWRATE_MAX. The rate loop under it is taken as instantaneous.
 
 Nothing here reads a clock: ``step`` advances by the fixed ``dt_s``.
 """
@@ -29,7 +41,7 @@ __all__ = ["FlightModel", "ParamLookup", "Setpoint", "clamp_velocity", "wrap_pi"
 # Position-loop gains of the mock's own controllers (Hold, Takeoff, Land, RTL, position setpoints)
 KP_XY_1_S = 1.0
 KP_Z_1_S = 1.5
-KP_YAW_1_S = 2.0
+KP_YAW_1_S = 2.0  # the non-offboard modes' yaw loop (they only ever hold their heading)
 TAKEOFF_CLIMB_CMD_M_S = -0.1  # an upward command stronger than this lifts the vehicle off
 _TILT_TAU_S = 0.05  # the airframe's tilt lag
 _RTL_AT_HOME_M = 0.3
@@ -76,6 +88,7 @@ class FlightModel:
         self.yaw_rad = 0.0
         self.yaw_rate_rad_s = 0.0
         self.yaw_target_rad = 0.0
+        self.yaw_free = True  # offboard: no yaw in the setpoint, the target follows the heading
         self.roll_rad = 0.0
         self.pitch_rad = 0.0
         self._fall_vel_m_s = np.zeros(3)
@@ -127,7 +140,7 @@ class FlightModel:
 
     def offboard_command(self, sp: Setpoint | None) -> np.ndarray:
         """Position components through the P loop, velocity components added as they are;
-        a setpoint's yaw becomes the yaw target."""
+        a setpoint's yaw becomes the yaw target (none: the heading is left free, as on PX4)."""
         if sp is None:
             return np.zeros(3)
         pos_used = ~np.isnan(sp.pos_m)
@@ -137,7 +150,8 @@ class FlightModel:
             target = np.where(pos_used, sp.pos_m, self.position_m)
             cmd = np.where(pos_used, self.goto(target, xy_max_m_s=math.inf), 0.0)
         cmd = cmd + np.where(vel_used, np.nan_to_num(sp.vel_m_s), 0.0)
-        if not math.isnan(sp.yaw_rad):
+        self.yaw_free = math.isnan(sp.yaw_rad)
+        if not self.yaw_free:
             self.yaw_target_rad = sp.yaw_rad
         return cmd
 
@@ -178,10 +192,12 @@ class FlightModel:
         return cmd
 
     # --- one physics step -----------------------------------------------------------------
-    def step(self, cmd_m_s: np.ndarray | None, yaw_rate_cmd_rad_s: float | None) -> tuple[bool, bool]:
+    def step(self, cmd_m_s: np.ndarray | None, yaw_rate_cmd_rad_s: float | None,
+             offboard: bool | None = None) -> tuple[bool, bool]:
         """Advance by ``dt_s``: ``cmd_m_s`` is the armed vehicle's velocity command (NED),
-        ``yaw_rate_cmd_rad_s`` an offboard yaw rate (None: steer to the yaw target). Returns
-        (lifted off, touched down) in this step."""
+        ``yaw_rate_cmd_rad_s`` an offboard yaw-rate feed-forward (None: none). ``offboard``: yaw
+        as PX4's attitude controller flies an offboard setpoint (default: when a yaw rate is
+        given); otherwise the other modes' loop. Returns (lifted off, touched down) in this step."""
         dt = self.dt_s
         lifted_off = False
         if self.armed:
@@ -191,7 +207,9 @@ class FlightModel:
                 lifted_off = True
             if not self.landed:
                 self.vehicle.step(cmd[None, :])
-            self._yaw_step(dt, yaw_rate_cmd_rad_s)
+            if offboard is None:
+                offboard = yaw_rate_cmd_rad_s is not None
+            self._yaw_step(dt, yaw_rate_cmd_rad_s, offboard)
         elif not self.landed:
             # Disarmed in the air: motors off, the vehicle falls.
             self._fall_vel_m_s[2] += GRAVITY_M_S2 * dt
@@ -201,16 +219,28 @@ class FlightModel:
         self._attitude(dt)
         return lifted_off, touched_down
 
-    def _yaw_step(self, dt_s: float, yaw_rate_cmd_rad_s: float | None) -> None:
-        max_rate = math.radians(self.param("MPC_YAWRAUTO_MAX", 45.0))
-        if yaw_rate_cmd_rad_s is not None:
-            rate = yaw_rate_cmd_rad_s
-            self.yaw_target_rad = self.yaw_rad
+    def _yaw_step(self, dt_s: float, yaw_rate_ff_rad_s: float | None, offboard: bool) -> None:
+        if offboard:
+            if self.yaw_free:
+                self.yaw_target_rad = self.yaw_rad
+            rate = self.attitude_yaw_rate(wrap_pi(self.yaw_target_rad - self.yaw_rad))
+            rate += 0.0 if yaw_rate_ff_rad_s is None else yaw_rate_ff_rad_s
+            max_rate = math.radians(self.param("MC_YAWRATE_MAX", 200.0))
         else:
             rate = KP_YAW_1_S * wrap_pi(self.yaw_target_rad - self.yaw_rad)
+            max_rate = math.radians(self.param("MPC_YAWRAUTO_MAX", 45.0))
         rate = min(max(rate, -max_rate), max_rate) if not self.landed else 0.0
         self.yaw_rate_rad_s = rate
         self.yaw_rad = wrap_pi(self.yaw_rad + rate * dt_s)
+
+    def attitude_yaw_rate(self, yaw_error_rad: float) -> float:
+        """PX4's attitude controller's yaw rate for a pure yaw error (before the rate limit):
+        the error scaled by MC_YAW_WEIGHT, the gain MC_YAW_P divided by it."""
+        w = min(max(self.param("MC_YAW_WEIGHT", 0.4), 0.0), 1.0)
+        gain = self.param("MC_YAW_P", 2.8)
+        if w <= 1e-4:  # PX4 leaves the gain undivided then: no yaw control at all
+            return 0.0
+        return gain / w * 2.0 * math.sin(0.5 * w * yaw_error_rad)
 
     def _ground_contact(self) -> bool:
         pos = self.vehicle.pos_m[0]

@@ -49,7 +49,7 @@ ParamValue = tuple[float | int, int]
 
 #: The PX4 parameters the mock reads, at PX4's defaults (each one's ``*_params.yaml`` or
 #: ``module.yaml`` in PX4-Autopilot: commander, land_detector, mc_pos_control, navigator,
-#: geofence). A ``.params`` file overrides any of them; the mock serves the rest as PX4 would.
+#: geofence, mc_att_control). A ``.params`` file overrides any of them; the mock serves the rest as PX4 would.
 PX4_DEFAULTS: dict[str, ParamValue] = {
     "COM_OF_LOSS_T": (1.0, PARAM_TYPE_REAL32),
     "COM_OBL_RC_ACT": (0, PARAM_TYPE_INT32),
@@ -74,6 +74,10 @@ PX4_DEFAULTS: dict[str, ParamValue] = {
     "GF_ACTION": (2, PARAM_TYPE_INT32),
     "GF_MAX_HOR_DIST": (0.0, PARAM_TYPE_REAL32),
     "GF_MAX_VER_DIST": (0.0, PARAM_TYPE_REAL32),
+    # mc_att_control_params.yaml: how an offboard yaw setpoint is flown (sitl.flight_model)
+    "MC_YAW_P": (2.8, PARAM_TYPE_REAL32),
+    "MC_YAW_WEIGHT": (0.4, PARAM_TYPE_REAL32),
+    "MC_YAWRATE_MAX": (200.0, PARAM_TYPE_REAL32),
 }
 
 
