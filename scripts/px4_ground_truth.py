@@ -18,7 +18,8 @@ daemon's camera stamps use. It ignores everything but sysid 1 / compid 1.
 ``analyse`` rebuilds the renderer's gates exactly (``sitl.world.sample_gates`` with the
 renderer's seed, swing time zero at the renderer's ``t0_monotonic_s`` from its ready file) and
 replays the trajectory through ``sitl.ground_truth.GroundTruth``, the mock's own recorder: a
-gate pass is the crossing of the gate's x plane, interpolated between two samples, compared
+gate pass is the crossing of the gate's plane along its normal (any pose, ``--course`` as
+``kfrl-sitl`` takes it: a bundled name or a path), interpolated between two samples, compared
 with the gate's true centre at that instant. The course frame is PX4's local NED: SIH boots at
 the origin on the ground, as the course assumes.
 """
@@ -43,9 +44,8 @@ if str(REPO) not in sys.path:  # run as a script from anywhere: import this chec
 
 import numpy as np  # noqa: E402
 
-from onboard.course import load_course  # noqa: E402
 from sitl.ground_truth import GroundTruth  # noqa: E402
-from sitl.world import sample_gates  # noqa: E402
+from sitl.world import load_sitl_course, sample_gates  # noqa: E402
 
 AUTOPILOT = (1, 1)  # PX4 SITL instance 0: sysid 1, autopilot compid 1
 FLYING_BELOW_Z_M = -0.3  # NED z above the ground at which the world box starts to count
@@ -102,10 +102,10 @@ def load_trajectory(path: Path) -> np.ndarray:
     return np.array(rows, dtype=np.float64).reshape(-1, 4)
 
 
-def analyse(trajectory: np.ndarray, t0_s: float, seed: int, course_path: Path | None = None,
+def analyse(trajectory: np.ndarray, t0_s: float, seed: int, course_path: Path | str | None = None,
             static_gates: bool = False, omega_rad_s: float | None = None) -> dict[str, Any]:
     """Gate passes of a trajectory among the gates ``kfrl-sitl --camera-only --seed`` rendered."""
-    course = load_course(course_path)
+    course = load_sitl_course(course_path)
     gates = sample_gates(course, np.random.default_rng(seed), 1, dynamic=not static_gates,
                          omega_rad_s=omega_rad_s)
     gt = GroundTruth(course, gates, t0_s)
@@ -145,24 +145,27 @@ def gate_results(passes: list[dict[str, Any]], n_gates: int) -> list[dict[str, A
 
 
 def table(paths: list[Path]) -> str:
-    lines = ["| flight | seed | daemon exit | gate 1 | miss 1 (m) | gate 2 | miss 2 (m) "
-             "| outside world box (m) |",
-             "|---:|---:|---:|---|---:|---|---:|---:|"]
+    flights = [json.loads(p.read_text()) for p in paths]
+    n_gates = max(len(g["gates_result"]) for g in flights)
+    head = "".join(f" gate {k} | miss {k} (m) |" for k in range(1, n_gates + 1))
+    lines = [f"| flight | seed | daemon exit |{head} outside world box (m) |",
+             "|---:|---:|---:|" + "---|---:|" * n_gates + "---:|"]
     misses: list[float] = []
-    both = 0
-    for i, p in enumerate(paths, 1):
-        g = json.loads(p.read_text())
+    all_passed = 0
+    for i, g in enumerate(flights, 1):
         r = g["gates_result"]
         cells = []
-        for gr in r[:2]:
+        for gr in r:
             cells += [gr["result"], "-" if gr["miss_m"] is None else f"{gr['miss_m']:.3f}"]
             if gr["miss_m"] is not None:
                 misses.append(gr["miss_m"])
-        both += all(gr["result"] == "pass" for gr in r)
+        cells += ["", ""] * (n_gates - len(r))
+        all_passed += all(gr["result"] == "pass" for gr in r)
         lines.append(f"| {i} | {g['seed']} | {g.get('daemon_exit', '?')} | " + " | ".join(cells)
                      + f" | {g.get('world_box_excess_m', 0.0):.2f} |")
     lines.append("")
-    lines.append(f"both gates passed: {both}/{len(paths)} flights")
+    which = "both gates" if n_gates == 2 else f"all {n_gates} gates"
+    lines.append(f"{which} passed: {all_passed}/{len(paths)} flights")
     if misses:
         m = np.array(misses)
         lines.append(f"miss distance over {len(m)} crossings: p50 {np.median(m):.3f} m, "
@@ -220,7 +223,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--trajectory", type=Path, required=True)
     a.add_argument("--camera-ready", type=Path, required=True)
     a.add_argument("--seed", type=int, required=True)
-    a.add_argument("--course", type=Path, default=None)
+    a.add_argument("--course", default=None, help="a bundled name or a TOML path (default: thesis v1)")
     a.add_argument("--daemon-exit", type=int, default=None)
     a.add_argument("--out", type=Path, required=True)
     t = sub.add_parser("table")

@@ -1,10 +1,13 @@
 """Streams the synthetic camera (``sitl.camera``) over UDP at a fixed rate, in its own thread.
 
 ``mode="frames"`` sends one JPEG frame datagram per capture, ``mode="detections"`` one
-detection datagram (the pixel-free path). ``capture_time_s`` is the mock's clock at capture
-(``clock``, default the host ``time.monotonic()``: the mock and the daemon share that clock);
-the frame rate itself is paced on the host clock. Faults: ``blackout`` sends nothing,
-``garble`` sends the datagram with its bytes scrambled (so the receiver's parser is exercised).
+detection datagram (the pixel-free path). Both render from the pose ``pose()`` gives (the
+vehicle's actual yaw, and roll and pitch for a body-fixed camera), with every gate at its pose
+and swing (``GateMotions.centres_m`` and ``rotations``: any heading and tilt).
+``capture_time_s`` is the mock's clock at capture (``clock``, default the host
+``time.monotonic()``: the mock and the daemon share that clock); the frame rate itself is paced
+on the host clock. Faults: ``blackout`` sends nothing, ``garble`` sends the datagram with its
+bytes scrambled (so the receiver's parser is exercised).
 """
 
 from __future__ import annotations
@@ -83,12 +86,13 @@ class CameraStreamer:
         t_cap = self.clock()
         t_gate = t_cap - self.t0_s
         centres = self.gates.centres_m(t_gate)[0]
+        rotations = self.gates.rotations(t_gate)[0]  # each gate's pose, its swing included
         if self.mode == "frames":
             angles = self.gates.angle_rad(t_gate)[0]
-            jpeg = self.camera.render_jpeg(pos, yaw, centres, angles, roll, pitch)
+            jpeg = self.camera.render_jpeg(pos, yaw, centres, angles, roll, pitch, rotations)
             return encode_frame_datagram(frame_id, t_cap, jpeg)
         dets = self.camera.detections(pos, yaw, centres, self._rng, roll_rad=roll,
-                                      pitch_rad=pitch)
+                                      pitch_rad=pitch, gate_rotations=rotations)
         return encode_detection_datagram(frame_id, t_cap, dets)
 
     def _run(self) -> None:

@@ -23,8 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.course import load_course
-from sitl.world import sample_gates
+from sitl.world import load_sitl_course, sample_gates
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bind", type=int, default=0, help="the mock's own UDP port (0 = ephemeral)")
     p.add_argument("--sysid", type=int, default=1)
     p.add_argument("--params", type=Path, default=None, help="QGC .params file to boot with")
-    p.add_argument("--course", type=Path, default=None, help="course TOML (default: bundled)")
+    p.add_argument("--course", default=None,
+                   help="course: a bundled name (thesis, slalom, loop) or a TOML path, any gate "
+                        "pose (default: the bundled v1 thesis course)")
     p.add_argument("--seed", type=int, default=0, help="seed of the gate swing")
     p.add_argument("--omega", type=float, default=None, help="fix the gates' swing rad/s")
     p.add_argument("--static-gates", action="store_true")
@@ -126,7 +127,7 @@ def _run_camera_only(args: argparse.Namespace) -> int:
     if args.camera == "off":
         print("kfrl-sitl: --camera-only needs --camera frames or detections", file=sys.stderr)
         return 2
-    course = load_course(args.course)
+    course = load_sitl_course(args.course)
     gates = sample_gates(course, np.random.default_rng(args.seed), 1,
                          dynamic=not args.static_gates, omega_rad_s=args.omega)
     t0 = time.monotonic()

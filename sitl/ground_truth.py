@@ -9,11 +9,23 @@ of every other record), and ``t_kernel_s``, when it reached the mock's socket (t
 receive timestamp on the same clock; equal to ``t_s`` where the kernel gives none). Intervals
 between setpoints are the sender's on ``t_kernel_s``: ``t_s`` adds the mock's own scheduling.
 
-A gate pass is recorded when the vehicle crosses a gate's x plane (the pivot's x, in either
-direction): the crossing point is interpolated between two physics steps and compared with the
-gate's true centre at that instant. ``reached`` = within the course's ``reach_radius_m`` of the
-centre (the thesis' success test); ``inside_opening`` = inside the square opening (|dy| and |dz|
-at most half the opening side), i.e. the frame was not hit.
+A gate crossing is recorded when the vehicle crosses a gate's plane along its normal
+(``onboard.gateframe.crossing``; a v1 gate's plane is x = the pivot's x, its normal north), in
+either direction, for every gate of the course: the crossing point is interpolated between two
+physics steps and compared with the gate's true centre at that instant (its swing evaluated
+there, not interpolated). ``offset_m`` is that miss in the gate's own swung axes (x along the
+normal, y right and z down in its face). ``outcome``: ``passed`` (forward, within the course's
+``reach_radius_m`` of the centre: the thesis' success test), ``off_centre`` (forward, farther)
+or ``backward``. ``reached`` = within the reach radius (either direction); ``inside_opening`` =
+inside the square opening (|offset y| and |offset z| at most half its side, in the swung face),
+i.e. the frame was not hit.
+
+Gates are flown in order: the target is the first gate not yet passed (gate 0 again after a
+``reset``). A crossing of the target that is not a pass, off centre or backwards, is also a
+collision (``kind`` ``gate_off_centre`` / ``gate_backward``, with the gate, the miss and the
+offset): the environment's "crossing off centre is a collision". Crossings of the other gates'
+planes (a plane is unbounded: a way back home crosses the gates behind) are recorded as
+crossings only.
 """
 
 from __future__ import annotations
@@ -29,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard import gateframe
 from onboard.course import Course
 from sitl.world import GateMotions
 
@@ -56,7 +69,9 @@ class GatePass:
     miss_m: float
     reached: bool
     inside_opening: bool
-    direction: int  # +1 crossing towards +x (along the course), -1 backwards
+    direction: int  # +1 crossing along the gate's normal (v1: towards +x), -1 backwards
+    outcome: str = "passed"  # passed | off_centre | backward (gateframe.OUTCOME_NAMES)
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # the miss in the gate's swung axes
 
 
 class GroundTruth:
@@ -73,10 +88,19 @@ class GroundTruth:
         self.collisions: list[dict[str, Any]] = []
         self.mode_changes: list[dict[str, Any]] = []
         self.events: list[dict[str, Any]] = []
-        self._gate_x = np.array([g.x_m for g in course.gates])
+        # The planes: a swinging gate swings in its own plane, through its pivot.
+        self._anchor_m = gates.pivot_m[0].copy()
+        self._plane_R = gateframe.rotation(gates.heading_rad[0], gates.tilt_rad[0])
+        self.target: int | None = 0 if course.gates else None
         self._prev_pos: np.ndarray | None = None
         self._prev_t: float | None = None
         self._outside = False
+
+    def new_flight(self) -> None:
+        """The vehicle was put back (the control port's ``reset``): gate 0 is the target again,
+        and no crossing is made up from the jump."""
+        self.target = 0 if self.course.gates else None
+        self._prev_pos = self._prev_t = None
 
     # --- recording --------------------------------------------------------------------------
     def setpoint(self, row: tuple) -> None:
@@ -101,12 +125,14 @@ class GroundTruth:
         self._prev_pos, self._prev_t = pos.copy(), t_s
         if prev is None or prev_t is None:
             return
-        d0 = prev[0] - self._gate_x
-        d1 = pos[0] - self._gate_x
-        for gi in np.nonzero((d0 < 0) != (d1 < 0))[0]:
-            frac = float(d0[gi] / (d0[gi] - d1[gi])) if d0[gi] != d1[gi] else 0.0
+        # Which planes the step crossed, and where along it (the reach test is redone below
+        # against the centre at the crossing instant).
+        cr = gateframe.crossing(prev, pos, self._anchor_m, self._anchor_m, self._plane_R,
+                                self.course.reach_radius_m)
+        for gi in np.nonzero(cr.outcome != gateframe.NO_CROSSING)[0]:
+            frac = float(cr.frac[gi])
             self._gate_pass(int(gi), prev_t + frac * (t_s - prev_t), prev + frac * (pos - prev),
-                            1 if d1[gi] >= 0 else -1)
+                            -1 if cr.outcome[gi] == gateframe.BACKWARD else 1)
         outside = flying and not self.course.world.contains(pos)
         if outside and not self._outside:
             self.collisions.append({"t_s": t_s, "kind": "world_box",
@@ -115,21 +141,34 @@ class GroundTruth:
         self._outside = outside
 
     def _gate_pass(self, gi: int, t_s: float, p: np.ndarray, direction: int) -> None:
-        centre = self.gates.centres_m(t_s - self.t0_monotonic_s)[0, gi]
-        d = p - centre
-        miss = float(np.linalg.norm(d))
+        t_gate = t_s - self.t0_monotonic_s
+        centre = self.gates.centres_m(t_gate)[0, gi]
+        offset = gateframe.vector_to_gate(p - centre, self.gates.rotations(t_gate)[0, gi])
+        miss = float(np.linalg.norm(offset))
         half = self.course.gates[gi].opening_m / 2
+        reached = miss <= self.course.reach_radius_m
+        outcome = gateframe.BACKWARD if direction < 0 else (
+            gateframe.PASSED if reached else gateframe.OFF_CENTRE)
         gp = GatePass(
             gate_index=gi, t_s=t_s,
             position_m=(float(p[0]), float(p[1]), float(p[2])),
             centre_m=(float(centre[0]), float(centre[1]), float(centre[2])),
-            miss_m=miss, reached=miss <= self.course.reach_radius_m,
-            inside_opening=abs(float(d[1])) <= half and abs(float(d[2])) <= half,
-            direction=direction,
+            miss_m=miss, reached=reached,
+            inside_opening=abs(float(offset[1])) <= half and abs(float(offset[2])) <= half,
+            direction=direction, outcome=gateframe.OUTCOME_NAMES[outcome],
+            offset_m=(float(offset[0]), float(offset[1]), float(offset[2])),
         )
         self.gate_passes.append(gp)
-        log.info("ground truth: gate %d crossed, miss %.3f m, inside %s", gi, miss,
-                 gp.inside_opening)
+        log.info("ground truth: gate %d crossed (%s), miss %.3f m, inside %s", gi, gp.outcome,
+                 miss, gp.inside_opening)
+        if gi != self.target:
+            return
+        if outcome == gateframe.PASSED:
+            self.target = gi + 1 if gi + 1 < len(self.course.gates) else None
+            return
+        self.collisions.append({"t_s": t_s, "kind": f"gate_{gp.outcome}", "gate_index": gi,
+                                "miss_m": miss, "position_m": list(gp.position_m),
+                                "offset_m": list(gp.offset_m)})
 
     # --- queries ----------------------------------------------------------------------------
     def setpoint_dicts(self, since_s: float | None = None) -> list[dict[str, Any]]:
@@ -150,9 +189,11 @@ class GroundTruth:
                 {"index": i, "pivot_m": g.pivot_m[0, i].tolist(),
                  "rod_length_m": float(g.rod_length_m[0, i]),
                  "amplitude_rad": float(g.amplitude_rad[0, i]),
-                 "omega_rad_s": float(g.omega_rad_s[0, i]), "phase_rad": float(g.phase_rad[0, i])}
+                 "omega_rad_s": float(g.omega_rad_s[0, i]), "phase_rad": float(g.phase_rad[0, i]),
+                 "heading_rad": float(g.heading_rad[0, i]), "tilt_rad": float(g.tilt_rad[0, i])}
                 for i in range(len(self.course.gates))
             ],
+            "next_gate": self.target,
             "setpoints_received": self.setpoints_total,
             "gate_passes": [asdict(p) for p in self.gate_passes],
             "collisions": list(self.collisions),

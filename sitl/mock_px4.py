@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.course import Course, load_course
+from onboard.course import Course
 from sitl import params as px
 from sitl.clock import Clock
 from sitl.commander import FORCE_DISARM_MAGIC, NO_RC_FALLBACK_DELAY_S, PX4_MODES, Commander
@@ -48,7 +48,7 @@ from sitl.param_server import ParamServer
 from sitl.router import Router
 from sitl.signing import MockSigning
 from sitl.telemetry import DEFAULT_STREAM_RATES_HZ, MAX_STREAM_RATE_HZ, Telemetry
-from sitl.world import sample_gates
+from sitl.world import load_sitl_course, sample_gates
 
 __all__ = ["DEFAULT_STREAM_RATES_HZ", "FORCE_DISARM_MAGIC", "MAX_STREAM_RATE_HZ",
            "NO_RC_FALLBACK_DELAY_S", "PX4_MODES", "MockConfig", "MockPX4"]
@@ -68,7 +68,7 @@ class MockConfig:
     bind_port: int = 0  # 0 = ephemeral
     sysid: int = 1
     params_path: Path | None = None  # None = firmware_params/kfrl.params
-    course_path: Path | None = None  # None = the bundled default course
+    course_path: Path | str | None = None  # a TOML path or a bundled name; None = the default
     seed: int = 0
     omega_rad_s: float | None = None
     static_gates: bool = False
@@ -118,7 +118,7 @@ class MockPX4:
     def __init__(self, config: MockConfig | None = None, course: Course | None = None,
                  clock: Clock = time.monotonic) -> None:
         self.config = cfg = config or MockConfig()
-        self.course = course or load_course(cfg.course_path)
+        self.course = course or load_sitl_course(cfg.course_path)
         self.clock = clock
         self.params_path = Path(cfg.params_path) if cfg.params_path else px.default_params_path()
         self._lock = threading.RLock()
@@ -169,6 +169,7 @@ class MockPX4:
         self.flight.reset(pos_m, self.param_server.values())
         self.commander.reset(now_s, hovering=hovering)
         self.telemetry.reset_streams(now_s)
+        self.truth.new_flight()
         self._next_traj_s = now_s
 
     @property

@@ -26,11 +26,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 
 import numpy as np
 
 from onboard import gateframe
-from onboard.course import Course
+from onboard.course import Course, bundled_course_names, load_bundled_course, load_course
 
 GRAVITY_M_S2 = 9.80665
 
@@ -116,6 +117,17 @@ class GateMotions:
 
 _GATE_FIELDS = ("pivot_m", "rod_length_m", "amplitude_rad", "omega_rad_s", "phase_rad",
                 "heading_rad", "tilt_rad")
+
+
+def load_sitl_course(spec: str | Path | None) -> Course:
+    """The course the mock flies: None = the bundled v1 default, a bundled name (``thesis``,
+    ``slalom``, ``loop``, ...) unless a file of that name exists, else a TOML path. Any gate pose
+    is accepted (v2 geometry): the mock's world, camera and ground truth fly every pose."""
+    if spec is None:
+        return load_course()
+    if str(spec) in bundled_course_names() and not Path(spec).is_file():
+        return load_bundled_course(str(spec), v2_geometry=True)
+    return load_course(spec, v2_geometry=True)
 
 
 def sample_gates(

@@ -91,10 +91,14 @@ def test_gate_pass_records_miss_distance_and_opening():
     assert p1.miss_m == pytest.approx(2.0, abs=1e-9) and not p1.reached
     assert not p1.inside_opening
     assert p0.t_s == pytest.approx(100.005)
-    # Leaving the world box is a collision, recorded once per exit.
+    # Gate 1, the target after gate 0's pass, crossed 2 m off: a collision (issue 12: crossing
+    # off centre is a collision); leaving the world box is one too, recorded once per exit.
+    assert (p0.outcome, p1.outcome) == ("passed", "off_centre")
     gt.step(102.0, np.array([30.0, 0.0, -2.0]), flying=True)
     gt.step(102.01, np.array([30.1, 0.0, -2.0]), flying=True)
-    assert len(gt.collisions) == 1
+    assert [c["kind"] for c in gt.collisions] == ["gate_off_centre", "world_box"]
+    assert gt.collisions[0]["gate_index"] == 1
+    assert gt.collisions[0]["miss_m"] == pytest.approx(2.0, abs=1e-9)
 
 
 # --- the process ----------------------------------------------------------------------------
