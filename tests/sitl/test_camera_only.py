@@ -12,6 +12,7 @@ import sys
 import threading
 import time
 from collections.abc import Iterator
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -187,3 +188,75 @@ def test_unstabilised_pose_carries_roll_and_pitch_and_the_render_uses_them() -> 
     assert back == pytest.approx(tuple(point), abs=1e-9)
     level = cam.ned_to_optical(point, pos, yaw)
     assert math.dist(level, opt) > 0.1  # the tilt moves the gate in the image
+
+
+def _autopilot_pose(port: int, stop: threading.Event, pose: dict[str, Any]) -> None:
+    """System 1 as an autopilot at ``pose["pos"]`` with yaw ``pose["yaw"]``, at 30 Hz."""
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+                                      source_component=1)
+    k = 0
+    while not stop.is_set():
+        if k % 30 == 0:
+            conn.mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 0)
+        ms = k * 33
+        conn.mav.local_position_ned_send(ms, *pose["pos"], 0.0, 0.0, 0.0)
+        conn.mav.attitude_send(ms, 0.0, 0.0, pose["yaw"], 0.0, 0.0, 0.0)
+        k += 1
+        time.sleep(1 / 30)
+    conn.close()
+
+
+def _seen_gates(sock: socket.socket, n_gates: int, duration_s: float) -> list[set[int]]:
+    """The gate indices of each detection datagram arriving within ``duration_s``."""
+    from onboard.wire import parse_detection_datagram
+
+    out = []
+    deadline = time.monotonic() + duration_s
+    while time.monotonic() < deadline:
+        try:
+            data = sock.recv(65536)
+        except TimeoutError:
+            continue
+        out.append({d.gate_index for d in parse_detection_datagram(data, n_gates).detections})
+    return out
+
+
+def test_camera_only_renders_a_v2_course_from_the_autopilots_yaw(tmp_path: Path) -> None:
+    """``--course slalom``: gates at +-45 deg. From 6 m in front of gate 0 facing along its
+    normal (the yaw ATTITUDE reports), gate 0 is detected; yawed 120 deg away it is not; from
+    behind its plane, facing it, it is not either (its markers face the other way)."""
+    from onboard.course import load_bundled_course
+    from onboard.gateframe import normal
+
+    course = load_bundled_course("slalom", v2_geometry=True)
+    g0 = course.gates[0]
+    n = normal(g0.heading_rad)
+    pose: dict[str, Any] = {"pos": tuple(np.array(g0.pivot_m) - 6.0 * n), "yaw": g0.heading_rad}
+    listen_port = free_udp_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.05)
+    stop = threading.Event()
+    proc, _ready = camera_only(tmp_path, listen_port, sock.getsockname()[1],
+                               extra=("--course", "slalom"))
+    sender = threading.Thread(target=_autopilot_pose, args=(listen_port, stop, pose), daemon=True)
+    sender.start()
+    try:
+        _seen_gates(sock, len(course.gates), 1.5)
+        facing = _seen_gates(sock, len(course.gates), 1.0)
+        pose["yaw"] = g0.heading_rad + math.radians(120.0)
+        _seen_gates(sock, len(course.gates), 0.5)
+        away = _seen_gates(sock, len(course.gates), 1.0)
+        pose["pos"], pose["yaw"] = tuple(np.array(g0.pivot_m) + 3.0 * n), g0.heading_rad + math.pi
+        _seen_gates(sock, len(course.gates), 0.5)
+        behind = _seen_gates(sock, len(course.gates), 1.0)
+    finally:
+        stop.set()
+        sender.join(2.0)
+        finish(proc)
+        sock.close()
+    assert len(facing) >= 0.6 * RATE_HZ and len(away) >= 0.6 * RATE_HZ
+    # the course's 5 % dropout: most frames, not every one
+    assert sum(0 in s for s in facing) >= 0.8 * len(facing)
+    assert not any(0 in s for s in away)
+    assert behind and not any(0 in s for s in behind)

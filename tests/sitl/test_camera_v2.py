@@ -141,7 +141,7 @@ def test_what_the_stream_sees_depends_on_the_vehicles_yaw():
                                 port=9, clock=lambda: 1.0)
         try:
             img = decode_jpeg(parse_frame_datagram(frames.capture(0)).jpeg)
-            assert [d.gate_index for d in GateDetector(COURSE).detect(img)][0] == 0
+            assert next(d.gate_index for d in GateDetector(COURSE).detect(img)) == 0
         finally:
             frames.stop()
     finally:
