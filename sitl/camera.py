@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from onboard import gateframe
-from onboard.course import Course
+from onboard.course import Course, MarkerLayout
 from sitl.datagrams import (  # noqa: F401  (the datagram side, re-exported: its old home)
     DET_COUNT,
     DET_FLAG_SIGMA,
@@ -153,7 +153,7 @@ class GateCamera:
         # optical -> body
         self.R_body_opt = rpy_matrix(r, p, y) @ OPTICAL_TO_MOUNT
         self._rng = np.random.default_rng(self.options.seed)
-        self._textures: dict[tuple[str, int], list[np.ndarray]] = {}
+        self._textures = _Textures()
         self._gate_points = [self._gate_marker_points(i) for i in range(len(course.gates))]
         self._heading_rad = np.array([g.heading_rad for g in course.gates])
         self._tilt_rad = np.array([g.tilt_rad for g in course.gates])
@@ -203,55 +203,6 @@ class GateCamera:
         return img.reshape(-1, 2)
 
     # --- rendering -----------------------------------------------------------------------------
-
-    def _texture(self, dictionary: str, marker_id: int, side_px: float) -> np.ndarray:
-        """The marker with its quiet border, from the mip level just larger than ``side_px``."""
-        levels = self._textures.get((dictionary, marker_id))
-        if levels is None:
-            d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
-            bits = _marker_bits(dictionary)
-            top = _MIP_PX_PER_BIT[-1]
-            img = cv2.aruco.generateImageMarker(d, marker_id, bits * top)
-            q = _QUIET_BITS * top
-            img = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
-            n = bits + 2 * _QUIET_BITS
-            levels = [
-                cv2.resize(img, (n * ppb, n * ppb), interpolation=cv2.INTER_AREA)
-                for ppb in _MIP_PX_PER_BIT
-            ]
-            self._textures[(dictionary, marker_id)] = levels
-        for tex in levels:
-            if tex.shape[0] >= side_px:
-                return tex
-        return levels[-1]
-
-    def _warp_marker(self, img: np.ndarray, tex: np.ndarray, dst_px: np.ndarray) -> None:
-        """Paint ``tex`` onto the quad ``dst_px`` (4, 2), warping only the quad's bounding box."""
-        h, w = img.shape
-        x0 = max(math.floor(dst_px[:, 0].min()) - 1, 0)
-        y0 = max(math.floor(dst_px[:, 1].min()) - 1, 0)
-        x1 = min(math.ceil(dst_px[:, 0].max()) + 2, w)
-        y1 = min(math.ceil(dst_px[:, 1].max()) + 2, h)
-        if x1 <= x0 or y1 <= y0:
-            return
-        th, tw = tex.shape
-        # Texture corners in continuous pixel coordinates (pixel centres at integers).
-        src = np.array(
-            [[-0.5, -0.5], [tw - 0.5, -0.5], [tw - 0.5, th - 0.5], [-0.5, th - 0.5]], np.float32
-        )
-        dst = (dst_px - (x0, y0)).astype(np.float32)
-        H = cv2.getPerspectiveTransform(src, dst)
-        roi = img[y0:y1, x0:x1].copy()
-        # BORDER_TRANSPARENT leaves the background where the texture does not reach.
-        cv2.warpPerspective(
-            tex,
-            H,
-            (x1 - x0, y1 - y0),
-            dst=roi,
-            flags=cv2.INTER_LINEAR,
-            borderMode=cv2.BORDER_TRANSPARENT,
-        )
-        img[y0:y1, x0:x1] = roi
 
     def _draw_frame(
         self,
@@ -314,7 +265,6 @@ class GateCamera:
             raise CameraError("render: vehicle pose and gate states must be finite")
         img = np.full((self.height_px, self.width_px), self.options.background, np.uint8)
         R, origin = self._camera_pose(vehicle_pos_m, vehicle_yaw_rad, roll_rad, pitch_rad)
-        range_m = self.course.camera.range_m
         # Far gates first, so a near gate covers a far one.
         order = np.argsort(-np.linalg.norm(centres - origin, axis=1))
         for gi in order:
@@ -324,26 +274,25 @@ class GateCamera:
             if not _front_facing(origin, centres[gi], R_gate):
                 continue  # the markers' backs: nothing a detector could read
             corners = self._gate_points[gi] @ R_gate.T + centres[gi]  # (M, 4, 3) NED
-            opt = (corners - origin) @ R.T
-            for k, mid in enumerate(gate.markers.ids):
-                q = opt[k]
-                # Behind, too close or beyond range: skipped whole (no partial clipping needed
-                # for markers this small).
-                if np.any(q[:, 2] < _NEAR_M) or np.linalg.norm(q.mean(axis=0)) > range_m:
-                    continue
-                px = self._project(q)
-                if (
-                    px[:, 0].max() < 0
-                    or px[:, 1].max() < 0
-                    or px[:, 0].min() >= self.width_px
-                    or px[:, 1].min() >= self.height_px
-                ):
-                    continue
-                side_px = float(np.max(np.abs(px - np.roll(px, 1, axis=0))))
-                tex = self._texture(gate.markers.dictionary, mid, side_px)
-                self._warp_marker(img, tex, px)
+            self._draw_markers(img, gate.markers, (corners - origin) @ R.T)
         img = self._degrade(img)
         return img if grey else cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+
+    def _draw_markers(self, img: np.ndarray, markers: MarkerLayout, opt: np.ndarray) -> None:
+        """Paint a gate's markers, their corners ``opt`` (M, 4, 3) in the optical frame."""
+        range_m = self.course.camera.range_m
+        for k, mid in enumerate(markers.ids):
+            q = opt[k]
+            # Behind, too close or beyond range: skipped whole (no partial clipping needed for
+            # markers this small).
+            if np.any(q[:, 2] < _NEAR_M) or np.linalg.norm(q.mean(axis=0)) > range_m:
+                continue
+            px = self._project(q)
+            if (px[:, 0].max() < 0 or px[:, 1].max() < 0 or px[:, 0].min() >= self.width_px
+                    or px[:, 1].min() >= self.height_px):
+                continue
+            side_px = float(np.max(np.abs(px - np.roll(px, 1, axis=0))))
+            _warp_marker(img, self._textures.get(markers.dictionary, mid, side_px), px)
 
     def _rotations(self, angles_rad: np.ndarray, given: np.ndarray | None) -> np.ndarray:
         """(G, 3, 3) gate-to-course rotations: ``given``, or the course's poses swung by the
@@ -452,6 +401,63 @@ class GateCamera:
         if abs(x / z) > cam.tan_half_fov_h or abs(y / z) > cam.tan_half_fov_v:
             return False
         return math.sqrt(x * x + y * y + z * z) <= cam.range_m
+
+
+class _Textures:
+    """Marker textures (with their quiet border) per dictionary and id, as a mip chain."""
+
+    def __init__(self) -> None:
+        self._levels: dict[tuple[str, int], list[np.ndarray]] = {}
+
+    def get(self, dictionary: str, marker_id: int, side_px: float) -> np.ndarray:
+        """The marker with its quiet border, from the mip level just larger than ``side_px``."""
+        levels = self._levels.get((dictionary, marker_id))
+        if levels is None:
+            d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary))
+            bits = _marker_bits(dictionary)
+            top = _MIP_PX_PER_BIT[-1]
+            img = cv2.aruco.generateImageMarker(d, marker_id, bits * top)
+            q = _QUIET_BITS * top
+            img = cv2.copyMakeBorder(img, q, q, q, q, cv2.BORDER_CONSTANT, value=255)
+            n = bits + 2 * _QUIET_BITS
+            levels = [
+                cv2.resize(img, (n * ppb, n * ppb), interpolation=cv2.INTER_AREA)
+                for ppb in _MIP_PX_PER_BIT
+            ]
+            self._levels[(dictionary, marker_id)] = levels
+        for tex in levels:
+            if tex.shape[0] >= side_px:
+                return tex
+        return levels[-1]
+
+
+def _warp_marker(img: np.ndarray, tex: np.ndarray, dst_px: np.ndarray) -> None:
+    """Paint ``tex`` onto the quad ``dst_px`` (4, 2), warping only the quad's bounding box."""
+    h, w = img.shape
+    x0 = max(math.floor(dst_px[:, 0].min()) - 1, 0)
+    y0 = max(math.floor(dst_px[:, 1].min()) - 1, 0)
+    x1 = min(math.ceil(dst_px[:, 0].max()) + 2, w)
+    y1 = min(math.ceil(dst_px[:, 1].max()) + 2, h)
+    if x1 <= x0 or y1 <= y0:
+        return
+    th, tw = tex.shape
+    # Texture corners in continuous pixel coordinates (pixel centres at integers).
+    src = np.array(
+        [[-0.5, -0.5], [tw - 0.5, -0.5], [tw - 0.5, th - 0.5], [-0.5, th - 0.5]], np.float32
+    )
+    dst = (dst_px - (x0, y0)).astype(np.float32)
+    H = cv2.getPerspectiveTransform(src, dst)
+    roi = img[y0:y1, x0:x1].copy()
+    # BORDER_TRANSPARENT leaves the background where the texture does not reach.
+    cv2.warpPerspective(
+        tex,
+        H,
+        (x1 - x0, y1 - y0),
+        dst=roi,
+        flags=cv2.INTER_LINEAR,
+        borderMode=cv2.BORDER_TRANSPARENT,
+    )
+    img[y0:y1, x0:x1] = roi
 
 
 def _marker_bits(dictionary: str) -> int:
