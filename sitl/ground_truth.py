@@ -91,6 +91,7 @@ class GroundTruth:
         # The planes: a swinging gate swings in its own plane, through its pivot.
         self._anchor_m = gates.pivot_m[0].copy()
         self._plane_R = gateframe.rotation(gates.heading_rad[0], gates.tilt_rad[0])
+        self._normal = np.ascontiguousarray(self._plane_R[:, :, 0])
         self.target: int | None = 0 if course.gates else None
         self._prev_pos: np.ndarray | None = None
         self._prev_t: float | None = None
@@ -125,20 +126,31 @@ class GroundTruth:
         self._prev_pos, self._prev_t = pos.copy(), t_s
         if prev is None or prev_t is None:
             return
-        # Which planes the step crossed, and where along it (the reach test is redone below
+        # Which planes the step crossed (a cheap side test every step; gateframe.crossing, the
+        # definition, for the few it flags), and where along it (the reach test is redone below
         # against the centre at the crossing instant).
-        cr = gateframe.crossing(prev, pos, self._anchor_m, self._anchor_m, self._plane_R,
-                                self.course.reach_radius_m)
-        for gi in np.nonzero(cr.outcome != gateframe.NO_CROSSING)[0]:
-            frac = float(cr.frac[gi])
-            self._gate_pass(int(gi), prev_t + frac * (t_s - prev_t), prev + frac * (pos - prev),
-                            -1 if cr.outcome[gi] == gateframe.BACKWARD else 1)
+        x0 = np.sum((prev - self._anchor_m) * self._normal, axis=-1)  # crossing()'s own sums
+        x1 = np.sum((pos - self._anchor_m) * self._normal, axis=-1)
+        near = np.nonzero((x0 < 0.0) != (x1 < 0.0))[0]
+        if near.size:
+            self._crossings(near, prev, prev_t, pos, t_s)
         outside = flying and not self.course.world.contains(pos)
         if outside and not self._outside:
             self.collisions.append({"t_s": t_s, "kind": "world_box",
                                     "position_m": [float(v) for v in pos]})
             log.info("ground truth: left the world box at %s", np.round(pos, 2))
         self._outside = outside
+
+    def _crossings(self, near: np.ndarray, prev: np.ndarray, prev_t: float, pos: np.ndarray,
+                   t_s: float) -> None:
+        cr = gateframe.crossing(prev, pos, self._anchor_m[near], self._anchor_m[near],
+                                self._plane_R[near], self.course.reach_radius_m)
+        for k, gi in enumerate(near):
+            if cr.outcome[k] == gateframe.NO_CROSSING:
+                continue
+            frac = float(cr.frac[k])
+            self._gate_pass(int(gi), prev_t + frac * (t_s - prev_t), prev + frac * (pos - prev),
+                            -1 if cr.outcome[k] == gateframe.BACKWARD else 1)
 
     def _gate_pass(self, gi: int, t_s: float, p: np.ndarray, direction: int) -> None:
         t_gate = t_s - self.t0_monotonic_s
