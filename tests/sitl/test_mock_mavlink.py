@@ -354,8 +354,12 @@ def test_flying_through_a_gate_records_the_pass_against_the_true_centre(client, 
     miss = float(np.linalg.norm(np.array(p["position_m"]) - centre))
     assert p["miss_m"] == pytest.approx(miss, abs=1e-9)
     assert p["position_m"][0] == pytest.approx(8.0, abs=1e-6)
-    assert p["inside_opening"] == (abs(p["position_m"][1] - centre[1]) <= 0.75
-                                   and abs(p["position_m"][2] - centre[2]) <= 0.75)
+    # Inside the square opening of the gate as it hangs then: in its swung face (the camera
+    # draws the frame turned by the swing too), not in the world's y and z.
+    R = motions.rotations(p["t_s"] - gt["t0_monotonic_s"])[0, 0]
+    offset = R.T @ (np.array(p["position_m"]) - centre)
+    assert p["offset_m"] == pytest.approx(offset.tolist(), abs=1e-9)
+    assert p["inside_opening"] == (abs(offset[1]) <= 0.75 and abs(offset[2]) <= 0.75)
 
 
 def _ping_round_trip_s(client, seq: int) -> float:
