@@ -1,7 +1,9 @@
 """Offboard yaw as PX4 flies it (sitl/flight_model.py's docstring has the PX4 files): the
 setpoint's yaw goes to the attitude controller (MC_YAW_P on the yaw error scaled by
 MC_YAW_WEIGHT, limited by MC_YAWRATE_MAX; MPC_YAWRAUTO_MAX does not apply in offboard), a yaw
-rate is fed forward, a NaN yaw leaves the heading free; and the telemetry carries the yaw."""
+rate is fed forward, a NaN yaw leaves the heading free; and the telemetry carries the yaw
+(ATTITUDE, ATTITUDE_QUATERNION, ODOMETRY, GLOBAL_POSITION_INT's heading; LOCAL_POSITION_NED has
+no yaw field)."""
 
 from __future__ import annotations
 
@@ -144,6 +146,10 @@ def test_the_setpoints_yaw_is_flown_and_reported(client, mock):
     assert att.yaw == pytest.approx(math.pi / 2, abs=1e-3)
     assert _latest(client, "GLOBAL_POSITION_INT").hdg == pytest.approx(9000, abs=5)
     w, x, y, z = _latest(client, "ODOMETRY").q
+    assert math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(
+        math.pi / 2, abs=1e-3)
+    aq = _latest(client, "ATTITUDE_QUATERNION")  # what MAVSDK's attitude telemetry reads
+    w, x, y, z = aq.q1, aq.q2, aq.q3, aq.q4
     assert math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)) == pytest.approx(
         math.pi / 2, abs=1e-3)
     # A yaw rate alone (yaw ignored): flown, up to MC_YAWRATE_MAX. (The reads above outlasted
