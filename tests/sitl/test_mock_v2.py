@@ -103,3 +103,39 @@ def test_cli_takes_a_bundled_name_or_a_path(tmp_path):
                         "--duration-s", "1"], cwd=REPO, capture_output=True, text=True,
                        timeout=30)
     assert r.returncode == 2 and "nope.toml" in r.stderr
+
+
+def test_a_pursuit_flies_the_whole_slalom_and_the_ground_truth_follows(slalom_mock):
+    """pymavlink flies all five slalom gates (headings +-45 deg) with a carrot on each gate's
+    normal line, yawed to each gate's heading: five passes in order, the target advancing to the
+    end, no collision. (The pursuit knows the true gates: this checks the mock, not a policy.)"""
+    mock = slalom_mock
+    mock.ctl.reset(position_m=list(SLALOM.start.fixed_m), hovering=True)
+    client = Client(mock.api_port, mock.mock.mavlink_port)
+    centres = np.array([g.pivot_m for g in SLALOM.gates])
+    normals = [normal(g.heading_rad) for g in SLALOM.gates]
+    try:
+        _send(client, np.zeros(3), 0.0, 0.3)
+        ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
+        assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
+        t_go = time.monotonic()
+        k, deadline = 0, t_go + 45.0
+        while k < len(SLALOM.gates) and time.monotonic() < deadline:
+            p = np.array(mock.ctl.status()["position_m"])
+            along = float((p - centres[k]) @ normals[k])  # < 0 in front of gate k
+            if along > 0.3:
+                k += 1
+                continue
+            carrot = centres[k] + normals[k] * (along + 2.0)  # 2 m ahead on the normal line
+            v = carrot - p
+            _send(client, 2.0 * v / np.linalg.norm(v), SLALOM.gates[k].heading_rad, 0.05)
+        _send(client, np.zeros(3), SLALOM.gates[-1].heading_rad, 0.5)
+        gt = mock.ctl.ground_truth()
+    finally:
+        client.close()
+    assert k == len(SLALOM.gates), f"reached gate {k} only"
+    passes = [p for p in gt["gate_passes"] if p["t_s"] > t_go and p["direction"] > 0]
+    assert [p["gate_index"] for p in passes] == [0, 1, 2, 3, 4]
+    assert all(p["outcome"] == "passed" and p["inside_opening"] for p in passes)
+    assert gt["next_gate"] is None
+    assert not [c for c in gt["collisions"] if c["t_s"] > t_go]
