@@ -400,14 +400,14 @@ def test_position_and_yaw_rate_setpoints(client, mock):
     st = mock.ctl.status()
     assert st["position_m"] == pytest.approx([2.0, -1.0, -4.0], abs=0.15)
     # Zero velocity and a yaw rate (yaw ignored): 0.5 rad/s for 1 s, then 3 rad/s clipped to
-    # MPC_YAWRAUTO_MAX (a yaw rate alone is no setpoint on PX4: see the NaN tests).
+    # MPC_YAWRAUTO_MAX, 90 in firmware_params (a yaw rate alone is no setpoint on PX4: see the NaN tests).
     y0 = mock.ctl.status()["yaw_rad"]
     _offboard_send(client, YAW_RATE_MASK, yaw_rate=0.5, duration_s=1.0)
     y1 = mock.ctl.status()["yaw_rad"]
     assert y1 - y0 == pytest.approx(0.5, abs=0.1)
     _offboard_send(client, YAW_RATE_MASK, yaw_rate=3.0, duration_s=1.0)
     y2 = mock.ctl.status()["yaw_rad"]
-    assert (y2 - y1) % (2 * math.pi) == pytest.approx(math.radians(45.0), abs=0.12)
+    assert (y2 - y1) % (2 * math.pi) == pytest.approx(math.radians(90.0), abs=0.12)
     # An unknown frame is not a setpoint (counted, and does not keep offboard alive).
     before = mock.ctl.status()["counters"]["setpoints_rejected"]
     client.send(client.tx.set_position_target_local_ned_encode(
