@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -26,6 +27,7 @@ from onboard.config import FlightConfig
 from onboard.counters import Counters, bounded_append
 from onboard.intake import Intake
 from onboard.pipeline import TickOutput
+from onboard.pipeline_v2 import PipelineV2
 from onboard.preflight import Setup
 from onboard.schedule import TickSchedule, sleep_until
 from onboard.telemetry import TelemetryCache
@@ -156,7 +158,7 @@ class ControlLoop:
         latest = self.telemetry.poses.latest()
         if latest is None:
             return
-        t_pose, pos, vel, _ = latest
+        t_pose, pos, vel, yaw = latest
         # The pipeline wants the drone *now*: telemetry is up to one sample (33 ms) old.
         age_s = min(max(now - t_pose, 0.0), _MAX_EXTRAPOLATION_S)
         pos = pos + vel * age_s
@@ -167,7 +169,7 @@ class ControlLoop:
         meas = self.intake.take()
         pipeline = self.setup.pipeline
         # Only the target's tracker before the setpoint; the other gates' after the send.
-        out = pipeline.tick(now, pos, vel, meas, defer=True)
+        out = pipeline.tick(now, pos, vel, meas, defer=True, drone_yaw_rad=yaw)
         self.counters.ticks += 1
         if out.coasting:
             self.counters.coasting_ticks += 1
@@ -186,7 +188,7 @@ class ControlLoop:
         bounded_append(self.counters.tick_us, (t_end - t0) / 1e3)
         assert self.flightlog is not None
         self.flightlog.write(flightlog.tick_record(now, self.phase, self.telemetry.mode, pos, vel,
-                                                   meas, out, sent, (t_end - t0) / 1e3))
+                                                   meas, out, sent, (t_end - t0) / 1e3, yaw))
 
     def _check_and_send(self, now: float, out: TickOutput) -> bool:
         """The flight checks, then the setpoint: whether it was sent."""
@@ -204,13 +206,35 @@ class ControlLoop:
         sent = False
         t1 = time.perf_counter_ns()
         try:
-            self.vehicle.set_velocity_ned_now(out.velocity_m_s)
+            self.vehicle.set_velocity_ned_now(out.velocity_m_s, out.yaw_deg)
+            self.vehicle.hold_yaw_deg = out.yaw_deg  # v1: always 0
             sent = True
             c.setpoints += 1
         except VehicleError as e:
             log.error("setpoint not sent: %s", e)
         bounded_append(c.send_us, (time.perf_counter_ns() - t1) / 1e3)
         return sent
+
+    def on_vehicle_params(self, found: dict[str, float | int]) -> None:
+        """Contract v2: the yaw rule's rate limit becomes min(90 deg/s, the vehicle's
+        ``MPC_YAWRAUTO_MAX``), logged as a ``yaw_rate`` event (replay reads it)."""
+        pipeline = self.setup.pipeline
+        if not isinstance(pipeline, PipelineV2):
+            return
+        found_deg = found.get("MPC_YAWRAUTO_MAX")
+        rate = pipeline.set_yaw_rate_limit(None if found_deg is None else float(found_deg))
+        if self.flightlog is not None:
+            self.flightlog.event(self.clock(), "yaw_rate", yaw_rate_max_rad_s=rate,
+                                 vehicle_deg_s=found_deg)
+
+    def hold_yaw_deg(self) -> float:
+        """The yaw a zero-velocity setpoint carries before the first tick's: contract v1 0 (north,
+        as always); v2 the vehicle's yaw now, so entering offboard does not turn it."""
+        latest = self.telemetry.poses.latest()
+        if not isinstance(self.setup.pipeline, PipelineV2) or latest is None \
+                or not math.isfinite(latest[3]):
+            return 0.0
+        return math.degrees(latest[3])
 
     def _maybe_stall(self, now: float) -> None:
         f = self.faults

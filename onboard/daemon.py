@@ -302,10 +302,13 @@ class Daemon:
 
     async def check_params(self) -> None:
         assert self.vehicle is not None and self.setup is not None
-        diffs = params.compare(self.setup.expected_params, await self.vehicle.all_params())
+        found = await self.vehicle.all_params()
+        diffs = params.compare(self.setup.expected_params, found)
         if self.flightlog is not None:
             self.flightlog.event(self.clock(), "params", differences=[str(d) for d in diffs])
         refuse_differences(diffs, self.cfg, self.force)
+        assert self.control is not None
+        self.control.on_vehicle_params(found)
         self._say("parameters ok" if not diffs else "parameters differ (forced)")
 
     async def wait_for_track(self) -> None:
@@ -342,6 +345,7 @@ class Daemon:
         # No full collection mid-flight (onboard.gcpause): the vehicle hovers under PX4's own
         # control here, so this is the moment the one collection may take its time.
         self.gc.begin()
+        v.hold_yaw_deg = c.hold_yaw_deg()
         await _start_offboard(v, self.cfg.plan.offboard_retries, self.cfg.timeouts.offboard_s)
         c.setup.pipeline.begin_flight()
         fl.event(self.clock(), "begin_flight")

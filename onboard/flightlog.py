@@ -15,10 +15,14 @@ is ~1 kB: ~70 MB per hour at 20 Hz.
 Disk full (F19): any ``OSError`` while writing logs one warning and turns the logger into a
 no-op; the flight goes on and control timing is unchanged (writes are small and buffered).
 
-A tick line holds the pipeline's inputs (``t``, ``pos``, ``vel``, ``meas``: gate, capture time,
-world position, range) and its outputs (``sp`` setpoint, ``hold``, ``reason``, ``obs``, ``act``,
-``target``, ``coast``, ``est``, ``codes``), plus the phase, the vehicle mode and the per-stage
-latencies in microseconds (``lat``).
+A tick line holds the pipeline's inputs (``t``, ``pos``, ``vel``, ``yaw`` the vehicle's yaw in
+rad, ``meas``: gate, capture time, world position, range) and its outputs (``sp`` setpoint,
+``yaw_sp`` the yaw setpoint in degrees, 0 for contract v1, ``hold``, ``reason``, ``obs``, ``act``,
+``target``, ``coast``, ``est``, ``codes``, and for contract v2 ``xing``, the target plane's
+forward crossings as [gate, outcome, miss m]), plus the phase, the vehicle mode and the per-stage
+latencies in microseconds (``lat``). The header carries the course from above (``gates``: each
+gate's nominal centre, heading and normal) and, for v2, the yaw rate limit; a ``yaw_rate`` event
+records the limit read from the vehicle (its ``MPC_YAWRAUTO_MAX``).
 """
 
 from __future__ import annotations
@@ -182,19 +186,40 @@ def _num(v: Any) -> float:
 
 
 def tick_record(t_s: float, phase: str, mode: str | None, pos: Any, vel: Any, meas: list[Any],
-                out: Any, sent: bool, tick_us: float | None = None) -> dict[str, Any]:
-    """One "tick" line: the pipeline's inputs (``t``, ``pos``, ``vel``, ``meas``) and outputs."""
+                out: Any, sent: bool, tick_us: float | None = None,
+                yaw_rad: float = 0.0) -> dict[str, Any]:
+    """One "tick" line: the pipeline's inputs (``t``, ``pos``, ``vel``, ``yaw``, ``meas``) and
+    outputs."""
     lat = dict(out.latency_us)
     if tick_us is not None:
         lat["tick"] = tick_us
-    return {
+    rec = {
         "kind": "tick", "t": t_s, "phase": phase, "mode": mode,
-        "pos": [float(x) for x in pos], "vel": [float(x) for x in vel],
-        "meas": [m.as_list() for m in meas], "sp": list(out.velocity_m_s), "sent": sent,
+        "pos": [float(x) for x in pos], "vel": [float(x) for x in vel], "yaw": float(yaw_rad),
+        "meas": [m.as_list() for m in meas], "sp": list(out.velocity_m_s),
+        "yaw_sp": out.yaw_deg, "sent": sent,
         "hold": out.hold, "reason": out.reason, "coast": out.coasting, "target": out.target,
         "obs": out.obs, "act": out.action, "age": out.detection_age_s, "codes": out.codes,
         "est": out.gate_est_m, "lat": lat,
     }
+    if out.crossings:
+        rec["xing"] = out.crossings
+    return rec
+
+
+def gates_from_above(course: Any) -> list[dict[str, Any]]:
+    """Each gate's nominal pose for the log (what the plot draws from above): its nominal
+    centre, heading, tilt, unit normal, opening, and pivot (swinging gates)."""
+    from onboard import gateframe
+
+    out = []
+    for k, g in enumerate(course.gates):
+        n = gateframe.normal(g.heading_rad, g.tilt_rad).tolist()
+        out.append({"index": k, "centre_m": list(course.nominal_centre_m(k)),
+                    "heading_deg": g.heading_deg, "tilt_deg": g.tilt_deg, "normal": n,
+                    "opening_m": g.opening_m, "swinging": g.swinging,
+                    "pivot_m": list(g.pivot_m) if g.swinging else None})
+    return out
 
 
 def header_for(course_source: str | None, model_path: str, model_sha256: str, scenario: str,
@@ -228,34 +253,44 @@ def replay(directory: Path | str, model_path: Path | str | None = None) -> dict[
     from onboard.safety import Safety, SafetyConfig
 
     header, records = read_log(directory)
-    course = load_course(header["course_file"])
     policy = OnnxPolicy(model_path or header["model_path"])
     if policy.sha256 != header["model_sha256"]:
         raise ValueError(
             f"model sha256 {policy.sha256} differs from the logged {header['model_sha256']}"
         )
+    course = load_course(header["course_file"], v2_geometry=policy.v2)
     s = dict(header["safety"])
     s["limits"] = VelocityLimits(**s["limits"])
     s["world_min_m"] = tuple(s["world_min_m"])
     s["world_max_m"] = tuple(s["world_max_m"])
     ekf = header.get("ekf")
-    pipe = Pipeline(course, policy.scenario, policy, Safety(SafetyConfig(**s)),
-                    TrackerConfig(**header["tracker"]), header["v_max_m_s"],
-                    header.get("fly_through_s", 0.0),
-                    tracker_kind=header.get("tracker_kind", "cv"),
-                    ekf_cfg=None if ekf is None else PendulumEKFConfig(**ekf))
+    args = (Safety(SafetyConfig(**s)), TrackerConfig(**header["tracker"]), header["v_max_m_s"],
+            header.get("fly_through_s", 0.0))
+    kw = {"tracker_kind": header.get("tracker_kind", "cv"),
+          "ekf_cfg": None if ekf is None else PendulumEKFConfig(**ekf)}
+    if policy.v2:
+        from onboard.pipeline_v2 import PipelineV2
+
+        pipe: Pipeline = PipelineV2(course, policy, *args, **kw,
+                                    yaw_rate_max_rad_s=header["yaw_rate_max_rad_s"])
+    else:
+        pipe = Pipeline(course, policy.scenario, policy, *args, **kw)
     n = mismatches = 0
     first_bad: int | None = None
     for r in records:
         if r.get("kind") == "event" and r.get("event") == "begin_flight":
             pipe.begin_flight()
+        if r.get("kind") == "event" and r.get("event") == "yaw_rate" and policy.v2:
+            pipe.yaw_rate_max_rad_s = r["yaw_rate_max_rad_s"]  # type: ignore[attr-defined]
         if r.get("kind") != "tick":
             continue
         meas = [Measurement.from_list(m) for m in r["meas"]]
         out = pipe.tick(r["t"], np.array([_num(v) for v in r["pos"]]),
-                        np.array([_num(v) for v in r["vel"]]), meas)
+                        np.array([_num(v) for v in r["vel"]]), meas,
+                        drone_yaw_rad=_num(r.get("yaw", 0.0)))
         n += 1
-        if list(out.velocity_m_s) != [_num(v) for v in r["sp"]] or out.hold != r["hold"]:
+        if (list(out.velocity_m_s) != [_num(v) for v in r["sp"]] or out.hold != r["hold"]
+                or out.yaw_deg != _num(r.get("yaw_sp", 0.0))):
             mismatches += 1
             if first_bad is None:
                 first_bad = n - 1

@@ -89,6 +89,8 @@ class TickOutput:
     codes: list[str]  # tracker update result per measurement
     gate_est_m: list[list[float]]  # tracker position per gate (NaN rows: never seen)
     latency_us: dict[str, float] = field(default_factory=dict)
+    yaw_deg: float = 0.0  # the yaw setpoint sent with the velocity (contract v1: always 0)
+    crossings: list[list[Any]] = field(default_factory=list)  # v2: [gate, outcome, miss_m]
 
 
 def _floats3(x: Any, name: str) -> list[float]:
@@ -191,9 +193,10 @@ class Pipeline:
         self.target_since_s: float | None = None
         self.tracker_time_s: float | None = None
         self._nan_est = [math.nan] * self.tracker_cfg.dims
-        self._last_pose: tuple[list[float], list[float]] | None = None  # for warm()
+        self._last_pose: tuple[list[float], list[float], float] | None = None  # for warm()
         self._last_meas: list[Measurement] = []  # for warm()
         self._work: _TrackerWork | None = None  # a deferred tick's tracker work (settle())
+        self._yaw_meas_rad = 0.0  # this tick's vehicle yaw (tick's drone_yaw_rad)
 
     # -- trackers -----------------------------------------------------------------------------
     def _advance(self, t_s: float) -> float:
@@ -333,8 +336,8 @@ class Pipeline:
         shadow.trackers = [tr.copy() for tr in self.trackers]
         shadow.safety = copy.copy(self.safety)
         shadow._last_pose = None
-        pos, vel = self._last_pose
-        shadow.tick(t_s, pos, vel, self._last_meas)
+        pos, vel, yaw = self._last_pose
+        shadow.tick(t_s, pos, vel, self._last_meas, drone_yaw_rad=yaw)
 
     # -- the tick -----------------------------------------------------------------------------
     def begin_flight(self) -> None:
@@ -348,12 +351,15 @@ class Pipeline:
         drone_vel_m_s: np.ndarray,
         measurements: list[Measurement],
         defer: bool = False,
+        drone_yaw_rad: float = 0.0,
     ) -> TickOutput:
-        """One tick. With ``defer`` only the trackers the setpoint needs (the target, and the
+        """One tick; ``drone_yaw_rad`` is the vehicle's yaw (only contract v2's yaw rule reads
+        it). With ``defer`` only the trackers the setpoint needs (the target, and the
         gates checked for a switch) are brought up to date before it is computed; the rest
         waits for :meth:`settle`, and until then the output's ``codes`` and ``gate_est_m`` are
         incomplete. The numbers are the same either way (a test holds them equal)."""
         self.settle()
+        self._yaw_meas_rad = float(drone_yaw_rad)
         out = self._tick(t_s, drone_pos_m, drone_vel_m_s, measurements)
         if not defer:
             self.settle()
@@ -364,7 +370,7 @@ class Pipeline:
         t0 = time.perf_counter_ns()
         pos = _floats3(drone_pos_m, "drone_pos_m")
         vel = _floats3(drone_vel_m_s, "drone_vel_m_s")
-        self._last_pose = (pos, vel)
+        self._last_pose = (pos, vel, self._yaw_meas_rad)
         self._last_meas = list(measurements)
         self._work = work = self._plan(measurements, t_s)
         codes, gate_est = work.codes, work.gate_est
@@ -378,6 +384,22 @@ class Pipeline:
         if not math.isfinite(age):
             assert self.target_since_s is not None
             age = t_s - self.target_since_s
+        t2, obs_l, act_l, command = self._command(rel_pos, rel_vel)
+        t3 = time.perf_counter_ns()
+        d = self.safety.decide(command, pos, vel, age)
+        if not d.hold and d.velocity_m_s != (0.0, 0.0, 0.0):
+            self._last_command = d.velocity_m_s
+        t4 = time.perf_counter_ns()
+        lat = {"tracker": (t1 - t0) / 1e3, "policy": (t3 - t2) / 1e3, "safety": (t4 - t3) / 1e3,
+               "total": (t4 - t0) / 1e3}
+        return TickOutput(d.velocity_m_s, d.hold, d.reason, d.coasting, self.target, False, passed,
+                          obs_l, act_l, age, codes, gate_est, lat, self._yaw_deg(rel_pos, d.hold))
+
+    def _command(self, rel_pos: list[float], rel_vel: list[float]
+                 ) -> tuple[int, list[float] | None, list[float] | None,
+                            tuple[float, float, float] | None]:
+        """Contract v1: the observation, the policy's action and its velocity command (NaN for
+        a non-finite action, None without an observation), and when the policy started."""
         obs_l = act_l = None
         command: tuple[float, float, float] | None = None
         try:
@@ -401,15 +423,11 @@ class Pipeline:
                                                                  self.v_max_m_s)
             else:
                 command = (math.nan, math.nan, math.nan)
-        t3 = time.perf_counter_ns()
-        d = self.safety.decide(command, pos, vel, age)
-        if not d.hold and d.velocity_m_s != (0.0, 0.0, 0.0):
-            self._last_command = d.velocity_m_s
-        t4 = time.perf_counter_ns()
-        lat = {"tracker": (t1 - t0) / 1e3, "policy": (t3 - t2) / 1e3, "safety": (t4 - t3) / 1e3,
-               "total": (t4 - t0) / 1e3}
-        return TickOutput(d.velocity_m_s, d.hold, d.reason, d.coasting, self.target, False, passed,
-                          obs_l, act_l, age, codes, gate_est, lat)
+        return t2, obs_l, act_l, command
+
+    def _yaw_deg(self, rel_pos: list[float] | None, hold: bool) -> float:
+        """The yaw setpoint sent with this tick's velocity: contract v1 always flies yaw 0."""
+        return 0.0
 
     def _after_last_gate(self, t_s: float, pos: list[float], vel: list[float], passed: list[int],
                          codes: list[str], gate_est: list[list[float]],
@@ -422,9 +440,9 @@ class Pipeline:
         if self._last_command is not None and t_s - self._done_since_s < self.fly_through_s:
             d = self.safety.decide(self._last_command, pos, vel, 0.0)
             return TickOutput(d.velocity_m_s, d.hold, "fly_through", False, self.target, False,
-                              passed, None, None, 0.0, codes, gate_est, lat)
+                              passed, None, None, 0.0, codes, gate_est, lat, self._yaw_deg(None, True))
         return TickOutput((0.0, 0.0, 0.0), False, "done", False, self.target, True, passed,
-                          None, None, 0.0, codes, gate_est, lat)
+                          None, None, 0.0, codes, gate_est, lat, self._yaw_deg(None, True))
 
 
 class PoseHistory:

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 import onnxruntime as ort
 
-from onboard import contract
+from onboard import contract, contract_v2
 from onboard.contract import ContractError, Scenario
 from onboard.textio import read_bounded
 
@@ -57,6 +57,17 @@ _CONTRACT_FLOATS = {
     "kfrl.pos_scale_m": contract.POS_SCALE_M,
     "kfrl.vel_scale_m_s": contract.VEL_SCALE_M_S,
 }
+
+
+#: Contract v2's metadata a model must carry with exactly these values (floats compared as floats).
+_V2_EXACT = {k: v for k, v in contract_v2.metadata("", "").items()
+             if k not in ("kfrl.scenario", "kfrl.course", "kfrl.contract_version")}
+_V2_FLOAT_KEYS = (*_CONTRACT_FLOATS, "kfrl.yaw_rate_max_deg_s", "kfrl.yaw_face_near_m")
+#: What the daemon flies a v2 model as: 3D, continuous; the scenario's gates and start kinds are
+#: not v2's (a v2 course mixes static and swinging gates), only its dims are used.
+V2_SCENARIO = Scenario("3d", "dynamic", "random", "continuous")
+#: Above this observation size the self-test's {-1, 0, 1}^n grid is too big (v2: 3^13 = 1.6 M).
+_FULL_GRID_MAX_DIM = 8
 
 
 class PolicyError(RuntimeError):
@@ -142,14 +153,37 @@ def _check_integrity(path: Path, data: bytes, manifest: Mapping[str, Any]) -> st
     return digest
 
 
+def _check_contract_v2(path: Path, meta: Mapping[str, str], expected: Scenario | None) -> None:
+    """A kfrl-contract/2 model's metadata against ``onboard.contract_v2`` (the names and values
+    ``contract_v2.metadata`` writes); a thesis scenario asked for is a mismatch."""
+    if expected is not None:
+        raise PolicyError(f"{path}: scenario mismatch: expected {expected.name!r}, found a "
+                          f"{contract_v2.CONTRACT_VERSION} model ({meta.get('kfrl.scenario')!r})")
+    for key, want in _V2_EXACT.items():
+        found = meta.get(key)
+        if key in _V2_FLOAT_KEYS:
+            try:
+                ok = found is not None and float(found) == float(want)
+            except ValueError:
+                ok = False
+        else:
+            ok = found == want
+        if not ok:
+            raise PolicyError(f"{path}: {contract_v2.CONTRACT_VERSION} metadata {key}: expected "
+                              f"{want!r}, found {found!r}")
+
+
 def _check_contract(
     path: Path, meta: Mapping[str, str], expected: Scenario | None
 ) -> Scenario:
     version = meta.get("kfrl.contract_version")
+    if version == contract_v2.CONTRACT_VERSION:
+        _check_contract_v2(path, meta, expected)
+        return V2_SCENARIO
     if version != contract.CONTRACT_VERSION:
         raise PolicyError(
-            f"{path}: contract version mismatch: expected {contract.CONTRACT_VERSION!r}, "
-            f"found {version!r}"
+            f"{path}: contract version mismatch: expected {contract.CONTRACT_VERSION!r} "
+            f"or {contract_v2.CONTRACT_VERSION!r}, found {version!r}"
         )
     for key, want in _CONTRACT_FLOATS.items():
         found = meta.get(key)
@@ -234,6 +268,20 @@ def _check_tracker(
     )
 
 
+def _self_test_points(n: int) -> itertools.chain[tuple[float, ...]] | itertools.product[tuple[float, ...]]:
+    """{-1, 0, 1}^n up to ``_FULL_GRID_MAX_DIM``; above, the box's centre, its face centres
+    (one component +-1) and its corners {-1, 1}^n."""
+    if n <= _FULL_GRID_MAX_DIM:
+        return itertools.product((-1.0, 0.0, 1.0), repeat=n)
+    faces = (tuple(v if j == i else 0.0 for j in range(n)) for i in range(n) for v in (-1.0, 1.0))
+    return itertools.chain([(0.0,) * n], faces, itertools.product((-1.0, 1.0), repeat=n))
+
+
+def _grid_name(n: int) -> str:
+    return (f"{{-1, 0, 1}}^{n}" if n <= _FULL_GRID_MAX_DIM
+            else f"the centre, face centres and corners of [-1, 1]^{n}")
+
+
 class OnnxPolicy:
     """An exported policy, verified and ready to run.
 
@@ -275,6 +323,12 @@ class OnnxPolicy:
 
         self.metadata: dict[str, str] = dict(self._session.get_modelmeta().custom_metadata_map)
         self.scenario = _check_contract(self.path, self.metadata, expected_scenario)
+        self.contract_version = self.metadata["kfrl.contract_version"]
+        self.v2 = self.contract_version == contract_v2.CONTRACT_VERSION
+        # v1: the thesis scenario's name; v2: what it was trained on, e.g. 3d-random_course-...
+        self.scenario_name = self.metadata["kfrl.scenario"] if self.v2 else self.scenario.name
+        self.obs_dim = contract_v2.OBS_DIM if self.v2 else self.scenario.obs_dim
+        self.act_dim = contract_v2.ACT_DIM if self.v2 else self.scenario.act_dim
         self.discrete = self.scenario.actions == "discrete"
         self.tracker_kind, self.tracker_settings, self.ekf_settings = _check_tracker(
             self.path, self.metadata
@@ -282,17 +336,16 @@ class OnnxPolicy:
         self._check_signature()
         self._bind()
         self._self_test()
-        log.info("loaded policy %s (%s, sha256 %s)", self.path, self.scenario.name,
+        log.info("loaded policy %s (%s, sha256 %s)", self.path, self.scenario_name,
                  self.sha256[:12])
 
     def _check_signature(self) -> None:
-        sc = self.scenario
         inputs = self._session.get_inputs()
         if [i.name for i in inputs] != [INPUT_NAME]:
             raise PolicyError(
                 f"{self.path}: inputs: expected [{INPUT_NAME!r}], found {[i.name for i in inputs]}"
             )
-        _check_tensor(self.path, inputs[0], "input", "tensor(float)", (1, sc.obs_dim))
+        _check_tensor(self.path, inputs[0], "input", "tensor(float)", (1, self.obs_dim))
         outputs = {o.name: o for o in self._session.get_outputs()}
         if ACTION_NAME not in outputs:
             raise PolicyError(
@@ -302,30 +355,29 @@ class OnnxPolicy:
             _check_tensor(self.path, outputs[ACTION_NAME], "output", "tensor(int64)", (1,))
         else:
             _check_tensor(self.path, outputs[ACTION_NAME], "output", "tensor(float)",
-                          (1, sc.act_dim))
+                          (1, self.act_dim))
         extra = set(outputs) - {ACTION_NAME, Q_VALUES_NAME}
         if extra:
             raise PolicyError(f"{self.path}: outputs: unexpected {sorted(extra)}")
         if Q_VALUES_NAME in outputs:
             _check_tensor(self.path, outputs[Q_VALUES_NAME], "output", "tensor(float)",
-                          (1, sc.act_dim))
+                          (1, self.act_dim))
         self.output_names = tuple(o.name for o in self._session.get_outputs())
 
     def _bind(self) -> None:
-        sc = self.scenario
-        self._obs = np.zeros((1, sc.obs_dim), dtype=np.float32)
-        self._obs_shape = (sc.obs_dim,)
+        self._obs = np.zeros((1, self.obs_dim), dtype=np.float32)
+        self._obs_shape = (self.obs_dim,)
         if self.discrete:
             self._action = np.zeros((1,), dtype=np.int64)
         else:
-            self._action = np.zeros((1, sc.act_dim), dtype=np.float32)
+            self._action = np.zeros((1, self.act_dim), dtype=np.float32)
         self._io = self._session.io_binding()
         self._io.bind_input(INPUT_NAME, "cpu", 0, np.float32, self._obs.shape,
                             self._obs.ctypes.data)
         self._io.bind_output(ACTION_NAME, "cpu", 0, self._action.dtype, self._action.shape,
                              self._action.ctypes.data)
         if Q_VALUES_NAME in self.output_names:
-            self.q_values = np.zeros((1, sc.act_dim), dtype=np.float32)
+            self.q_values = np.zeros((1, self.act_dim), dtype=np.float32)
             self._io.bind_output(Q_VALUES_NAME, "cpu", 0, np.float32, self.q_values.shape,
                                  self.q_values.ctypes.data)
         # The public wrapper does WebGPU graph-capture bookkeeping on every call (~0.3 µs of
@@ -343,29 +395,29 @@ class OnnxPolicy:
 
     def _self_test(self) -> None:
         """Run the model on every point of {-1, 0, 1}^obs_dim, the centre, edges and corners of
-        the contract's observation box (243 runs for obs_dim 5, a few ms). A non-finite action
+        the contract's observation box (243 runs for obs_dim 5, a few ms; for v2's 13 the centre,
+        the 26 face centres and the 8192 corners, ``_self_test_points``). A non-finite action
         or Q-value, or a move index out of range, anywhere refuses the model at load: ``--check``
         finds it on the ground instead of the safety layer in the air (F10 stays the backstop
         for inputs in between). The runs double as the warm-up: the first call allocates ORT's
         arena, which must never happen in flight."""
-        sc = self.scenario
         has_q = Q_VALUES_NAME in self.output_names
-        for point in itertools.product((-1.0, 0.0, 1.0), repeat=sc.obs_dim):
+        for point in _self_test_points(self.obs_dim):
             self._obs_row[:] = point
             self._run()
             bad = ""
             if self.discrete:
                 move = int(self._action_row[0])
-                if not 0 <= move < sc.act_dim:
-                    bad = f"move index {move} (expected 0..{sc.act_dim - 1})"
+                if not 0 <= move < self.act_dim:
+                    bad = f"move index {move} (expected 0..{self.act_dim - 1})"
             elif not np.all(np.isfinite(self._action_row)):
                 bad = f"non-finite action {self._action_row.tolist()}"
             if not bad and has_q and not np.all(np.isfinite(self.q_values)):
                 bad = f"non-finite Q-values {self.q_values[0].tolist()}"
             if bad:
                 raise PolicyError(f"{self.path}: self-test: {bad} for observation "
-                                  f"{list(point)} (the model is run on {{-1, 0, 1}}^"
-                                  f"{sc.obs_dim} at load)")
+                                  f"{list(point)} (the model is run on {_grid_name(self.obs_dim)} "
+                                  "at load)")
 
     def act(self, obs: np.ndarray) -> np.ndarray | int:
         """One contract observation (obs_dim,) -> continuous: a float32 (act_dim,) array (a fresh
@@ -393,4 +445,4 @@ class OnnxPolicy:
         )
 
     def __repr__(self) -> str:
-        return f"OnnxPolicy({str(self.path)!r}, scenario={self.scenario.name!r})"
+        return f"OnnxPolicy({str(self.path)!r}, scenario={self.scenario_name!r})"

@@ -30,12 +30,13 @@ import logging
 from dataclasses import asdict, dataclass, replace
 from typing import Any
 
-from onboard import contract, flightlog, params
+from onboard import contract, contract_v2, flightlog, params
 from onboard.calibration import CalibrationError, calibrated, load_calibration
 from onboard.config import FlightConfig
 from onboard.course import Course, CourseError, load_course
 from onboard.detection import GateDetector
 from onboard.pipeline import Pipeline, tracker_for_policy
+from onboard.pipeline_v2 import PipelineV2
 from onboard.policy import OnnxPolicy, PolicyError
 from onboard.realtime import realtime_refusal
 from onboard.safety import Safety, SafetyConfig
@@ -81,7 +82,8 @@ def load_setup(cfg: FlightConfig) -> Setup:
     """Course, parameter file, model, safety limits and pipeline; FlightAbort(EXIT_CONFIG) on
     anything refused."""
     try:
-        course = load_course(cfg.course_file)
+        # v2 geometry is read here and refused below unless the model flies contract v2.
+        course = load_course(cfg.course_file, v2_geometry=True)
     except CourseError as e:
         raise FlightAbort(EXIT_CONFIG, f"course: {e}") from None
     try:
@@ -92,6 +94,7 @@ def load_setup(cfg: FlightConfig) -> Setup:
         policy = OnnxPolicy(cfg.resolved_model_path())
     except (PolicyError, contract.ContractError) as e:
         raise FlightAbort(EXIT_CONFIG, f"model: {e}") from None
+    refuse_v1_on_v2_course(course, policy)
     if cfg.limits.v_max_m_s != contract.V_MAX_M_S:
         raise FlightAbort(EXIT_CONFIG, f"limits.v_max_m_s: {cfg.limits.v_max_m_s} differs from "
                           f"the contract's V_MAX_M_S {contract.V_MAX_M_S}")
@@ -105,9 +108,17 @@ def load_setup(cfg: FlightConfig) -> Setup:
     )
     # The estimator the policy was trained with, from the model's metadata.
     tracker = tracker_for_policy(policy, policy.scenario, course)
-    pipeline = Pipeline(course, policy.scenario, policy, Safety(safety_cfg), tracker.cfg,
-                        cfg.limits.v_max_m_s, cfg.plan.stop_after_gate_s,
-                        tracker_kind=tracker.kind, ekf_cfg=tracker.ekf_cfg)
+    pipeline: Pipeline
+    if policy.v2:
+        pipeline = PipelineV2(course, policy, Safety(safety_cfg), tracker.cfg,
+                              cfg.limits.v_max_m_s, cfg.plan.stop_after_gate_s,
+                              tracker_kind=tracker.kind, ekf_cfg=tracker.ekf_cfg)
+        yaw_max = expected.get("MPC_YAWRAUTO_MAX")  # until the vehicle's own is read
+        pipeline.set_yaw_rate_limit(None if yaw_max is None else float(yaw_max.value))
+    else:
+        pipeline = Pipeline(course, policy.scenario, policy, Safety(safety_cfg), tracker.cfg,
+                            cfg.limits.v_max_m_s, cfg.plan.stop_after_gate_s,
+                            tracker_kind=tracker.kind, ekf_cfg=tracker.ekf_cfg)
     detector = None
     if cfg.camera.source in ("udp-frames", "opencv"):
         import cv2
@@ -117,6 +128,20 @@ def load_setup(cfg: FlightConfig) -> Setup:
         cv2.setNumThreads(1)
         detector = GateDetector(_detector_course(course, cfg))
     return Setup(course, expected, policy, safety_cfg, tracker, pipeline, detector)
+
+
+def refuse_v1_on_v2_course(course: Course, policy: OnnxPolicy) -> None:
+    """A kfrl-contract/1 model on a course that needs v2 geometry (a static gate, a heading, a
+    tilt): FlightAbort(EXIT_CONFIG) naming every such feature. v1 observations are in the world
+    frame with every gate facing north, so the model would fly those gates wrongly."""
+    features = course.v2_features()
+    if policy.v2 or not features:
+        return
+    raise FlightAbort(
+        EXIT_CONFIG,
+        f"model: {policy.path} is {policy.contract_version} (every gate facing north), but course "
+        f"{course.name!r} ({course.source}) needs contract v2 geometry: {'; '.join(features)}. "
+        f"Fly it with a {contract_v2.CONTRACT_VERSION} model (docs/onboard.md)")
 
 
 def _detector_course(course: Course, cfg: FlightConfig) -> Course:
@@ -132,17 +157,23 @@ def _detector_course(course: Course, cfg: FlightConfig) -> Course:
 
 
 def log_header(cfg: FlightConfig, s: Setup) -> dict[str, Any]:
+    p = s.policy
+    extra: dict[str, Any] = {
+        "config": cfg.source, "camera_source": cfg.camera.source,
+        "fly_through_s": cfg.plan.stop_after_gate_s,
+        "tracker_kind": s.tracker.kind,
+        "ekf": None if s.tracker.ekf_cfg is None else asdict(s.tracker.ekf_cfg),
+        "contract_version": p.contract_version,
+        "contract": (contract_v2.metadata(p.scenario_name, s.course.name) if p.v2
+                     else contract.metadata(p.scenario)),
+        "gates": flightlog.gates_from_above(s.course),
+    }
+    if isinstance(s.pipeline, PipelineV2):
+        extra["yaw_rate_max_rad_s"] = s.pipeline.yaw_rate_max_rad_s
     return flightlog.header_for(
         s.course.source if cfg.course_file is not None else None,
-        str(s.policy.path), s.policy.sha256, s.policy.scenario.name,
-        s.safety_cfg, s.tracker.cfg, cfg.limits.v_max_m_s,
-        [g.x_m for g in s.course.gates],
-        {"config": cfg.source, "camera_source": cfg.camera.source,
-         "fly_through_s": cfg.plan.stop_after_gate_s,
-         "tracker_kind": s.tracker.kind,
-         "ekf": None if s.tracker.ekf_cfg is None else asdict(s.tracker.ekf_cfg),
-         "contract": contract.metadata(s.policy.scenario)},
-    )
+        str(p.path), p.sha256, p.scenario_name, s.safety_cfg, s.tracker.cfg,
+        cfg.limits.v_max_m_s, [g.x_m for g in s.course.gates], extra)
 
 
 
@@ -167,7 +198,8 @@ def check(cfg: FlightConfig) -> tuple[int, str]:
     except FlightAbort as e:
         return e.code, e.reason
     msg = (f"ok: course {s.course.name!r} ({len(s.course.gates)} gates), model "
-           f"{s.policy.path} ({s.policy.scenario.name}, sha256 {s.policy.sha256[:12]}), "
+           f"{s.policy.path} ({s.policy.scenario_name}, {s.policy.contract_version}, sha256 "
+           f"{s.policy.sha256[:12]}), "
            f"{len(s.expected_params)} expected parameters")
     prio = cfg.limits.realtime_priority
     if prio:

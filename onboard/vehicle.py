@@ -95,6 +95,10 @@ class Vehicle:
         self.param: ParamAsync | None = None
         self._sync_offboard: SyncOffboard | None = None
         self._sync_action: SyncAction | None = None
+        # The yaw every zero-velocity setpoint carries (a velocity without a yaw argument, the
+        # watchdog's): 0 = north, as contract v1 always flies; a v2 flight keeps it at its last
+        # yaw setpoint, so stopping does not also turn the vehicle north.
+        self.hold_yaw_deg = 0.0
 
     async def connect(self) -> None:
         """Open the link and wait until the configured autopilot's system id shows up."""
@@ -229,9 +233,10 @@ class Vehicle:
             raise VehicleError("land", e.result) from None
 
     async def set_velocity_ned(
-        self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
+        self, v_m_s: tuple[float, float, float], yaw_deg: float | None = None
     ) -> None:
         assert self.offboard is not None
+        yaw_deg = self.hold_yaw_deg if yaw_deg is None else yaw_deg
         _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             await self.offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
@@ -239,12 +244,13 @@ class Vehicle:
             raise VehicleError("set_velocity_ned", e.result) from None
 
     def set_velocity_ned_now(
-        self, v_m_s: tuple[float, float, float], yaw_deg: float = 0.0
+        self, v_m_s: tuple[float, float, float], yaw_deg: float | None = None
     ) -> None:
         """The control tick's send: the sync plugin called on the loop thread. It only queues one
         MAVLink message, a fraction of the async wrapper's executor round trip (docs/onboard.md
         has both). Should it ever block, the watchdog trips."""
         assert self._sync_offboard is not None
+        yaw_deg = self.hold_yaw_deg if yaw_deg is None else yaw_deg
         _refuse_nonfinite(v_m_s, yaw_deg)
         try:
             self._sync_offboard.set_velocity_ned(VelocityNedYaw(*v_m_s, yaw_deg))
@@ -272,7 +278,7 @@ class Vehicle:
         if self._sync_offboard is None or self._sync_action is None:
             return
         try:
-            self._sync_offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0))
+            self._sync_offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, self.hold_yaw_deg))
         except Exception as e:  # the watchdog must reach the Hold request whatever happens
             log.error("watchdog: zero setpoint failed: %s", e)
         try:

@@ -77,3 +77,35 @@ def build_pursuit_onnx(
     path.write_bytes(model.SerializeToString())
     write_manifest(path, meta, {"kind": "pursuit" if nan is None else f"pursuit-nan-{nan}"})
     return path
+
+
+def build_pursuit_v2_onnx(path: Path, meta: dict[str, str] | None = None) -> Path:
+    """A kfrl-contract/2 pursuit policy: action = obs[0:3], i.e. fly at the target's predicted
+    centre in its gate frame (the NED command is then along R R^T rel = rel). ``meta`` overrides
+    metadata entries (a wrong one must be refused)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    from onboard import contract_v2
+
+    def ints(name: str, v: int) -> onnx.NodeProto:
+        return helper.make_node("Constant", [], [name], value=helper.make_tensor(
+            name, TensorProto.INT64, [1], [v]))
+
+    nodes = [ints("starts", 0), ints("ends", 3), ints("axes", 1),
+             helper.make_node("Slice", ["obs", "starts", "ends", "axes"], ["action"])]
+    graph = helper.make_graph(
+        nodes, "pursuit_v2",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, [1, contract_v2.OBS_DIM])],
+        [helper.make_tensor_value_info("action", TensorProto.FLOAT, [1, contract_v2.ACT_DIM])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    md = {**contract_v2.metadata("3d-pursuit-continuous", "any"), **(meta or {})}
+    for k, v in md.items():
+        model.metadata_props.append(onnx.StringStringEntryProto(key=k, value=v))
+    onnx.checker.check_model(model)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(model.SerializeToString())
+    write_manifest(path, md, {"kind": "pursuit-v2"})
+    return path
