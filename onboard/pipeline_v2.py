@@ -48,8 +48,9 @@ def _rows(R: np.ndarray) -> Rows:
 
 
 def _to_gate(R: Rows, v: list[float]) -> list[float]:
-    """R^T v, summed in the order ``contract_v2.observation_batch`` sums (bit-identical)."""
-    return [R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]
+    """R^T v, summed as ``contract_v2.observation_batch``'s numpy sum does, bit for bit: from
+    +0.0 (its identity, which also decides the sign of a zero), in index order."""
+    return [0.0 + R[0][i] * v[0] + R[1][i] * v[1] + R[2][i] * v[2] for i in range(3)]
 
 
 def _to_world(R: Rows, v: list[float]) -> list[float]:
