@@ -1,0 +1,98 @@
+"""Contract v2 flights of the daemon (in this process, real MAVSDK) against the mock PX4.
+
+``test_v2_pursuit_turns_to_face_offset_gates`` runs on today's mock: a v1-geometry course (every
+gate faces north, which the mock renders) whose gates sit 2 m left and right of the line, so the
+yaw rule must turn the vehicle both ways, and the mock's detections camera sees the gates from
+the vehicle's true yaw. ``test_v2_pursuit_flies_the_slalom`` needs the mock to fly a v2 course
+(gates at any heading: S7-MOCK2); until it is merged the mock refuses the slalom, which the strict
+xfail records. Once the mock flies v2, the test passes and the strict xfail fails: remove it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard import daemon, flightlog
+from onboard.course import load_course
+from onboard.course_toml import dump_course
+from sitl.control import MockControl
+from tests.onboard._daemon_support import config_for, forward_passes, running_mock, setpoints, truth
+from tests.onboard.pursuit_model import build_pursuit_v2_onnx
+
+pytestmark = [pytest.mark.integration, pytest.mark.filterwarnings("ignore::ResourceWarning")]
+
+
+@pytest.fixture(scope="module")
+def v2_model(tmp_path_factory) -> Path:
+    pytest.importorskip("onnx")
+    return build_pursuit_v2_onnx(tmp_path_factory.mktemp("models") / "pursuit_v2.onnx")
+
+
+def _offset_course(path: Path) -> Path:
+    """The default course with its gates still (zero swing) at y = +2 m and y = -2 m."""
+    c = load_course(None)
+    still = {"rod_length_m": (2.5, 2.5), "amplitude_rad": (0.0, 0.0), "phase_rad": (0.0, 0.0),
+             "omega_rad_s": (0.0, 0.0)}
+    gates = (replace(c.gates[0], pivot_m=(8.0, 2.0, 0.0), **still),
+             replace(c.gates[1], pivot_m=(16.0, -2.0, 0.0), **still))
+    path.write_text(dump_course(replace(c, name="offset", gates=gates)))
+    assert not load_course(path).v2_features()  # the mock flies it today
+    return path
+
+
+def _flying_ticks(log: Path) -> list[dict]:
+    _, records = flightlog.read_log(log)
+    return [r for r in records if r.get("kind") == "tick" and r["phase"] == "fly" and r["sent"]]
+
+
+def test_v2_pursuit_turns_to_face_offset_gates(tmp_path: Path, v2_model: Path) -> None:
+    course = _offset_course(tmp_path / "offset.toml")
+    with running_mock(tmp_path / "mock", seed=5, camera="detections",
+                      extra=["--course", str(course)]) as mock:
+        cfg = replace(config_for(mock, v2_model, tmp_path, "udp-detections"), course_file=course)
+        code, d = daemon.run(cfg, log_dir=tmp_path / "log")
+        t = truth(mock)
+        sps = setpoints(mock)
+        with MockControl(mock.control_port) as ctl:
+            traj = ctl.trajectory()
+    assert code == daemon.EXIT_OK, d.exit_reason
+    assert [k for k, _ in d.gates_passed] == [0, 1]
+    passes = forward_passes(t)
+    assert set(passes) == {0, 1} and all(p["inside_opening"] for p in passes.values()), passes
+    ticks = _flying_ticks(tmp_path / "log")
+    yaw_sp = np.array([r["yaw_sp"] for r in ticks])
+    # Rate-limited: at most 90 deg/s x 50 ms between consecutive setpoints.
+    assert np.max(np.abs(np.diff(yaw_sp))) <= 4.5 + 1e-9
+    # Turned to face gate 1 (right, ~+14 deg) and then gate 2 (left, ~-27 deg from gate 1).
+    assert yaw_sp.max() > 8.0 and yaw_sp.min() < -15.0
+    # The vehicle got the yaw: the setpoints the mock received carry it, and it turned.
+    got = [math.degrees(sp["yaw_rad"]) for sp in sps if math.isfinite(sp.get("yaw_rad", math.nan))]
+    assert max(got) > 8.0 and min(got) < -15.0
+    true_yaw = np.degrees([row["yaw_rad"] for row in traj])
+    assert true_yaw.max() > 8.0 and true_yaw.min() < -15.0
+    # The log replays bit for bit, yaw included.
+    r = flightlog.replay(tmp_path / "log")
+    assert r["ticks"] > 50 and r["mismatches"] == 0, r
+
+
+@pytest.mark.xfail(strict=True, reason="needs the mock's v2 gates (S7-MOCK2): today it refuses "
+                                        "the slalom course")
+def test_v2_pursuit_flies_the_slalom(tmp_path: Path, v2_model: Path) -> None:
+    slalom = Path(str(resources.files("onboard.data").joinpath("courses", "slalom.toml")))
+    with running_mock(tmp_path / "mock", seed=7, camera="frames",
+                      extra=["--course", str(slalom)]) as mock:
+        cfg = replace(config_for(mock, v2_model, tmp_path, "udp-frames"), course_file=slalom)
+        cfg = replace(cfg, timeouts=replace(cfg.timeouts, flight_s=40.0))
+        code, d = daemon.run(cfg, log_dir=tmp_path / "log")
+        t = truth(mock)
+    assert code == daemon.EXIT_OK, d.exit_reason
+    assert [k for k, _ in d.gates_passed] == [0, 1, 2, 3, 4]
+    passes = forward_passes(t)
+    assert set(passes) == {0, 1, 2, 3, 4}, passes
+    assert flightlog.replay(tmp_path / "log")["mismatches"] == 0
