@@ -1,10 +1,13 @@
 """``kfrl-onboard plot LOG``: a flight log as a figure.
 
 With matplotlib (the ``plot`` extra, ``pip install 'kfrl[plot]'``): four panels with axes in
-metres, seconds, m/s and microseconds: the top view and the side view (each gate's swing path:
-the course's envelope for its pivot, rod and amplitude, the detected gate centres and the
-tracker's estimates; the vehicle's track; the pass points, where the track crosses each gate's
-x), commanded vs measured velocity over time, and the control tick's latency over time.
+metres, seconds, m/s and microseconds: the top view and the side view (each gate: a swinging
+gate's swing path, the course's envelope for its pivot, rod and amplitude, or a static gate's
+opening, and an arrow along its normal, the way it is flown through; the detected gate centres
+and the tracker's estimates; the vehicle's track, with its yaw as short arrows in the top view;
+the pass points, where the track crosses each gate's plane along its normal), commanded vs
+measured velocity over time, and the control tick's latency over time. Logs from before the
+header carried the gates' poses (``gates``) are drawn as v1 courses (every gate facing north).
 
 Without matplotlib: the OpenCV PNG of before (no axes or legend), with a message that says so.
 matplotlib is imported inside the functions: the daemon never loads it
@@ -50,16 +53,25 @@ def plot(directory: Path | str, out: Path | str | None = None) -> Path:
     return out_path
 
 
-def pass_points(pos: np.ndarray, gate_x_m: list[float]) -> list[tuple[int, np.ndarray]]:
-    """(gate, position) where the track first crosses each gate's x, linearly interpolated."""
+def pass_points(pos: np.ndarray, gate_x_m: list[float],
+                gates: list[dict[str, Any]] | None = None) -> list[tuple[int, np.ndarray]]:
+    """(gate, position) where the track first crosses each gate's plane forwards along its
+    normal (``gates``: the log header's poses), within three openings of its nominal centre,
+    linearly interpolated; without ``gates``, each gate's x (v1: every gate faces north)."""
+    if gates is None:
+        gates = [{"centre_m": [gx, 0.0, 0.0], "normal": [1.0, 0.0, 0.0], "opening_m": math.inf}
+                 for gx in gate_x_m]
     found = []
-    for gi, gx in enumerate(gate_x_m):
+    for gi, g in enumerate(gates):
+        c, n = np.array(g["centre_m"], dtype=np.float64), np.array(g["normal"], dtype=np.float64)
+        side = (pos - c) @ n
         for a, b in itertools.pairwise(range(len(pos))):
-            xa, xb = pos[a, 0], pos[b, 0]
-            if np.isfinite(xa) and np.isfinite(xb) and xa < gx <= xb:
-                w = (gx - xa) / (xb - xa)
-                found.append((gi, pos[a] + w * (pos[b] - pos[a])))
-                break
+            xa, xb = side[a], side[b]
+            if np.isfinite(xa) and np.isfinite(xb) and xa < 0.0 <= xb:
+                p = pos[a] + (-xa / (xb - xa)) * (pos[b] - pos[a])
+                if np.linalg.norm(p - c) <= 3.0 * g["opening_m"]:
+                    found.append((gi, p))
+                    break
     return found
 
 
@@ -69,22 +81,50 @@ def _swing_envelopes(header: dict[str, Any]) -> list[tuple[float, np.ndarray]]:
     the gate of any flight on this course swings inside it (a flight's own rod length and
     amplitude are drawn per episode by the world and are not in the log). Empty when the
     course cannot be loaded."""
+    from onboard import gateframe
     from onboard.course import CourseError, load_course
 
     try:
-        course = load_course(header.get("course_file"))
+        course = load_course(header.get("course_file"), v2_geometry=True)
     except (OSError, CourseError, ValueError):
         return []
     out = []
     for g in course.gates:
+        if not g.swinging:  # a static gate: its opening, across its normal
+            y_axis = gateframe.rotation(g.heading_rad, g.tilt_rad)[:, 1]
+            half = 0.5 * g.opening_m * np.array([-1.0, 1.0])[:, None]
+            out.append((g.pivot_m[0], np.array(g.pivot_m) + half * y_axis))
+            continue
         arc = np.linspace(-g.amplitude_rad[1], g.amplitude_rad[1], 41)
         th = np.concatenate([arc, arc[::-1], arc[:1]])
         rod_m = np.concatenate([np.full(41, g.rod_length_m[1]), np.full(41, g.rod_length_m[0]),
                                 [g.rod_length_m[1]]])
-        c = np.stack([np.full_like(th, g.pivot_m[0]), g.pivot_m[1] + rod_m * np.sin(th),
-                      g.pivot_m[2] - rod_m * np.cos(th)], axis=1)
+        c = gateframe.swing_centre_m(np.array(g.pivot_m), g.heading_rad, g.tilt_rad, rod_m, th)
         out.append((g.pivot_m[0], c))
     return out
+
+
+def _headings_and_yaw(top: Any, side: Any, header: dict[str, Any],
+                      ticks: list[dict[str, Any]], pos: np.ndarray) -> None:
+    """Each gate's normal as an arrow at its nominal centre (both views), and the vehicle's
+    yaw along its track (top view, every 0.5 s)."""
+    gates = header.get("gates") or []
+    if gates:
+        c = np.array([g["centre_m"] for g in gates], dtype=np.float64)
+        n = np.array([g["normal"] for g in gates], dtype=np.float64)
+        for ax, axis, sign in ((top, 1, 1.0), (side, 2, -1.0)):
+            ax.quiver(c[:, 0], sign * c[:, axis], n[:, 0], sign * n[:, axis], color="darkgreen",
+                      angles="xy", scale_units="xy", scale=0.8, width=0.004,
+                      label="gate heading (normal)")
+    if not ticks:
+        return
+    yaw = np.array([_num(r.get("yaw")) for r in ticks])  # logs from before yaw: None, dropped
+    keep = np.arange(0, len(ticks), 10)  # every 10th tick: 0.5 s at 20 Hz
+    keep = keep[np.isfinite(yaw[keep]) & np.all(np.isfinite(pos[keep]), axis=1)]
+    if len(keep):
+        top.quiver(pos[keep, 0], pos[keep, 1], np.cos(yaw[keep]), np.sin(yaw[keep]),
+                   color="tab:purple", angles="xy", scale_units="xy", scale=2.0, width=0.003,
+                   label="vehicle yaw")
 
 
 def figure(directory: Path | str) -> Any:
@@ -130,12 +170,15 @@ def _views(top: Any, side: Any, header: dict[str, Any], ticks: list[dict[str, An
             ax.scatter(e[:, 0], sign * e[:, axis], s=2, color="tab:orange", alpha=0.4,
                        label="tracker estimates")
         ax.plot(pos[:, 0], sign * pos[:, axis], color="tab:blue", lw=1.5, label="vehicle")
-        for k, (_gi, p) in enumerate(pass_points(pos, header.get("gate_x_m", []))):
+        for k, (_gi, p) in enumerate(pass_points(pos, header.get("gate_x_m", []),
+                                                 header.get("gates"))):
             ax.plot(p[0], sign * p[axis], "rx", ms=10, mew=2, label="pass point" if k == 0 else None)
             ax.annotate(f"{sign * p[axis]:+.2f} m", (p[0], sign * p[axis]),
                         textcoords="offset points", xytext=(6, -12), color="red")
         ax.set(xlabel="x north [m]", ylabel=ylabel, title=title)
         ax.grid(alpha=0.3)
+    _headings_and_yaw(top, side, header, ticks, pos)
+    for ax in (top, side):
         ax.legend(loc="upper left", fontsize="small")
     top.set_aspect("equal", adjustable="datalim")
 
