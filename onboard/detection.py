@@ -7,9 +7,13 @@ Frames.
   ZYX, mount-to-body); with zero rotation optical z = body x, optical x = body y, optical y =
   body z.
 - NED course frame: x north (along the course), y east, z down.
-- Gate frame: origin at the gate centre, x along the course, y and z in the gate's face. Marker
-  ``ids[i]`` has its centre at ``centres_m[i]`` = (y, z) on that face and faces -x (the
-  approaching drone); ``size_m`` is the side of the black marker square.
+- Gate frame (``onboard.gateframe``): origin at the gate centre, x along the gate's normal (the
+  way it is flown through; north for a v1 gate), y to the flyer's right and z down in the gate's
+  face. Marker ``ids[i]`` has its centre at ``centres_m[i]`` = (y, z) on that face and faces -x
+  (the approaching drone); ``size_m`` is the side of the black marker square. Nothing here
+  depends on the gate's heading: the pose solved is the gate's, at any heading, and
+  :func:`camera_to_world` turns it into the course frame with the vehicle's yaw
+  (tests/onboard/test_detection_heading.py).
 
 The pose of a gate comes from all of its visible markers' corners at once (``cv2.solvePnP``:
 SQPNP for two or more markers, IPPE_SQUARE for a single one); the gate centre is the translation
