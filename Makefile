@@ -22,8 +22,10 @@ install-dev: $(PY)
 	$(PIP) install --quiet -e '.[sitl,train,dev]'
 	$(PIP) install --quiet --no-deps 'MAVProxy==1.8.75'
 
+# COURSE: a bundled course (thesis, slalom, loop); thesis is the default course of before.
+COURSE ?= thesis
 demo: install-fly
-	$(PY) -m onboard.demo
+	$(PY) -m onboard.demo --course $(COURSE)
 
 env-demo: install-dev
 	$(VENV)/bin/kfrl-env-demo --out runs/env_demo.png

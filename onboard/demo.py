@@ -7,10 +7,16 @@ gates passed, flight time, miss distances from the mock's ground truth, latency 
 flight log (JSON lines and ``flight.ulg``), the mock's ground truth and the plot (matplotlib with
 the ``plot`` extra, else OpenCV) land in ``--out`` (default ``runs/demo``).
 
+``--course NAME`` (``make demo COURSE=slalom``) flies a bundled course (``onboard/data/courses``)
+or a course file: the mock and the daemon both get it. ``thesis``, the default, is today's demo
+on the default course. A course that needs v2 geometry (static gates, headings, tilts) flies a
+contract-v2 policy, ``onboard/data/policy_v2.onnx``.
+
 No trained policy bundled yet? ``--pursuit`` (or the automatic fallback) flies
-``onboard/data/pursuit.onnx``, a baseline whose action is obs[0:3] (fly at the predicted gate
-centre), pre-built by ``tests/onboard/pursuit_model.py`` (which needs the ``onnx`` package, a
-training and test dependency; the demo and the daemon never do).
+``onboard/data/pursuit.onnx`` (v2: ``pursuit_v2.onnx``), a baseline whose action is obs[0:3] (fly
+at the predicted gate centre; v2: in the target gate's frame), pre-built by
+``tests/onboard/pursuit_model.py`` (which needs the ``onnx`` package, a training and test
+dependency; the demo and the daemon never do).
 """
 
 from __future__ import annotations
@@ -127,6 +133,30 @@ def miss_distances(truth: dict[str, Any]) -> list[float]:
     return [float(g["miss_m"]) for g in truth.get("gate_passes", []) if g.get("direction", 1) > 0]
 
 
+def demo_course(name: str) -> tuple[Path | None, bool]:
+    """``--course``: (the course file for the mock and the daemon, None for the default course;
+    whether it needs v2 geometry). ``thesis`` is the default course (today's demo)."""
+    from onboard.course import bundled_course_names, load_course
+
+    if name == "thesis":
+        return None, False
+    path = Path(name)
+    if name in bundled_course_names():
+        path = Path(__file__).resolve().parent / "data" / "courses" / f"{name}.toml"
+    return path, bool(load_course(path, v2_geometry=True).v2_features())
+
+
+def demo_model(data: Path, v2: bool, pursuit: bool) -> Path:
+    """The bundled policy for the course's contract, or the pursuit baseline (``--pursuit``, or
+    when no trained policy is bundled)."""
+    trained, baseline = ("policy_v2.onnx", "pursuit_v2.onnx") if v2 else ("policy.onnx", "pursuit.onnx")
+    if pursuit or not (data / trained).exists():
+        if not pursuit:
+            print(f"{data / trained} not found: flying the pursuit baseline instead")
+        return data / baseline
+    return data / trained
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m onboard.demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -135,22 +165,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", type=Path, default=None, help="default: onboard/data/policy.onnx")
     p.add_argument("--pursuit", action="store_true", help="fly the pursuit baseline model")
     p.add_argument("--camera", choices=("frames", "detections"), default="frames")
+    p.add_argument("--course", default="thesis",
+                   help="a bundled course name (thesis, slalom, loop) or a course file")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     from onboard import daemon
 
     out = a.out.resolve()
-    model = a.model
     data = Path(__file__).resolve().parent / "data"
-    if model is None and (a.pursuit or not (data / "policy.onnx").exists()):
-        if not a.pursuit:
-            print(f"{data / 'policy.onnx'} not found: flying the pursuit baseline instead")
-        model = data / "pursuit.onnx"
-    mock = Mock(out, seed=a.seed, camera=a.camera)
+    course_file, v2 = demo_course(a.course)
+    model = a.model or demo_model(data, v2, a.pursuit)
+    mock = Mock(out, seed=a.seed, camera=a.camera,
+                extra=None if course_file is None else ["--course", str(course_file)])
     try:
         ready = mock.wait_ready()
         source = "udp-frames" if a.camera == "frames" else "udp-detections"
-        cfg = flight_config(ready["api_port"], mock.camera_port, model, out, source)
+        cfg = replace(flight_config(ready["api_port"], mock.camera_port, model, out, source),
+                      course_file=course_file)
         t0 = time.monotonic()
         code, d = daemon.run(cfg, log_dir=out / "flight",
                              progress=lambda m: print(f"[{time.monotonic() - t0:6.2f} s] {m}",
