@@ -12,7 +12,11 @@ safety, the fly-through after the last gate, ``warm``) with four stages changed:
    gate's plane forwards along its normal (``gateframe.crossing`` against the tracker's estimate,
    or the nominal centre before the first detection), as the environment counts a pass, or when
    the estimated centre is within ``reach_radius_m`` (v1's rule). Crossing off centre still moves
-   the target on (turning back would be worse); the outcome and miss go to the log.
+   the target on (turning back would be worse); the outcome and miss go to the log. The new
+   target's detection age (what the safety layer's coast and lost limits read) counts at most
+   from the switch: on a turning course the next gate may have been seen long ago and then left
+   the camera's view, and the vehicle must get the time to turn to it (v1 gives a gate never
+   seen the same).
 3. observation: :func:`observation_scalar`, contract v2's ``observation_batch`` for one drone on
    plain floats (bit-identical, tested), with R the target's nominal rotation (course heading
    and tilt, no swing), the next gate's nominal offset and normal, and the last flag. Action:
@@ -174,6 +178,7 @@ class PipelineV2(Pipeline):
         self._yaw_sp_rad: float | None = None
         self._flying = False
         self._crossings: list[list[Any]] = []
+        self._t_s = 0.0  # this tick's time, for the detection age after a switch
 
     def _gate_tracker(self, k: int, ekf_cfg: PendulumEKFConfig | None) -> Tracker:
         g = self.course.gates[k]
@@ -218,7 +223,15 @@ class PipelineV2(Pipeline):
         self._crossings.append([k, gateframe.OUTCOME_NAMES[outcome], float(cr.miss_m)])
         return outcome in (gateframe.PASSED, gateframe.OFF_CENTRE)
 
+    def _relative(self, pos: list[float], vel: list[float]
+                  ) -> tuple[list[float], list[float], float]:
+        rel_pos, rel_vel, age = super()._relative(pos, vel)
+        if math.isfinite(age) and self.target_since_s is not None:
+            age = min(age, self._t_s - self.target_since_s)
+        return rel_pos, rel_vel, age
+
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
+        self._t_s = t_s
         prev, self._prev_pos = self._prev_pos, pos
         passed = []
         while self.target < self.n_gates:

@@ -229,3 +229,23 @@ def test_warm_changes_nothing() -> None:
     before = (p.target, p._yaw_sp_rad, p._prev_pos, p.trackers[0].position_m.tolist())
     p.warm(0.05)
     assert (p.target, p._yaw_sp_rad, p._prev_pos, p.trackers[0].position_m.tolist()) == before
+
+
+def test_a_target_seen_long_ago_gets_its_age_from_the_switch() -> None:
+    p = _pipeline()
+    p.begin_flight()
+    # Gate 1 seen once at the start, then never again (the camera turned away).
+    p.tick(0.0, np.array([0.0, 2.0, -2.5]), np.zeros(3), [_meas(1, 0.0, (6.0, 14.0, -2.5))])
+    for k in range(1, 60):
+        out = p.tick(0.05 * k, np.array([0.0, 2.0 + 0.1 * k, -2.5]), np.zeros(3),
+                     [_meas(0, 0.05 * k, (0.0, 8.0, -2.5))])
+        if out.target == 1:
+            break
+    assert out.target == 1 and out.passed == [0]
+    t_switch = 0.05 * k
+    assert p.trackers[1].time_since_update_s > 1.1  # older than coast + lost: v1 would hold
+    assert not out.hold and out.detection_age_s == pytest.approx(0.0)
+    out = p.tick(t_switch + 0.3, np.array([0.3, 8.3, -2.5]), np.zeros(3), [])
+    assert not out.hold and out.detection_age_s == pytest.approx(0.3)
+    out = p.tick(t_switch + 1.2, np.array([0.5, 8.5, -2.5]), np.zeros(3), [])
+    assert out.hold and out.reason == "detection_lost"  # the limits still hold after the switch
