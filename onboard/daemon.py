@@ -101,10 +101,9 @@ class Daemon:
         progress: Callable[[str], None] | None = None,
         control_period_s: float | None = None,
     ) -> None:
-        """``control_period_s``: a benchmark hook (no config field, no CLI option), e.g. 0.02 s
-        for the 50 Hz load benchmark; the watchdog limit follows it. Only for a policy whose
-        action does not depend on the period (the pursuit test policy): a trained policy is
-        pinned to the contract's ``DT_S``."""
+        """``control_period_s``: a benchmark hook (no config field, no CLI option), e.g. 0.02 s for the
+        50 Hz load benchmark; the watchdog limit follows it. Only for a policy whose action does not
+        depend on the period (the pursuit test policy): a trained policy is pinned to ``DT_S``."""
         self.cfg = cfg
         if control_period_s is not None and not 0.005 <= control_period_s <= 1.0:
             raise ValueError(f"control_period_s: must be in [0.005, 1.0], got {control_period_s}")
@@ -301,14 +300,12 @@ class Daemon:
         self._say("ready (position and home)")
 
     async def check_params(self) -> None:
-        assert self.vehicle is not None and self.setup is not None
-        found = await self.vehicle.all_params()
-        diffs = params.compare(self.setup.expected_params, found)
+        assert self.vehicle is not None and self.setup is not None and self.control is not None
+        diffs = params.compare(self.setup.expected_params, found := await self.vehicle.all_params())
         if self.flightlog is not None:
             self.flightlog.event(self.clock(), "params", differences=[str(d) for d in diffs])
         refuse_differences(diffs, self.cfg, self.force)
-        assert self.control is not None
-        self.control.on_vehicle_params(found)
+        self.control.on_vehicle_params(found)  # v2: the yaw rule's rate limit
         self._say("parameters ok" if not diffs else "parameters differ (forced)")
 
     async def wait_for_track(self) -> None:
