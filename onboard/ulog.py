@@ -150,6 +150,8 @@ def _shapes(ticks: list[dict[str, Any]]) -> tuple[dict[str, list[str]], dict[str
         topics["kfrl_observation"] = [f"double[{n_obs}] obs"]
     if n_act:
         topics["kfrl_action"] = [f"double[{n_act}] action"]
+    if any("yaw" in r for r in ticks):  # logs from before the yaw fields have no kfrl_yaw
+        topics["kfrl_yaw"] = ["double yaw_rad", "double yaw_setpoint_deg"]
     lat_keys = sorted({k for r in ticks for k in (r.get("lat") or {})})
     if lat_keys:
         topics["kfrl_latency"] = [f"double {k}_us" for k in lat_keys]
@@ -164,6 +166,8 @@ def _tick(w: UlogWriter, r: dict[str, Any], last_mode: list[Any]) -> None:
     target = r.get("target")
     w.data("kfrl_setpoint", t, [*map(_f, r["sp"]), bool(r.get("sent")), bool(r.get("hold")),
                                  bool(r.get("coast")), -1 if target is None else int(target)])
+    if "kfrl_yaw" in w.topics:
+        w.data("kfrl_yaw", t, [_f(r.get("yaw")), _f(r.get("yaw_sp"))])
     for gi, row in enumerate(r.get("est") or []):
         w.data("kfrl_estimate", t, [_f(v) for v in row], gi)
     for m in r.get("meas") or []:

@@ -98,3 +98,13 @@ def test_figure_draws_the_headings_and_the_yaw(tmp_path: Path) -> None:
     assert np.hypot(x[1] - x[0], y[1] - y[0]) == pytest.approx(1.5)
     assert (x[1] - x[0]) * s + (y[1] - y[0]) * s == pytest.approx(0.0, abs=1e-12)
     assert plot.plot(tmp_path / "log").stat().st_size > 10_000
+
+
+def test_the_ulog_carries_the_yaw(tmp_path: Path) -> None:
+    pyulog = pytest.importorskip("pyulog")
+    log = _slalom_log(tmp_path)
+    _, records = flightlog.read_log(log)
+    ticks = [r for r in records if r["kind"] == "tick"]
+    yaw = pyulog.ULog(str(log / "flight.ulg")).get_dataset("kfrl_yaw").data
+    assert list(yaw["yaw_rad"]) == [r["yaw"] for r in ticks]
+    assert list(yaw["yaw_setpoint_deg"]) == [r["yaw_sp"] for r in ticks]
