@@ -231,7 +231,6 @@ class PipelineV2(Pipeline):
         return rel_pos, rel_vel, age
 
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
-        self._t_s = t_s
         prev, self._prev_pos = self._prev_pos, pos
         passed = []
         while self.target < self.n_gates:
@@ -280,6 +279,7 @@ class PipelineV2(Pipeline):
     def _tick(self, t_s: float, drone_pos_m: np.ndarray, drone_vel_m_s: np.ndarray,
               measurements: list[Measurement]) -> TickOutput:
         self._crossings = []
+        self._t_s = t_s
         out = super()._tick(t_s, drone_pos_m, drone_vel_m_s, measurements)
         out.crossings = self._crossings
         return out

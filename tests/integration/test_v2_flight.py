@@ -81,6 +81,29 @@ def test_v2_pursuit_turns_to_face_offset_gates(tmp_path: Path, v2_model: Path) -
     assert r["ticks"] > 50 and r["mismatches"] == 0, r
 
 
+def test_the_vehicle_s_mpc_yawrauto_max_lowers_the_yaw_rate(tmp_path: Path, v2_model: Path) -> None:
+    """A vehicle set to 45 deg/s (flown with --force: the file says 90): the yaw rule turns at 45."""
+    course = _offset_course(tmp_path / "offset.toml")
+    params = tmp_path / "slow_yaw.params"
+    text = (Path(__file__).resolve().parents[2] / "firmware_params" / "kfrl.params").read_text()
+    assert "MPC_YAWRAUTO_MAX\t90.0" in text
+    params.write_text(text.replace("MPC_YAWRAUTO_MAX\t90.0", "MPC_YAWRAUTO_MAX\t45.0"))
+    with running_mock(tmp_path / "mock", seed=6, camera="detections",
+                      extra=["--course", str(course), "--params", str(params)]) as mock:
+        cfg = replace(config_for(mock, v2_model, tmp_path, "udp-detections"), course_file=course)
+        code, d = daemon.run(cfg, log_dir=tmp_path / "log", force=True)
+    assert code == daemon.EXIT_OK, d.exit_reason
+    assert [k for k, _ in d.gates_passed] == [0, 1]
+    _, records = flightlog.read_log(tmp_path / "log")
+    ev = [r for r in records if r.get("event") == "yaw_rate"]
+    assert len(ev) == 1 and ev[0]["vehicle_deg_s"] == 45.0
+    assert ev[0]["yaw_rate_max_rad_s"] == pytest.approx(math.radians(45.0))
+    yaw_sp = np.array([r["yaw_sp"] for r in _flying_ticks(tmp_path / "log")])
+    steps = np.abs(np.diff(yaw_sp))
+    assert steps.max() <= 2.25 + 1e-9 and steps.max() > 2.0  # 45 deg/s x 50 ms, and it was used
+    assert flightlog.replay(tmp_path / "log")["mismatches"] == 0
+
+
 @pytest.mark.xfail(strict=True, reason="needs the mock's v2 gates (S7-MOCK2): today it refuses "
                                         "the slalom course")
 def test_v2_pursuit_flies_the_slalom(tmp_path: Path, v2_model: Path) -> None:
