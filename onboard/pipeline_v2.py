@@ -20,12 +20,14 @@ safety, the fly-through after the last gate, ``warm``) with four stages changed:
 3. observation: :func:`observation_scalar`, contract v2's ``observation_batch`` for one drone on
    plain floats (bit-identical, tested), with R the target's nominal rotation (course heading
    and tilt, no swing), the next gate's nominal offset and normal, and the last flag. Action:
-   ``contract_v2.action_to_velocity_batch``.
-4. yaw: each tick ``contract_v2.yaw_setpoint_rad`` (face the target's predicted centre; near it,
-   the gate's heading), rate-limited to ``yaw_rate_max_rad_s`` = min(contract v2's 90 deg/s, the
-   vehicle's ``MPC_YAWRAUTO_MAX``). Before ``begin_flight`` the rule steps from the measured yaw
-   each tick (nothing is commanded, so nothing accumulates); in flight from the last setpoint.
-   A held tick, and every tick after the last gate, keeps the yaw where it is.
+   :func:`action_to_velocity_scalar`, ``contract_v2.action_to_velocity_batch`` likewise (with
+   one drone, numpy's per-call overhead would be most of the tick's cost).
+4. yaw: each tick the rule, ``contract_v2.yaw_setpoint_rad`` (:func:`yaw_setpoint_scalar`): face
+   the target's predicted centre (near it, the gate's heading), rate-limited to
+   ``yaw_rate_max_rad_s`` = min(contract v2's 90 deg/s, the vehicle's ``MPC_YAWRAUTO_MAX``).
+   Before ``begin_flight`` the rule steps from the measured yaw each tick (nothing is commanded,
+   so nothing accumulates); in flight from the last setpoint. A held tick, and every tick after
+   the last gate, keeps the yaw where it is.
 """
 
 from __future__ import annotations
@@ -77,6 +79,32 @@ def observation_scalar(R: Rows, rel_pos_m: list[float], rel_vel_m_s: list[float]
     obs = [min(max(x, -1.0), 1.0) for x in out]
     obs.append(1.0 if is_last else 0.0)
     return np.array(obs, dtype=np.float32)
+
+
+def action_to_velocity_scalar(R: Rows, action: list[float], v_max_m_s: float
+                              ) -> tuple[float, float, float]:
+    """``contract_v2.action_to_velocity_batch`` for one finite action, bit for bit (tested)."""
+    a = [min(max(x, -1.0), 1.0) for x in action]
+    norm = math.sqrt(0.0 + a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+    if not norm >= contract.MIN_ACTION_NORM:
+        return (0.0, 0.0, 0.0)
+    d = [x / norm for x in a]
+    w = [(0.0 + R[i][0] * d[0] + R[i][1] * d[1] + R[i][2] * d[2]) * v_max_m_s for i in range(3)]
+    return (w[0], w[1], w[2])
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_setpoint_scalar(yaw_now_rad: float, rel_pos_m: list[float], target_heading_rad: float,
+                        dt_s: float, rate_max_rad_s: float) -> float:
+    """``contract_v2.yaw_setpoint_rad`` for one drone, bit for bit (tested)."""
+    horiz_m = math.hypot(rel_pos_m[0], rel_pos_m[1])
+    bearing = math.atan2(rel_pos_m[1], rel_pos_m[0])
+    desired = bearing if horiz_m >= contract_v2.YAW_FACE_NEAR_M else target_heading_rad
+    step = rate_max_rad_s * dt_s
+    return _wrap(yaw_now_rad + min(max(_wrap(desired - yaw_now_rad), -step), step))
 
 
 class GateFrameTracker:
@@ -259,9 +287,8 @@ class PipelineV2(Pipeline):
         act_l = [float(x) for x in np.atleast_1d(np.asarray(action, dtype=np.float64)).tolist()]
         if len(act_l) != contract_v2.ACT_DIM or not all(map(math.isfinite, act_l)):
             return t2, obs.tolist(), act_l, (math.nan, math.nan, math.nan)
-        v = contract_v2.action_to_velocity_batch(self._R[k:k + 1], np.array([act_l]),
-                                                 self.v_max_m_s)[0].tolist()
-        return t2, obs.tolist(), act_l, (v[0], v[1], v[2])
+        return t2, obs.tolist(), act_l, action_to_velocity_scalar(self._R_rows[k], act_l,
+                                                                  self.v_max_m_s)
 
     def _yaw_deg(self, rel_pos: list[float] | None, hold: bool) -> float:
         now = self._yaw_sp_rad if self._yaw_sp_rad is not None else self._yaw_meas_rad
@@ -269,9 +296,8 @@ class PipelineV2(Pipeline):
                 or not math.isfinite(now):
             sp = now
         else:
-            sp = float(contract_v2.yaw_setpoint_rad(
-                now, np.array([rel_pos]), self._heading_rad[self.target], contract.DT_S,
-                self.yaw_rate_max_rad_s)[0])
+            sp = yaw_setpoint_scalar(now, rel_pos, self._heading_rad[self.target], contract.DT_S,
+                                     self.yaw_rate_max_rad_s)
         if self._flying and math.isfinite(sp):
             self._yaw_sp_rad = sp
         return math.degrees(sp) if math.isfinite(sp) else 0.0

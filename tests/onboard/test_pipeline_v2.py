@@ -13,7 +13,13 @@ from onboard.course import parse_course
 from onboard.estimation import PendulumEKF, TrackerConfig
 from onboard.params import VelocityLimits
 from onboard.pipeline import Measurement
-from onboard.pipeline_v2 import GateFrameTracker, PipelineV2, observation_scalar
+from onboard.pipeline_v2 import (
+    GateFrameTracker,
+    PipelineV2,
+    action_to_velocity_scalar,
+    observation_scalar,
+    yaw_setpoint_scalar,
+)
 from onboard.safety import Safety, SafetyConfig
 
 MARKERS = {"dictionary": "DICT_4X4_50", "size_m": 0.5,
@@ -249,3 +255,21 @@ def test_a_target_seen_long_ago_gets_its_age_from_the_switch() -> None:
     assert not out.hold and out.detection_age_s == pytest.approx(0.3)
     out = p.tick(t_switch + 1.2, np.array([0.5, 8.5, -2.5]), np.zeros(3), [])
     assert out.hold and out.reason == "detection_lost"  # the limits still hold after the switch
+
+
+def test_scalar_action_and_yaw_are_bit_identical_to_the_batch() -> None:
+    rng = np.random.default_rng(8)
+    for _ in range(2000):
+        R = contract_v2.gate_rotation(rng.uniform(-4, 4), rng.uniform(-1, 1))
+        a = rng.normal(0, 0.8, 3)
+        a[rng.integers(3)] = 0.0 if rng.random() < 0.3 else a[0]
+        if rng.random() < 0.05:
+            a[:] = 0.0  # stop
+        want = contract_v2.action_to_velocity_batch(R[None], a[None], 3.0)[0]
+        got = np.array(action_to_velocity_scalar(tuple(map(tuple, R.tolist())), a.tolist(), 3.0))
+        assert got.tobytes() == want.tobytes()
+        now, heading, rate = rng.uniform(-4, 4), rng.uniform(-4, 4), rng.uniform(0.1, 3.0)
+        rel = rng.normal(0, 2, 3)
+        want_yaw = contract_v2.yaw_setpoint_rad(now, rel[None], heading, 0.05, rate)[0]
+        assert np.float64(yaw_setpoint_scalar(now, rel.tolist(), heading, 0.05, rate)).tobytes() \
+            == want_yaw.tobytes()
