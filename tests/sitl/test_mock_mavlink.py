@@ -316,7 +316,7 @@ def test_offboard_loss_without_rc_holds_then_returns(client, mock):
 
 
 def test_geofence_breach_holds(client, mock):
-    mock.ctl.reset(position_m=[39.0, 0, -3], hovering=True)
+    mock.ctl.reset(position_m=[59.0, 0, -3], hovering=True)
     _stream_then_offboard(client)
     t0 = time.monotonic()
     while mock.ctl.status()["mode"] == "OFFBOARD" and time.monotonic() - t0 < 4.0:
@@ -324,7 +324,7 @@ def test_geofence_breach_holds(client, mock):
         time.sleep(0.05)
     st = mock.ctl.status()
     assert st["mode"] == "HOLD"  # GF_ACTION = 2
-    assert st["position_m"][0] == pytest.approx(40.0, abs=0.3)  # GF_MAX_HOR_DIST = 40 m
+    assert st["position_m"][0] == pytest.approx(60.0, abs=0.3)  # GF_MAX_HOR_DIST = 60 m
     events = mock.ctl.ground_truth()["events"]
     assert any(e["kind"] == "geofence" for e in events)
 
