@@ -76,6 +76,10 @@ def test_v2_pursuit_turns_to_face_offset_gates(tmp_path: Path, v2_model: Path) -
     assert max(got) > 8.0 and min(got) < -15.0
     true_yaw = np.degrees([row["yaw_rad"] for row in traj])
     assert true_yaw.max() > 8.0 and true_yaw.min() < -15.0
+    # The zero velocity of the finish keeps the last yaw sent (stopping does not turn north).
+    last = sps[-1]
+    assert (last["vx_m_s"], last["vy_m_s"], last["vz_m_s"]) == (0.0, 0.0, 0.0)
+    assert math.degrees(last["yaw_rad"]) == pytest.approx(yaw_sp[-1], abs=1e-4)
     # The log replays bit for bit, yaw included.
     r = flightlog.replay(tmp_path / "log")
     assert r["ticks"] > 50 and r["mismatches"] == 0, r
