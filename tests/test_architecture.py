@@ -16,12 +16,15 @@ OURS = ("onboard", "sitl", "training")
 # Which of our modules each package may import (a prefix match on the dotted name).
 ALLOWED_OURS = {
     "onboard": ("onboard",),
-    # onboard.params: the one .params parser (the mock serves what the daemon checks against)
-    "sitl": ("sitl", "onboard.course", "onboard.contract", "onboard.params"),
+    # onboard.params: the one .params parser (the mock serves what the daemon checks against);
+    # onboard.gateframe: the one gate geometry (poses, swing, crossing) for course schema v2
+    "sitl": ("sitl", "onboard.course", "onboard.contract", "onboard.params", "onboard.gateframe"),
     "training": (
         "training",
         "onboard.contract",
+        "onboard.contract_v2",
         "onboard.course",
+        "onboard.gateframe",
         "onboard.estimation",  # the batched trackers, for vector envs
         "onboard.policy",
         "sitl.world",

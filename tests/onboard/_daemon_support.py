@@ -109,10 +109,11 @@ def setpoints(mock: Mock) -> list[dict[str, Any]]:
 
 
 def forward_passes(t: dict[str, Any]) -> dict[int, dict[str, Any]]:
-    """First forward pass of each gate."""
+    """First pass of each gate: forward along its normal, within the reach radius (the ground
+    truth's ``outcome``; off-centre and backward crossings are not passes)."""
     out: dict[int, dict[str, Any]] = {}
     for p in t["gate_passes"]:
-        if p["direction"] > 0 and p["gate_index"] not in out:
+        if p["outcome"] == "passed" and p["gate_index"] not in out:
             out[p["gate_index"]] = p
     return out
 
