@@ -5,9 +5,14 @@ swing rates drawn from the course's ranges), a random start on the ground inside
 start box and a random take-off altitude inside its z range, then the full daemon (real MAVSDK,
 camera frames + ArUco by default). A flight passes when the mock's ground truth shows a forward
 pass through the opening of every gate; "reached" additionally needs each pass within the
-course's ``reach_radius_m`` of the true centre (the thesis' criterion).
+course's ``reach_radius_m`` of the true centre (the thesis' criterion). ``--course`` flies a
+bundled course (thesis, slalom, loop) or a file: for a v2 course the ground truth judges each pass
+along the gate's normal, and the default model is onboard/data/policy_v2.onnx (contract v2). A
+flight that ends in a ground-truth collision (an off-centre or backward crossing of the target,
+the world box) does not pass.
 
     .venv/bin/python tests/benchmarks/flight_success.py --flights 20 [--model M | --pursuit]
+    .venv/bin/python tests/benchmarks/flight_success.py --flights 20 --course slalom
 """
 
 from __future__ import annotations
@@ -24,17 +29,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from onboard import daemon
 from onboard.course import load_course
-from onboard.demo import Mock, flight_config
-from tests.onboard.pursuit_model import build_pursuit_onnx
+from onboard.demo import Mock, demo_course, demo_model, flight_config
 from sitl.control import MockControl
 
+DATA = Path(__file__).resolve().parents[2] / "onboard" / "data"
 
-def one_flight(out: Path, seed: int, model: Path, camera: str) -> dict:
-    course = load_course(None)
+
+def one_flight(out: Path, seed: int, model: Path, camera: str, course_file: Path | None) -> dict:
+    course = load_course(course_file, v2_geometry=True)
     rng = np.random.default_rng(seed)
     lo, hi = np.array(course.start.random.min_m), np.array(course.start.random.max_m)
     start = rng.uniform(lo, hi)
-    mock = Mock(out, seed=seed, camera=camera)
+    extra = ["--course", str(course_file)] if course_file is not None else None
+    mock = Mock(out, seed=seed, camera=camera, extra=extra)
     try:
         ready = mock.wait_ready()
         with MockControl(mock.control_port) as ctl:
@@ -42,7 +49,7 @@ def one_flight(out: Path, seed: int, model: Path, camera: str) -> dict:
         source = "udp-frames" if camera == "frames" else "udp-detections"
         cfg = flight_config(ready["api_port"], mock.camera_port, model, out, source,
                             after_last_gate="hold", takeoff_alt_m=float(-start[2]))
-        cfg = replace(cfg, timeouts=replace(cfg.timeouts, flight_s=40.0))
+        cfg = replace(cfg, timeouts=replace(cfg.timeouts, flight_s=60.0), course_file=course_file)
         code, d = daemon.run(cfg, log_dir=out / "log")
         with MockControl(mock.control_port) as ctl:
             truth = ctl.ground_truth()
@@ -53,7 +60,11 @@ def one_flight(out: Path, seed: int, model: Path, camera: str) -> dict:
         if p["direction"] > 0 and p["gate_index"] not in passes:
             passes[p["gate_index"]] = p
     n = len(course.gates)
-    ok = len(passes) == n and all(p["inside_opening"] for p in passes.values())
+    # Collisions after the last gate's pass (the way out) do not undo the course.
+    t_done = max((p["t_s"] for p in passes.values()), default=float("inf"))
+    crashed = [c for c in truth["collisions"] if len(passes) < n or c["t_s"] <= t_done]
+    ok = (len(passes) == n and all(p["inside_opening"] for p in passes.values())
+          and not crashed)
     reached = ok and all(p["reached"] for p in passes.values())
     s = d.summary(code)
     return {"seed": seed, "code": code, "reason": d.exit_reason, "ok": ok, "reached": reached,
@@ -72,15 +83,17 @@ def main() -> int:
     p.add_argument("--pursuit", action="store_true",
                    help="fly the pursuit baseline (action = obs[0:3]) instead")
     p.add_argument("--camera", choices=("frames", "detections"), default="frames")
+    p.add_argument("--course", default="thesis",
+                   help="a bundled course (thesis, slalom, loop) or a course file")
     a = p.parse_args()
     tmp = Path(tempfile.mkdtemp(prefix="kfrl-success-"))
-    bundled = Path(__file__).resolve().parents[2] / "onboard" / "data" / "policy.onnx"
-    model = build_pursuit_onnx(tmp / "pursuit.onnx") if a.pursuit else (a.model or bundled)
+    course_file, v2 = demo_course(a.course)
+    model = a.model or demo_model(DATA, v2, a.pursuit)
     rows = []
-    print(f"model {model}, camera {a.camera}, logs in {tmp}")
+    print(f"course {a.course}, model {model}, camera {a.camera}, logs in {tmp}")
     print(f"{'seed':>6} {'exit':>4} {'pass':>5} {'reach':>5} {'miss_m':>16} {'t_s':>6}  start")
     for k in range(a.flights):
-        r = one_flight(tmp / f"f{k:02d}", a.seed0 + k, model, a.camera)
+        r = one_flight(tmp / f"f{k:02d}", a.seed0 + k, model, a.camera, course_file)
         rows.append(r)
         t = f"{r['t_last_gate_s']:.2f}" if r["t_last_gate_s"] is not None else "-"
         print(f"{r['seed']:>6} {r['code']:>4} {r['ok']!s:>5} {r['reached']!s:>5} "
@@ -88,7 +101,7 @@ def main() -> int:
     n_ok = sum(r["ok"] for r in rows)
     n_reached = sum(r["reached"] for r in rows)
     misses = [m for r in rows for m in r["miss_m"] if m is not None]
-    print(f"\nboth gates through the opening: {n_ok}/{len(rows)}; both within reach radius: "
+    print(f"\nevery gate through the opening: {n_ok}/{len(rows)}; every gate within reach radius: "
           f"{n_reached}/{len(rows)}; miss p50 {np.median(misses):.3f} m, max {max(misses):.3f} m")
     return 0
 
