@@ -65,6 +65,12 @@ DYNAMICS = ("kinematic", "px4")
 #: ``tracker_kind`` values: the CV ``BatchedTracker`` or the pendulum ``BatchedPendulumEKF``.
 TRACKER_KINDS = ("cv", "pendulum_ekf")
 
+CONTRACTS = ("v1", "v2")
+COURSE_SEEDS = ("train", "heldout")
+#: The v2 FOV rule's grace (docs/training.md, "Any course"): after a pass the next gate can be
+#: off the camera axis until the yaw rule has turned; v1 has no grace.
+V2_FOV_GRACE_S = 0.5
+
 #: info["collision"] values by code (code 0 = no collision).
 COLLISION_NAMES = (None, "world_box", "fov", "passed_off_centre")
 COLLISION_NONE, COLLISION_WORLD_BOX, COLLISION_FOV, COLLISION_PASSED_OFF_CENTRE = 0, 1, 2, 3
@@ -92,8 +98,22 @@ class EnvConfig:
     # "pendulum_ekf" runs the pendulum EKF (course pivots known) for 3D swinging gates; static
     # gates and 2D worlds always use the CV tracker (see ``uses_pendulum_ekf``).
     tracker_kind: str = "cv"
+    # Contract v2 (issue 12, ``training.envs.core_v2``): "v1" is the thesis' world, above.
+    contract: str = "v1"
+    random_courses: bool = False  # v2: a new random course per episode (``course`` the template)
+    course_seeds: str = "train"  # v2 random courses: "train" or "heldout" seeds
+    fov_grace_s: float = V2_FOV_GRACE_S  # v2: how long the target may be out of view in a row
 
     def __post_init__(self) -> None:
+        if self.contract not in CONTRACTS:
+            raise ValueError(f"contract: must be one of {CONTRACTS}, got {self.contract!r}")
+        if self.course_seeds not in COURSE_SEEDS:
+            raise ValueError(f"course_seeds: must be one of {COURSE_SEEDS}, "
+                             f"got {self.course_seeds!r}")
+        if self.random_courses and self.contract != "v2":
+            raise ValueError("random_courses: needs contract v2")
+        if not (math.isfinite(self.fov_grace_s) and 0.0 <= self.fov_grace_s <= 5.0):
+            raise ValueError(f"fov_grace_s: must be in [0, 5], got {self.fov_grace_s}")
         if self.tracker_kind not in TRACKER_KINDS:
             raise ValueError(f"tracker_kind: must be one of {TRACKER_KINDS}, "
                              f"got {self.tracker_kind!r}")

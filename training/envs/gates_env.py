@@ -8,13 +8,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from onboard import contract_v2
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore
-from training.envs.options import make_config
+from training.envs.options import make_config, make_core
 from training.envs.render import render_world
 
 
 def observation_space(cfg: EnvConfig) -> spaces.Box:
-    d = cfg.scenario.obs_dim
+    d = contract_v2.OBS_DIM if cfg.contract == "v2" else cfg.scenario.obs_dim
     return spaces.Box(-1.0, 1.0, shape=(d,), dtype=np.float32)
 
 
@@ -110,7 +111,7 @@ class GatesEnv(gym.Env):
         self.render_mode = render_mode
         self.observation_space = observation_space(self.config)
         self.action_space = action_space(self.config)
-        self.core = GatesCore(1, self.config)
+        self.core: GatesCore = make_core(1, self.config)
         self._all = np.ones(1, dtype=bool)
         self._trajectory: list[np.ndarray] = []
 

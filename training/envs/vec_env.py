@@ -17,8 +17,7 @@ from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from onboard.contract import MAX_EPISODE_STEPS
-from training.envs.core import GatesCore
-from training.envs.options import make_config
+from training.envs.options import make_config, make_core
 from training.envs.gates_env import action_space, core_infos, observation_space
 
 
@@ -34,7 +33,7 @@ class GatesVecEnv(VecEnv):
         self.config = make_config(**env_options, max_episode_steps=max_episode_steps)
         self.scenario = self.config.scenario
         self.render_mode = None
-        self.core = GatesCore(num_envs, self.config)
+        self.core = make_core(num_envs, self.config)
         self._all = np.ones(num_envs, dtype=bool)
         self._actions: np.ndarray | None = None
         super().__init__(num_envs, observation_space(self.config), action_space(self.config))
