@@ -415,7 +415,11 @@ def parity_check(module: nn.Module, cfg: ExportConfig) -> dict[str, Any]:
 
 def export(cfg: ExportConfig) -> dict[str, Any]:
     """Export, check parity, write the manifest. Returns the parity report; raises ParityError
-    (output removed) or ExportError."""
+    (output removed) or ExportError. A contract-v2 run goes to ``export_v2``."""
+    from training import export_v2
+
+    if export_v2.is_v2(cfg.env_kwargs):
+        return export_v2.export_v2(cfg)
     model = load_model(cfg.model_zip, cfg.algo)
     stats = load_obs_normalization(cfg.vecnormalize) if cfg.vecnormalize is not None else None
     module, output_names = build_module(model, cfg.algo, cfg.scenario, cfg.model_zip, stats)

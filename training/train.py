@@ -91,6 +91,10 @@ class TrainConfig:
     omega_range_rad_s: tuple[float, ...] = ()
     """train on gate swings drawn from this ω range LO HI (rad/s) instead of the course's
     (e.g. 0.45 2.2); held-out evaluation stays on the course's range"""
+    course: str = ""
+    """the course: empty for the thesis' (contract v1); random (a new random course per episode),
+    a bundled name (thesis, slalom, loop) or a course file: contract v2 (docs/training.md, "Any
+    course")"""
     net_arch: tuple[int, ...] = ()
     """hidden layer sizes of actor and critic, e.g. 64 64 (default: from the hparams)"""
     hparam: tuple[str, ...] = ()
@@ -206,7 +210,10 @@ class TrainConfig:
     def run_id_for(self, seed: int) -> str:
         if self.run_id:
             return self.run_id if len(self.seed) == 1 else f"{self.run_id}_s{seed}"
-        return default_run_id(self.resolved_scenario().name, self.algo, self.observation, seed)
+        name = self.resolved_scenario().name
+        if self.course:
+            name = f"{name}_{Path(self.course).stem}"
+        return default_run_id(name, self.algo, self.observation, seed)
 
     def budget_steps(self) -> int:
         """Upper bound of environment steps (an episode budget stops earlier, in a callback)."""
@@ -269,13 +276,15 @@ def build_hparams(cfg: TrainConfig) -> tuple[dict[str, Any], str]:
 
 def env_kwargs_for(sc: Scenario, observation: str, dynamics: str, randomise: bool,
                    tracker_kind: str = "cv",
-                   omega_range_rad_s: Sequence[float] = ()) -> dict[str, Any]:
+                   omega_range_rad_s: Sequence[float] = (), course: str = "") -> dict[str, Any]:
     """A run's ``kfrl/Gates*-v0`` keyword arguments (config.json's ``env_kwargs``)."""
-    # tracker_kind "cv" and no ω range are the env defaults: left out so older run configs stay
-    # identical.
+    # tracker_kind "cv", no ω range and no course are the env defaults: left out so older run
+    # configs stay identical.
     extra: dict[str, Any] = {"tracker_kind": tracker_kind} if tracker_kind != "cv" else {}
     if omega_range_rad_s:
         extra["omega_range_rad_s"] = list(omega_range_rad_s)
+    if course:
+        extra["course"] = course
     return env_kwargs(sc, observation=observation, dynamics=dynamics, randomise=randomise,
                       **extra)
 
@@ -322,7 +331,7 @@ def resolved_config(cfg: TrainConfig, seed: int) -> tuple[dict[str, Any], dict[s
         "seed": seed,
         "env_id": env_id_for(sc),
         "env_kwargs": env_kwargs_for(sc, cfg.observation, cfg.dynamics, cfg.randomise,
-                                     cfg.tracker_kind, cfg.omega_range_rad_s),
+                                     cfg.tracker_kind, cfg.omega_range_rad_s, cfg.course),
         "observation": cfg.observation,
         "n_envs": cfg.n_envs,
         "budget": {"steps": cfg.steps, "episodes": cfg.episodes_budget(),
