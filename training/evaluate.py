@@ -76,6 +76,10 @@ class EvalConfig:
     """domain-randomise the vehicle (for an ONNX file or the oracle; a run uses its own)"""
     scenario: str = "3d-RSP_DG-continuous"
     """the oracle's scenario (a run or an ONNX file has its own)"""
+    course: str = ""
+    """evaluate on this course instead of the run's: random (held-out course seeds), thesis,
+    slalom, loop or a course file (contract v2); a run on random courses is always evaluated on
+    held-out course seeds"""
     onnx: bool = False
     """for a run directory: evaluate RUN_DIR/policy.onnx through OnnxPolicy instead of model.zip"""
     json_out: str = ""
@@ -211,7 +215,21 @@ def load_target(cfg: EvalConfig) -> Target:
         target.env_kwargs["observation"] = cfg.observation
     if cfg.dynamics:
         target.env_kwargs["dynamics"] = cfg.dynamics
+    if cfg.course:
+        target.env_kwargs["course"] = cfg.course
+    if target.env_kwargs.get("course") == "random":  # never a course training could draw
+        target.env_kwargs["course_seeds"] = "heldout"
     return target
+
+
+def course_gates(env_kwargs: dict[str, Any]) -> int:
+    """Gate slots of the env's course(s): a random course has up to ``MAX_GATES``."""
+    from training.envs import random_course
+    from training.envs.options import resolve_course
+
+    course, _, random_courses = resolve_course(env_kwargs.get("course"),
+                                               env_kwargs.get("contract"))
+    return random_course.MAX_GATES if random_courses else len(course.gates)
 
 
 def check_disjoint(train_seeds: tuple[int, int] | None, seed_base: int, episodes: int) -> None:
@@ -356,9 +374,7 @@ def evaluate(target: Target, episodes: int, seed_base: int, omega_sweep: bool = 
              omega_episodes: int = 200,
              omega_grid: tuple[float, ...] = OMEGA_SWEEP_RAD_S) -> dict[str, Any]:
     check_disjoint(target.train_seeds, seed_base, episodes)
-    from onboard.course import load_course
-
-    n_gates = len(load_course().gates)
+    n_gates = course_gates(target.env_kwargs)
     ep = run_episodes(target.actor, target.scenario, target.env_kwargs, episodes, seed_base)
     res: dict[str, Any] = {
         "source": str(target.path), "kind": target.kind, "scenario": target.scenario.name,
