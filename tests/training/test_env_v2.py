@@ -187,3 +187,15 @@ def test_v1_contract_refuses_a_course_that_needs_v2() -> None:
         GatesVecEnv(num_envs=1, course="slalom", contract="v1")
     with pytest.raises(ValueError, match="needs contract v2"):
         GatesVecEnv(num_envs=1, course="random", contract="v1")
+
+
+def test_yaw_as_action_experiment_turns_by_the_fourth_component() -> None:
+    env = env_on(course_of([static_gate(0, (8.0, 0.0, -2.5), 0.0)], (0.0, 0.0, -2.5)),
+                 yaw_control="action", fov_grace_s=5.0)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (15,) and env.action_space.shape == (4,)
+    np.testing.assert_allclose(obs[13:], [0.0, 1.0], atol=1e-7)  # facing the gate's heading
+    obs, *_ = env.step(np.array([1.0, 0.0, 0.0, -0.5], np.float32))
+    assert math.degrees(env.core.yaw_rad[0]) == pytest.approx(-0.5 * 4.5)
+    np.testing.assert_allclose(obs[13:], [math.sin(env.core.yaw_rad[0]),
+                                          math.cos(env.core.yaw_rad[0])], atol=1e-6)

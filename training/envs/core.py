@@ -103,6 +103,7 @@ class EnvConfig:
     random_courses: bool = False  # v2: a new random course per episode (``course`` the template)
     course_seeds: str = "train"  # v2 random courses: "train" or "heldout" seeds
     fov_grace_s: float = V2_FOV_GRACE_S  # v2: how long the target may be out of view in a row
+    yaw_control: str = "rule"  # v2: "rule" (the contract's), "action" (a 4th action: yaw rate)
 
     def __post_init__(self) -> None:
         if self.contract not in CONTRACTS:

@@ -24,6 +24,9 @@ World rules (v2):
   rotation: the swing stays in the plane) within ``course.reach_radius_m`` of the centre, the
   centre moving linearly over the step. ``OFF_CENTRE`` and ``BACKWARD`` are the collision
   "passed_off_centre"; leaving the copy's world box is "world_box".
+* ``yaw_control="action"`` (an experiment, not contract v2): the yaw is the policy's, a 4th
+  action component times ``YAW_RATE_MAX_RAD_S``, and the observation gains (sin, cos) of the yaw
+  minus the target's heading (15 components).
 * Reward as v1: progress to the predicted centre, +30 on the last gate, -30 on a collision.
 * The "kf" observation: the CV tracker on every gate; with ``tracker_kind="pendulum_ekf"`` the
   pendulum EKF on the swinging gates, fed the detection in the gate's nominal frame (origin at
@@ -65,6 +68,16 @@ from training.envs.sampling import VEHICLE_FACTORS, _Predrawn
 from training.envs.sensing import NoiseBlocks, RawDetections
 
 
+YAW_CONTROLS = ("rule", "action")
+
+
+def dims_of(cfg: EnvConfig) -> tuple[int, int]:
+    """(observation, action) sizes of a v2 world: the contract's, or with the yaw as action."""
+    if cfg.yaw_control == "action":
+        return contract_v2.OBS_DIM + 2, contract_v2.ACT_DIM + 1
+    return contract_v2.OBS_DIM, contract_v2.ACT_DIM
+
+
 class GatesCoreV2:
     """N copies of the v2 gate world (see the module docstring). Arrays lead with N."""
 
@@ -74,6 +87,9 @@ class GatesCoreV2:
         if cfg.scenario.dims != "3d" or cfg.scenario.actions != "continuous":
             raise ValueError("contract v2: 3D continuous scenarios only, got "
                              f"{cfg.scenario.name}")
+        if cfg.yaw_control not in YAW_CONTROLS:
+            raise ValueError(f"yaw_control: must be one of {YAW_CONTROLS}, got {cfg.yaw_control!r}")
+        self.yaw_action = cfg.yaw_control == "action"
         self.n, self.cfg, self.scenario = n, cfg, cfg.scenario
         self.is_2d = False
         g = rc.MAX_GATES if cfg.random_courses else len(cfg.course.gates)
@@ -137,7 +153,7 @@ class GatesCoreV2:
         """The contract-v2 observation (N, 13) of the current target."""
         idx, t, cb = self._arange, self.target, self.courses
         nxt = np.minimum(t + 1, self.n_gates - 1)
-        return contract_v2.observation_batch(
+        obs = contract_v2.observation_batch(
             cb.rotation[idx, t],
             self.rel_pos_m[idx, t],
             self.rel_vel_m_s[idx, t],
@@ -145,6 +161,11 @@ class GatesCoreV2:
             cb.rotation[idx, nxt, :, 0],
             t >= cb.n_gates - 1,
         )
+        if not self.yaw_action:
+            return obs
+        rel_yaw = self.yaw_rad - cb.heading_rad[idx, t]
+        return np.concatenate([obs, np.stack([np.sin(rel_yaw), np.cos(rel_yaw)], axis=1)],
+                              axis=1).astype(np.float32)
 
     # ------------------------------------------------------------------------------------------
     # Reset and step
@@ -205,9 +226,14 @@ class GatesCoreV2:
         idx, cb = self._arange, self.courses
         target = self.target
         R = cb.rotation[idx, target]
-        self.yaw_rad = contract_v2.yaw_setpoint_rad(
-            self.yaw_rad, self.rel_pos_m[idx, target], cb.heading_rad[idx, target])
-        cmd = contract_v2.action_to_velocity_batch(R, actions, V_MAX_M_S)
+        a = np.asarray(actions, dtype=np.float64).reshape(self.n, -1)
+        if self.yaw_action:
+            rate = np.clip(np.nan_to_num(a[:, 3]), -1.0, 1.0) * contract_v2.YAW_RATE_MAX_RAD_S
+            self.yaw_rad = contract_v2.wrap_rad(self.yaw_rad + rate * DT_S)
+        else:
+            self.yaw_rad = contract_v2.yaw_setpoint_rad(
+                self.yaw_rad, self.rel_pos_m[idx, target], cb.heading_rad[idx, target])
+        cmd = contract_v2.action_to_velocity_batch(R, a[:, :3], V_MAX_M_S)
         p0 = self.vehicle.pos_m.copy()
         c0 = self.centres_m[idx, target].copy()
         self.vehicle.step(cmd)

@@ -8,20 +8,22 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from onboard import contract_v2
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore
+from training.envs.core_v2 import dims_of
 from training.envs.options import make_config, make_core
 from training.envs.render import render_world
 
 
 def observation_space(cfg: EnvConfig) -> spaces.Box:
-    d = contract_v2.OBS_DIM if cfg.contract == "v2" else cfg.scenario.obs_dim
+    d = dims_of(cfg)[0] if cfg.contract == "v2" else cfg.scenario.obs_dim
     return spaces.Box(-1.0, 1.0, shape=(d,), dtype=np.float32)
 
 
 def action_space(cfg: EnvConfig) -> spaces.Space:
     if cfg.scenario.actions == "discrete":
         return spaces.Discrete(cfg.scenario.act_dim)
+    if cfg.contract == "v2":
+        return spaces.Box(-1.0, 1.0, shape=(dims_of(cfg)[1],), dtype=np.float32)
     return spaces.Box(-1.0, 1.0, shape=(cfg.scenario.n_dims,), dtype=np.float32)
 
 
