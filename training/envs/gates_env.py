@@ -90,7 +90,10 @@ class GatesEnv(gym.Env):
 
     ## Options
     ``dims``, ``gates``, ``start``, ``actions`` (the scenario); ``observation`` ("kf", "truth",
-    "raw"); ``course`` (None, a path or a ``Course``); ``dynamics`` ("px4" or "kinematic");
+    "raw"); ``course`` (None, a path or a ``Course``; ``"random"``, ``"thesis"``, ``"slalom"``,
+    ``"loop"`` or a course that needs v2 geometry fly contract v2, ``training.envs.core_v2``:
+    13 gate-frame observations, a gate-frame direction, with ``contract``, ``course_seeds``,
+    ``fov_grace_s`` and ``yaw_control``); ``dynamics`` ("px4" or "kinematic");
     ``randomise`` (per-episode vehicle randomisation); ``detection_noise_m``,
     ``detection_noise_per_m``, ``detection_dropout`` (default: the course's); ``omega_rad_s``
     (fix the swing speed); ``tracker`` (a ``TrackerConfig``); ``tracker_kind`` ("cv", the
