@@ -46,7 +46,6 @@ import numpy as np
 
 from onboard import contract_v2, gateframe
 from onboard.contract import DT_S, V_MAX_M_S, time_to_reach_s
-from onboard.course import Course
 from onboard.estimation import BatchedPendulumEKF, BatchedTracker
 from sitl.world import GateMotions, Randomisation, VehicleBatch
 from training.envs import random_course as rc
@@ -371,7 +370,3 @@ class GatesCoreV2:
         v = self._flat_gates.velocities_m_s(tt).reshape(n, g, 3)
         self._store(mask, c - self.vehicle.pos_m[:, None, :], v - self.vehicle.vel_m_s[:, None, :])
 
-
-def course_of(core: GatesCoreV2, i: int) -> Course | None:
-    """The course copy ``i`` flies now (None before its first reset with random courses)."""
-    return core.courses.course[i]
