@@ -9,18 +9,21 @@ import numpy as np
 from gymnasium import spaces
 
 from training.envs.core import COLLISION_NAMES, EnvConfig, GatesCore
-from training.envs.options import make_config
+from training.envs.core_v2 import dims_of
+from training.envs.options import make_config, make_core
 from training.envs.render import render_world
 
 
 def observation_space(cfg: EnvConfig) -> spaces.Box:
-    d = cfg.scenario.obs_dim
+    d = dims_of(cfg)[0] if cfg.contract == "v2" else cfg.scenario.obs_dim
     return spaces.Box(-1.0, 1.0, shape=(d,), dtype=np.float32)
 
 
 def action_space(cfg: EnvConfig) -> spaces.Space:
     if cfg.scenario.actions == "discrete":
         return spaces.Discrete(cfg.scenario.act_dim)
+    if cfg.contract == "v2":
+        return spaces.Box(-1.0, 1.0, shape=(dims_of(cfg)[1],), dtype=np.float32)
     return spaces.Box(-1.0, 1.0, shape=(cfg.scenario.n_dims,), dtype=np.float32)
 
 
@@ -87,7 +90,10 @@ class GatesEnv(gym.Env):
 
     ## Options
     ``dims``, ``gates``, ``start``, ``actions`` (the scenario); ``observation`` ("kf", "truth",
-    "raw"); ``course`` (None, a path or a ``Course``); ``dynamics`` ("px4" or "kinematic");
+    "raw"); ``course`` (None, a path or a ``Course``; ``"random"``, ``"thesis"``, ``"slalom"``,
+    ``"loop"`` or a course that needs v2 geometry fly contract v2, ``training.envs.core_v2``:
+    13 gate-frame observations, a gate-frame direction, with ``contract``, ``course_seeds``,
+    ``fov_grace_s`` and ``yaw_control``); ``dynamics`` ("px4" or "kinematic");
     ``randomise`` (per-episode vehicle randomisation); ``detection_noise_m``,
     ``detection_noise_per_m``, ``detection_dropout`` (default: the course's); ``omega_rad_s``
     (fix the swing speed); ``tracker`` (a ``TrackerConfig``); ``tracker_kind`` ("cv", the
@@ -110,7 +116,7 @@ class GatesEnv(gym.Env):
         self.render_mode = render_mode
         self.observation_space = observation_space(self.config)
         self.action_space = action_space(self.config)
-        self.core = GatesCore(1, self.config)
+        self.core: GatesCore = make_core(1, self.config)
         self._all = np.ones(1, dtype=bool)
         self._trajectory: list[np.ndarray] = []
 
