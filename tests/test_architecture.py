@@ -24,6 +24,8 @@ ALLOWED_OURS = {
         "onboard.contract",
         "onboard.contract_v2",
         "onboard.course",
+        "onboard.course_layout",  # the course's v2 layout rules (random courses are checked)
+        "onboard.course_toml",
         "onboard.gateframe",
         "onboard.estimation",  # the batched trackers, for vector envs
         "onboard.policy",
