@@ -385,8 +385,9 @@ def _load_text(text: bytes, source: str, v2_geometry: bool) -> Course:
     if features and not v2_geometry:
         more = f" and {len(features) - 2} more" if len(features) > 2 else ""
         raise CourseError(
-            f"{source}: needs course schema v2 geometry ({'; '.join(features[:2])}{more}), which the "
-            "environment, the mock and the daemon do not fly yet (docs/course.md)"
+            f"{source}: needs course schema v2 geometry ({'; '.join(features[:2])}{more}), which "
+            "only contract-v2 code flies (a v2 model, the v2 environment, the mock's --course; "
+            "docs/course.md)"
         )
     return course
 

@@ -191,7 +191,7 @@ def test_today_s_consumers_are_refused_a_v2_course(name: str, tmp_path: Path) ->
         load_bundled_course(name)
     p = tmp_path / f"{name}.toml"
     p.write_text(resources.files("onboard.data").joinpath("courses", f"{name}.toml").read_text())
-    with pytest.raises(CourseError, match=r"do not fly yet"):
+    with pytest.raises(CourseError, match=r"only contract-v2 code flies"):
         load_course(p)
     assert load_course(p, v2_geometry=True) == load_bundled_course(name, v2_geometry=True)
 
