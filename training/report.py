@@ -5,6 +5,12 @@ Tables: per (scenario, algorithm), over the first ``episodes`` (1000, as the the
 episodes of each seed's ``episodes.csv``, averaged over seeds (± std where there are several).
 Fixed-start scenarios go to Table 5.1, random-start ones to 5.2. The thesis reports 3D runs only;
 other rows show "-" in its columns. "Avg elapsed" is our per-episode wall-clock time in seconds.
+
+``--beside CSV`` puts another campaign's training success and held-out success beside each row
+(matched on scenario and algorithm; "-" where it has no such row): the from-scratch tables carry
+the warm-start campaign's this way. The CSV is a ``tables.csv`` that kfrl-report wrote, or any
+CSV with its ``scenario``, ``algo``, ``success_rate``, ``heldout_success`` columns (``_std``
+columns and ``heldout_episodes`` optional).
 """
 
 from __future__ import annotations
@@ -49,6 +55,11 @@ class ReportConfig:
     """evaluation episodes drawn per run in the trajectory plots (0: none)"""
     trajectory_runs: int = 4
     """at most this many runs get trajectory plots"""
+    beside: str = ""
+    """a tables.csv of another campaign whose training and held-out success sit beside each row
+    (e.g. the warm-start campaign's beside the from-scratch one; empty: none)"""
+    beside_label: str = "warm start"
+    """the header of the --beside columns"""
 
     def __post_init__(self) -> None:
         if not self.run_dirs:
@@ -122,8 +133,9 @@ def run_metrics(ep: dict[str, np.ndarray], first: int) -> dict[str, float]:
 
 
 #: Per-run columns beside the thesis': held-out success (``kfrl-eval``'s RUN_DIR/eval.json),
-#: the warm start's and the RL phase's wall time (config.json "result", written by kfrl-train).
-EXTRAS = ("heldout_success", "heldout_episodes", "warm_start_s", "rl_wall_s")
+#: the warm start's and the RL phase's wall time and the RL phase's environment steps
+#: (config.json "result", written by kfrl-train).
+EXTRAS = ("heldout_success", "heldout_episodes", "warm_start_s", "rl_wall_s", "rl_env_steps")
 
 
 def run_extras(run: Run) -> dict[str, float]:
@@ -131,7 +143,8 @@ def run_extras(run: Run) -> dict[str, float]:
     result = run.config.get("result", {})
     out = {"heldout_success": math.nan, "heldout_episodes": math.nan,
            "warm_start_s": float(result.get("dagger_wall_time_s", math.nan)),
-           "rl_wall_s": float(result.get("wall_time_s", math.nan))}
+           "rl_wall_s": float(result.get("wall_time_s", math.nan)),
+           "rl_env_steps": float(result.get("total_timesteps", math.nan))}
     p = run.path / "eval.json"
     if p.is_file():
         try:
@@ -184,7 +197,46 @@ def _fmt(v: Any, std: float = 0.0, digits: int = 3, fixed: bool = False) -> str:
     return f"{s} ± {std:.{digits}f}" if std else s
 
 
-def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
+_HEADER = ("run | scenario | seeds | episodes | goal reached | avg elapsed (s) | avg reward/step | "
+           "success | success x reward | held-out success (episodes) | warm start s | RL wall s | "
+           "RL env steps")
+_THESIS_HEADER = ("thesis: goal | thesis: elapsed | thesis: reward/step | thesis: success | "
+                  "thesis: success x reward")
+
+
+def _cells(r: dict[str, Any]) -> list[str]:
+    """A row's own columns, then (with --beside) the other campaign's, then the thesis'."""
+    cells = [
+        r["run"], r["scenario"], str(r["seeds"]),
+        _fmt(r["total_episodes"], r["total_episodes_std"], 1),
+        _fmt(r["goal_reached"], r["goal_reached_std"], 1),
+        _fmt(r["avg_elapsed_s"], r["avg_elapsed_s_std"], fixed=True),
+        _fmt(r["avg_reward_per_step"], r["avg_reward_per_step_std"], fixed=True),
+        _fmt(r["success_rate"], r["success_rate_std"], fixed=True),
+        _fmt(r["success_x_avg_reward"], r["success_x_avg_reward_std"], fixed=True),
+        _fmt(r["heldout_success"], r["heldout_success_std"], fixed=True)
+        + (f" ({r['heldout_episodes']:g})" if np.isfinite(r["heldout_episodes"]) else ""),
+        _fmt(r["warm_start_s"], r["warm_start_s_std"], 0),
+        _fmt(r["rl_wall_s"], r["rl_wall_s_std"], 0),
+        _fmt(r["rl_env_steps"], r["rl_env_steps_std"], 0),
+    ]
+    if "beside_success_rate" in r:
+        for m in BESIDE:
+            cells.append(_fmt(r[f"beside_{m}"], r[f"beside_{m}_std"] or 0.0, fixed=True))
+    return [
+        *cells, _fmt(r["thesis_goal_reached"]), _fmt(r["thesis_avg_elapsed"], fixed=True),
+        _fmt(r["thesis_avg_reward_per_step"], fixed=True),
+        _fmt(r["thesis_success_rate"], fixed=True),
+        _fmt(r["thesis_success_x_avg_reward"], fixed=True),
+    ]
+
+
+def tables_markdown(rows: list[dict[str, Any]], first: int, beside_label: str = "") -> str:
+    """Tables 5.1 and 5.2; ``beside_label`` heads the --beside columns where rows carry them."""
+    beside = any("beside_success_rate" in r for r in rows)
+    header = _HEADER + (f" | {beside_label}: success | {beside_label}: held-out" if beside
+                        else "") + " | " + _THESIS_HEADER
+    n_cols = header.count("|") + 1
     out = []
     for table, title in (("5.1", "fixed starting point (FSP)"), ("5.2", "random starting point (RSP)")):
         sel = sorted((r for r in rows if r["table"] == table),
@@ -192,31 +244,44 @@ def tables_markdown(rows: list[dict[str, Any]], first: int) -> str:
         if not sel:
             continue
         out += [f"### Table {table}: {title}, first {first} training episodes", "",
-                "| run | scenario | seeds | episodes | goal reached | avg elapsed (s) | "
-                "avg reward/step | success | success x reward | held-out success (episodes) | "
-                "warm start s | RL wall s | thesis: goal | thesis: elapsed |"
-                " thesis: reward/step | thesis: success | thesis: success x reward |",
-                "|" + "---|" * 17]
-        for r in sel:
-            out.append("| " + " | ".join([
-                r["run"], r["scenario"], str(r["seeds"]),
-                _fmt(r["total_episodes"], r["total_episodes_std"], 1),
-                _fmt(r["goal_reached"], r["goal_reached_std"], 1),
-                _fmt(r["avg_elapsed_s"], r["avg_elapsed_s_std"], fixed=True),
-                _fmt(r["avg_reward_per_step"], r["avg_reward_per_step_std"], fixed=True),
-                _fmt(r["success_rate"], r["success_rate_std"], fixed=True),
-                _fmt(r["success_x_avg_reward"], r["success_x_avg_reward_std"], fixed=True),
-                _fmt(r["heldout_success"], r["heldout_success_std"], fixed=True)
-                + (f" ({r['heldout_episodes']:g})" if np.isfinite(r["heldout_episodes"]) else ""),
-                _fmt(r["warm_start_s"], r["warm_start_s_std"], 0),
-                _fmt(r["rl_wall_s"], r["rl_wall_s_std"], 0),
-                _fmt(r["thesis_goal_reached"]), _fmt(r["thesis_avg_elapsed"], fixed=True),
-                _fmt(r["thesis_avg_reward_per_step"], fixed=True),
-                _fmt(r["thesis_success_rate"], fixed=True),
-                _fmt(r["thesis_success_x_avg_reward"], fixed=True),
-            ]) + " |")
+                f"| {header} |", "|" + "---|" * n_cols]
+        out += ["| " + " | ".join(_cells(r)) + " |" for r in sel]
         out.append("")
     return "\n".join(out)
+
+
+#: the --beside columns, each with its ``_std``
+BESIDE = ("success_rate", "heldout_success")
+
+
+def read_beside(path: Path) -> dict[tuple[str, str], dict[str, float]]:
+    """(scenario, algo) -> the --beside CSV's success columns (nan where a cell is empty)."""
+    try:
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as e:
+        raise ReportError(f"beside: cannot read {path}: {e}") from e
+    need = {"scenario", "algo", *BESIDE}
+    if not rows or not need <= set(rows[0]):
+        raise ReportError(f"beside: {path} needs the columns {sorted(need)}")
+    out = {}
+    for r in rows:
+        try:
+            out[(r["scenario"], r["algo"])] = {
+                k: float(r.get(k) or "nan") for k in (*BESIDE, *(f"{m}_std" for m in BESIDE))}
+        except ValueError as e:
+            raise ReportError(f"beside: {path}: {e}") from e
+    return out
+
+
+def add_beside(rows: list[dict[str, Any]], beside: dict[tuple[str, str], dict[str, float]]) -> None:
+    """Every row gets ``beside_<m>`` and ``beside_<m>_std`` (None without a matching row)."""
+    for r in rows:
+        b = beside.get((r["scenario"], r["algo"]))
+        for m in BESIDE:
+            r[f"beside_{m}"] = b[m] if b else None
+            std = b[f"{m}_std"] if b else 0.0
+            r[f"beside_{m}_std"] = std if np.isfinite(std) else 0.0
 
 
 def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
@@ -350,7 +415,9 @@ def make_report(cfg: ReportConfig) -> dict[str, Any]:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = table_rows(runs, cfg.episodes)
-    md = tables_markdown(rows, cfg.episodes)
+    if cfg.beside:
+        add_beside(rows, read_beside(Path(cfg.beside)))
+    md = tables_markdown(rows, cfg.episodes, cfg.beside_label)
     files = [out / "tables.md", out / "tables.csv", out / "learning_curves.png"]
     (out / "tables.md").write_text(md)
     write_csv(rows, out / "tables.csv")

@@ -314,6 +314,66 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
     return kwargs
 
 
+#: ``--hparams protocol``: from-scratch sets for the thesis protocol (success over the first
+#: 1000 training episodes), where they differ from the recipe; SAC/TD3/DDPG in 3D use the recipe.
+PROTOCOL_ALGOS: dict[str, tuple[str, ...]] = {"3d": ("ppo",), "2d": ("ppo", "d3qn", "per")}
+#: 2D positions are (x, y): ``DirectionFeatures`` normalises those two, not vy
+_FEATURES_2D: dict[str, Any] = {"n_pos": 2}
+
+
+#: PPO's protocol learning rate: 1e-3 decaying to 1e-4 over the first 300k env steps (a constant
+#: 1e-3 learnt as fast, then unlearnt: docs/results.md)
+PROTOCOL_PPO_LR: tuple[float, float, int] = (1e-3, 1e-4, 300_000)
+
+
+def _protocol_ppo(dims: str, total_timesteps: int) -> dict[str, Any]:
+    # The recipe, with 4x the gradient steps per sample: 16 copies x 32 steps, 10 epochs of 128.
+    # The recipe's 128 x 16 spends its first 1000 episodes before its first success.
+    lr = ExpDecaySchedule(*PROTOCOL_PPO_LR, total_timesteps=total_timesteps)
+    kwargs = _recipe_ppo() | {"n_steps": 32, "batch_size": 128, "learning_rate": lr}
+    if dims == "2d":  # four discrete moves: a categorical head, no Gaussian to initialise
+        kwargs["policy_kwargs"] = {"net_arch": [64, 64], "features_extractor_class":
+                                   kwargs["policy_kwargs"]["features_extractor_class"],
+                                   "features_extractor_kwargs": dict(_FEATURES_2D)}
+    return kwargs
+
+
+def _protocol_q(algo: str, total_timesteps: int) -> dict[str, Any]:
+    from training.algos.recipe import DirectionFeatures
+
+    kwargs: dict[str, Any] = {
+        "learning_rate": 5e-4, "buffer_size": 100_000, "batch_size": 64, "learning_starts": 1000,
+        "tau": 0.01, "target_update_interval": 1, "gamma": 0.99,
+        # per step of all copies: 2 updates per 4 env steps (the registry's 4 copies)
+        "train_freq": 1, "gradient_steps": 2,
+        # epsilon 1 -> 0.02 over the first 20k env steps, whatever the (upper-bound) budget
+        "exploration_initial_eps": 1.0, "exploration_final_eps": 0.02,
+        "exploration_fraction": min(20_000 / total_timesteps, 1.0),
+        **RECIPE_SHAPING,
+        "policy_kwargs": {"net_arch": [64, 64], "features_extractor_class": DirectionFeatures,
+                          "features_extractor_kwargs": dict(_FEATURES_2D)},
+    }
+    if algo == "per":
+        kwargs["replay_buffer_class"] = PrioritizedReplayBuffer
+        kwargs["replay_buffer_kwargs"] = {"alpha": 0.6, "beta0": 0.4}
+    return kwargs
+
+
+def protocol_hparams(algo: str, dims: str, *, total_timesteps: int = DEFAULT_TOTAL_TIMESTEPS,
+                     n_envs: int = 1) -> dict[str, Any]:
+    """The thesis protocol's from-scratch kwargs for ``algo`` in ``dims`` (``PROTOCOL_ALGOS``),
+    with their ``ProgressShaping`` weights; a fresh dict every call."""
+    algo, dims = algo.lower(), dims.lower()
+    if algo not in PROTOCOL_ALGOS.get(dims, ()):
+        raise ValueError(f"algo: the protocol sets cover {PROTOCOL_ALGOS}, got {algo!r} in "
+                         f"{dims!r}")
+    if total_timesteps < 1:
+        raise ValueError(f"total_timesteps: must be >= 1, got {total_timesteps}")
+    if algo == "ppo":
+        return _protocol_ppo(dims, total_timesteps)
+    return _protocol_q(algo, total_timesteps)
+
+
 def recipe_hparams(algo: str, dims: str, *, total_timesteps: int = DEFAULT_TOTAL_TIMESTEPS,
                    n_envs: int = 1) -> dict[str, Any]:
     """The from-scratch recipe's kwargs for ``algo`` (``RECIPE_ALGOS``) in 3D, plus its

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 from stable_baselines3 import DDPG, DQN, PPO, SAC, TD3
@@ -42,7 +42,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from onboard.contract import Scenario
 from training.algos.dqn_family import D3QN, PERDQN
-from training.algos.hparams import recipe_hparams, thesis_hparams
+from training.algos.hparams import protocol_hparams, recipe_hparams, thesis_hparams
 from training.algos.recipe import DirectionPolicy, DirectionSACPolicy, DirectionTD3Policy
 from training.algos.vecppo import DEFAULT_HPARAMS as VECPPO_HPARAMS
 from training.algos.vecppo import DEFAULT_N_ENVS
@@ -53,10 +53,11 @@ ExportHead = Literal["actor", "sac_actor", "on_policy", "q"]
 EXPORT_HEADS: tuple[ExportHead, ...] = ("actor", "sac_actor", "on_policy", "q")
 #: (dims "2d"/"3d", total_timesteps, n_envs) -> the class' constructor kwargs
 HparamsFn = Callable[[str, int, int], dict[str, Any]]
-HparamChoice = Literal["default", "thesis"]
-HPARAM_CHOICES: tuple[HparamChoice, ...] = ("default", "thesis")
+HparamChoice = Literal["default", "thesis", "protocol"]
+HPARAM_CHOICES: tuple[HparamChoice, ...] = ("default", "thesis", "protocol")
 THESIS_SOURCE = "training.algos.hparams.thesis_hparams"
 RECIPE_SOURCE = "training.algos.hparams.recipe_hparams"
+PROTOCOL_SOURCE = "training.algos.hparams.protocol_hparams"
 VECPPO_SOURCE = "training.algos.vecppo.DEFAULT_HPARAMS"
 
 
@@ -101,6 +102,9 @@ class AlgoSpec:
     n_envs: int = 1
     #: the from-scratch recipe: the default in 3D where given (``hparam_set``)
     recipe: HparamSet | None = None
+    #: ``--hparams protocol``: from scratch for the thesis protocol, per dims
+    protocol_3d: HparamSet | None = None
+    protocol_2d: HparamSet | None = None
 
     def __post_init__(self) -> None:
         if not self.actions or any(a not in ("continuous", "discrete") for a in self.actions):
@@ -114,8 +118,15 @@ class AlgoSpec:
 
     def hparam_set(self, dims: str, choice: str = "default") -> HparamSet:
         """``default``: the recipe in 3D if the algorithm has one, else ``hparams``; ``thesis``:
-        the thesis' listing (``ValueError`` for an algorithm without one, such as vecppo)."""
+        the thesis' listing (``ValueError`` for an algorithm without one, such as vecppo);
+        ``protocol``: the from-scratch set for the thesis protocol in ``dims`` (``ValueError``
+        where there is none)."""
         own = HparamSet(self.hparams, self.hparams_source, self.policy, self.n_envs)
+        if choice == "protocol":
+            hset = self.protocol_2d if dims == "2d" else self.protocol_3d
+            if hset is None:
+                raise ValueError(f"hparams: {self.name} has no protocol set in {dims}")
+            return hset
         if choice == "thesis":
             if self.hparams_source != THESIS_SOURCE:
                 raise ValueError(f"hparams: {self.name} has no thesis hyperparameters")
@@ -153,23 +164,47 @@ def _recipe_set(name: str, policy: type, n_envs: int, steps: int) -> HparamSet:
                      tracker_kind="pendulum_ekf")
 
 
+def _protocol(name: str) -> HparamsFn:
+    def hparams(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
+        return protocol_hparams(name, dims, total_timesteps=total_timesteps, n_envs=n_envs)
+
+    return hparams
+
+
+def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> HparamSet:
+    """A protocol set: the thesis' 1000 episodes by default, shaping, the recipe's tracker."""
+    return HparamSet(_protocol(name), PROTOCOL_SOURCE, policy, n_envs, 0, shaping=True,
+                     tracker_kind="pendulum_ekf" if dims == "3d" else "cv")
+
+
+def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
+    """The 3D recipe, and as the protocol set the same recipe over the thesis' 1000 episodes."""
+    recipe = _recipe_set(name, policy, 32, 600_000)
+    return {"recipe": recipe, "protocol_3d": replace(recipe, steps=0)}
+
+
 def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
     return copy.deepcopy(VECPPO_HPARAMS)
 
 
 _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg"),
-             recipe=_recipe_set("ddpg", DirectionTD3Policy, 32, 600_000)),
+             **_off_policy("ddpg", DirectionTD3Policy)),
     AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3"),
-             recipe=_recipe_set("td3", DirectionTD3Policy, 32, 600_000)),
+             **_off_policy("td3", DirectionTD3Policy)),
     AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac"),
-             recipe=_recipe_set("sac", DirectionSACPolicy, 32, 600_000)),
+             **_off_policy("sac", DirectionSACPolicy)),
     AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True,
-             recipe=_recipe_set("ppo", DirectionPolicy, 128, 1_000_000)),
+             recipe=_recipe_set("ppo", DirectionPolicy, 128, 1_000_000),
+             protocol_3d=_protocol_set("ppo", DirectionPolicy, 16, "3d"),
+             protocol_2d=_protocol_set("ppo", DirectionPolicy, 16, "2d")),
     AlgoSpec("dqn", DQN, ("discrete",), "q", _thesis("dqn")),
-    AlgoSpec("d3qn", D3QN, ("discrete",), "q", _thesis("d3qn")),
+    AlgoSpec("d3qn", D3QN, ("discrete",), "q", _thesis("d3qn"),
+             protocol_2d=_protocol_set("d3qn", "MlpPolicy", 4, "2d")),
+    # listing 4.3's network is plain; the protocol's PER is the dueling double DQN with PER
     AlgoSpec("per", PERDQN, ("discrete",), "q", _thesis("per"),
-             aliases=("perdqn", "per_dqn", "per-dqn")),
+             aliases=("perdqn", "per_dqn", "per-dqn"),
+             protocol_2d=_protocol_set("per", "DuelingMlpPolicy", 4, "2d")),
     # In 3D: a budget (its 512 copies finish the thesis' 1000 episodes in ~80k steps, before it
     # has learnt anything) and the pendulum EKF on swinging gates; the learning rate anneals
     # over that budget (docs/training.md, "The fast trainer").
