@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 
 from training.cli import report_main
-from training.report import ReportConfig, ReportError, moving_average, run_metrics, table_rows
+from training.report import (
+    ReportConfig,
+    ReportError,
+    make_report,
+    moving_average,
+    run_metrics,
+    table_rows,
+)
 from training.thesis_results import BY_RUN, THESIS_ROWS, thesis_row
 from training.train import TrainConfig, train_one
 
@@ -127,3 +134,53 @@ def test_no_runs_is_an_error(tmp_path):
     with pytest.raises(ReportError, match="run_dirs"):
         ReportConfig()
     assert report_main([str(tmp_path)]) == 2
+
+
+def test_beside_puts_another_campaigns_success_next_to_each_row(tmp_path):
+    """--beside: the warm-start campaign's training and held-out success beside the from-scratch
+    rows, matched on scenario and algorithm; "-" for a row it does not have."""
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    fake_run(runs, "sac", "3d-RSP_DG-continuous", "sac", [0, 1, 0, 0], [10] * 4, [1.0] * 4)
+    fake_run(runs, "td3", "3d-RSP_DG-continuous", "td3", [0, 0], [10] * 2, [1.0] * 2)
+    beside = tmp_path / "warm.csv"
+    with beside.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["scenario", "algo", "success_rate", "success_rate_std", "heldout_success",
+                    "heldout_success_std"])
+        w.writerow(["3d-RSP_DG-continuous", "sac", "0.988", "0.004", "0.997", "0.001"])
+        w.writerow(["3d-RSP_SG-continuous", "sac", "0.5", "", "0.25", ""])
+    out = tmp_path / "report"
+    assert report_main([str(runs), "--out", str(out), "--trajectories", "0", "--beside",
+                        str(beside), "--beside-label", "warm start"]) == 0
+    md = (out / "tables.md").read_text()
+    header = next(line for line in md.splitlines() if line.startswith("| run"))
+    cols = [c.strip() for c in header.strip("|").split("|")]
+    assert cols.index("warm start: success") == cols.index("RL env steps") + 1
+    assert cols.index("warm start: held-out") + 1 == cols.index("thesis: goal")
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in md.splitlines() if line.startswith("| RSP_DG_")}
+    assert len(rows["RSP_DG_SAC"]) == len(cols)
+    sac = dict(zip(cols, rows["RSP_DG_SAC"], strict=True))
+    assert sac["success"] == "0.250"  # this campaign's own first 1000 episodes
+    assert sac["warm start: success"] == "0.988 ± 0.004"
+    assert sac["warm start: held-out"] == "0.997 ± 0.001"
+    td3 = dict(zip(cols, rows["RSP_DG_TD3"], strict=True))
+    assert td3["warm start: success"] == td3["warm start: held-out"] == "-"
+    with (out / "tables.csv").open() as f:
+        by_algo = {r["algo"]: r for r in csv.DictReader(f)}
+    assert float(by_algo["sac"]["beside_heldout_success"]) == pytest.approx(0.997)
+    assert by_algo["td3"]["beside_success_rate"] == ""
+
+
+def test_beside_without_its_columns_is_an_error(tmp_path):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    fake_run(runs, "sac", "3d-RSP_DG-continuous", "sac", [1], [10], [1.0])
+    bad = tmp_path / "bad.csv"
+    bad.write_text("scenario,algo,success_rate\n3d-RSP_DG-continuous,sac,0.5\n")
+    with pytest.raises(ReportError, match=r"beside: .* needs the columns"):
+        make_report(ReportConfig(run_dirs=(str(runs),), out=str(tmp_path / "r"), trajectories=0,
+                                 beside=str(bad)))
+    assert report_main([str(runs), "--out", str(tmp_path / "r"), "--beside",
+                        str(tmp_path / "missing.csv")]) == 2
