@@ -27,6 +27,13 @@ The discrete algorithms have no 3D entry: the contract makes 3D continuous only.
 ``--hparams thesis``. Its ``reward_scale`` and ``progress_weight`` configure the
 ``training.algos.recipe.ProgressShaping`` wrapper, not the constructor; the policy classes that
 go with it are the registry's.
+
+``protocol_hparams(algo, dims)`` is ``--hparams protocol``: from scratch (the recipe's pieces, no
+oracle), set for the thesis protocol, success over the first 1000 training episodes
+(docs/results.md, "From scratch"). PPO in 3D is the recipe with 16 copies of 32 steps, 128-sample
+minibatches and a learning rate decaying from 1e-3; PPO, D3QN and PER in 2D get their own sets
+(``DirectionFeatures`` over the 2D position, the recipe's shaping). SAC, TD3 and DDPG have none
+here: the registry gives them the 3D recipe over 1000 episodes.
 """
 
 from __future__ import annotations

@@ -1,21 +1,24 @@
 """The algorithm registry: one :class:`AlgoSpec` per algorithm, read by train, export, evaluate
 and sweep (and by nothing else that names algorithms).
 
-| name | class | actions | export head | thesis hyperparameters | default in 3D |
-|---|---|---|---|---|---|
-| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies |
-| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + Fujimoto's TD3 terms | recipe, 32 copies |
-| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies |
-| ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies |
-| dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network |
-| d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 |
-| per | ``training.algos.PERDQN`` | discrete | ``q`` | listing 4.3 |
-| vecppo | ``VecPPO`` | continuous | ``on_policy`` | none | ``vecppo.DEFAULT_HPARAMS``, 512 copies, 3 M |
+| name | class | actions | export head | thesis hyperparameters | default in 3D | protocol |
+|---|---|---|---|---|---|---|
+| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies | 3D: recipe |
+| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | recipe, 32 copies | 3D: recipe |
+| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies | 3D: recipe |
+| ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies | 3D, 2D |
+| dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network | | |
+| d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 | | 2D |
+| per | ``training.algos.PERDQN`` | discrete | ``q`` | listing 4.3 | | 2D, dueling |
+| vecppo | ``VecPPO`` | continuous | ``on_policy`` | none | ``vecppo.DEFAULT_HPARAMS``, 512 copies, 3 M | |
 
 "recipe" is the from-scratch recipe (``hparams.recipe_hparams`` with the ``recipe`` policy
 classes and the ``ProgressShaping`` wrapper; docs/training.md, "SB3 algorithms from scratch"):
 ``kfrl-train``'s default where an algorithm has one for the scenario's dims, the thesis' listing
-otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``).
+otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``). ``--hparams protocol`` is
+the from-scratch set for the thesis protocol (``hparams.protocol_hparams``; 1000 episodes by
+default; "protocol" above), where an algorithm has one for the dims; "3D: recipe" is the
+recipe over those 1000 episodes.
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
