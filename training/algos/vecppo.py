@@ -28,6 +28,13 @@ learned nothing"):
   non-terminal steps (the +-30 steps unchanged).
 * ``reach_curriculum`` (off by default): a larger reach radius for the *training* envs early on.
   It sets ``GatesCore._reach_m`` of the training env directly; held-out envs are built fresh.
+* ``omega_curriculum`` (off by default): ``[start rad/s, fraction]``, the training envs' upper
+  end of the gate-swing ω range rises linearly from the start value to the env's own (its
+  ``omega_range_rad_s``) over that fraction of the budget (``GatesCore.set_omega_high``).
+* ``view_weight`` (off by default): potential-based shaping towards keeping the target well
+  inside the camera's view, phi = -view_weight x ratio^2 with ``GatesCore.view_ratio`` (the
+  target's true off-axis ratio, 1 at the FOV's edge). Privileged state, reward only: the actor
+  still sees the contract observation.
 """
 
 from __future__ import annotations
@@ -138,7 +145,9 @@ class VecPPO(PPO):
 
     def __init__(self, *args: Any, reward_scale: float = 1.0, progress_weight: float = 0.0,
                  reach_curriculum: tuple[float, float] | list[float] | None = None,
-                 anneal_lr: bool = False, **kwargs: Any) -> None:
+                 anneal_lr: bool = False,
+                 omega_curriculum: tuple[float, float] | list[float] | None = None,
+                 view_weight: float = 0.0, **kwargs: Any) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
         if not (np.isfinite(progress_weight) and progress_weight >= 0.0):
@@ -153,6 +162,17 @@ class VecPPO(PPO):
                                  f"got {reach_curriculum}")
             reach_curriculum = (r0, frac)
         self.reach_curriculum = reach_curriculum
+        if omega_curriculum is not None:
+            w0, frac = (float(x) for x in omega_curriculum)
+            if not (math.isfinite(w0) and w0 >= 0.0 and 0.0 < frac <= 1.0):
+                raise ValueError(f"omega_curriculum: (start rad/s >= 0, fraction in (0, 1]), "
+                                 f"got {omega_curriculum}")
+            omega_curriculum = (w0, frac)
+        self.omega_curriculum = omega_curriculum
+        if not (np.isfinite(view_weight) and view_weight >= 0.0):
+            raise ValueError(f"view_weight: must be a finite number >= 0, got {view_weight}")
+        self.view_weight = float(view_weight)
+        self._view_phi: np.ndarray | None = None  # phi of each copy's current state
         self.anneal_lr = bool(anneal_lr)
         lr = kwargs.get("learning_rate", 3e-4)
         if self.anneal_lr and not callable(lr):
@@ -175,6 +195,9 @@ class VecPPO(PPO):
         )
         cb.on_training_start(locals(), globals())
         buf = _Buffers(self.n_steps, self.env.num_envs, self.observation_space, self.action_space)
+        self._check_core_hooks()
+        self._set_omega_high()
+        self._view_phi = self._view_potential()
         t0, iteration = time.perf_counter(), 0
         while self.num_timesteps < total:
             if not self._rollout(buf, cb):
@@ -182,6 +205,7 @@ class VecPPO(PPO):
             iteration += 1
             self._update_current_progress_remaining(self.num_timesteps, total)
             self._set_reach_radius()
+            self._set_omega_high()
             stats = self._update(buf)
             if log_interval and iteration % log_interval == 0:
                 self._log(stats, t0)
@@ -212,6 +236,7 @@ class VecPPO(PPO):
             r = th.as_tensor(rewards, dtype=th.float32) * self.reward_scale
             r += self._progress_bonus(rewards, dones, infos)
             r += self._bootstrap_truncated(dones, infos)
+            r += self._view_bonus(dones)
             buf.store(t, obs_t, actions, r, self._last_episode_starts, values.flatten(), logp)
             obs = new_obs
             self._last_episode_starts = dones
@@ -253,6 +278,43 @@ class VecPPO(PPO):
         r0, frac = self.reach_curriculum
         done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
         core._reach_m = max(final_m, r0 + (final_m - r0) * done)
+
+    def _check_core_hooks(self) -> None:
+        """The ω curriculum and the view shaping act on the training env's ``GatesCore``."""
+        wants = self.omega_curriculum is not None or self.view_weight > 0.0
+        if wants and getattr(self.env, "core", None) is None:
+            raise ValueError("omega_curriculum / view_weight: need a GatesVecEnv (its GatesCore) "
+                             "as the training env")
+
+    def _set_omega_high(self) -> None:
+        """Curriculum over the gate swing: the training envs' highest ω from
+        ``omega_curriculum[0]`` up to the env's own over the first ``omega_curriculum[1]`` of the
+        budget, then the env's range for good. New episodes only; held-out envs are built
+        fresh."""
+        if self.omega_curriculum is None:
+            return
+        core = self.env.core  # type: ignore[attr-defined]
+        final = max(g.omega_rad_s[1] for g in core.cfg.course.gates)
+        w0, frac = self.omega_curriculum
+        done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
+        core.set_omega_high(min(final, w0 + (final - w0) * done))
+
+    def _view_potential(self) -> np.ndarray | None:
+        if self.view_weight <= 0.0:
+            return None
+        return -self.view_weight * self.env.core.view_ratio() ** 2  # type: ignore[attr-defined]
+
+    def _view_bonus(self, dones: np.ndarray) -> th.Tensor | float:
+        """gamma phi(s') - phi(s) of the view potential (scaled reward units); phi(s') = 0 where
+        an episode ended. The core has already reset those copies, so its phi there is the new
+        episode's first state: the next step's phi(s)."""
+        if self._view_phi is None:
+            return 0.0
+        phi_now = self._view_potential()
+        assert phi_now is not None
+        f = self.gamma * np.where(dones, 0.0, phi_now) - self._view_phi
+        self._view_phi = phi_now
+        return th.as_tensor(f, dtype=th.float32) * self.reward_scale
 
     def _progress_bonus(self, rewards: np.ndarray, dones: np.ndarray,
                         infos: list[dict[str, Any]]) -> th.Tensor:
