@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from training.algos.vecppo import DEFAULT_HPARAMS, VecPPO
@@ -115,3 +116,28 @@ def test_the_options_refuse_bad_values_and_an_env_without_the_core():
     plain = _model(DummyVecEnv([lambda: GatesEnv(dims="3d")]), view_weight=1.0)
     with pytest.raises(ValueError, match="GatesVecEnv"):
         plain.learn(64)
+
+
+def test_std_anneal_caps_the_std_log_linearly_after_its_start():
+    env = GatesVecEnv(num_envs=8, dims="3d")
+    model = _model(env, std_anneal=[0.1, 0.5])
+    std = model.policy.log_std
+    for done, cap in ((0.25, 1.0), (0.75, 0.1 ** 0.5), (1.0, 0.1)):
+        with th.no_grad():
+            std.fill_(0.0)  # std 1, the default start
+        model._current_progress_remaining = 1.0 - done
+        model._cap_std()
+        np.testing.assert_allclose(std.detach().exp().numpy(), cap, rtol=1e-6)
+    with th.no_grad():
+        std.fill_(-3.0)  # below the ceiling: left alone
+    model._cap_std()
+    np.testing.assert_allclose(std.detach().numpy(), -3.0)
+
+
+def test_std_anneal_ends_learn_at_the_final_std():
+    env = GatesVecEnv(num_envs=16, dims="3d")
+    model = _model(env, std_anneal=[0.2, 0.0])
+    model.learn(16 * 8 * 3)
+    assert float(model.policy.log_std.exp().max()) <= 0.2 + 1e-6
+    with pytest.raises(ValueError, match="std_anneal"):
+        _model(env, std_anneal=[0.0, 0.5])

@@ -35,6 +35,11 @@ learned nothing"):
   inside the camera's view, phi = -view_weight x ratio^2 with ``GatesCore.view_ratio`` (the
   target's true off-axis ratio, 1 at the FOV's edge). Privileged state, reward only: the actor
   still sees the contract observation.
+* ``std_anneal`` (off by default): ``[final std, start fraction]``, from that fraction of the
+  budget on, the Gaussian's std is capped by a ceiling falling log-linearly from 1 to the final
+  std at the end. The exported actor is the mean: a policy trained at std ~0.5 leans on the
+  noise (a jittered direction command is a slower mean velocity through the vehicle's lag), and
+  its mean alone flies worse (docs/training.md, "Fast swings").
 """
 
 from __future__ import annotations
@@ -147,7 +152,9 @@ class VecPPO(PPO):
                  reach_curriculum: tuple[float, float] | list[float] | None = None,
                  anneal_lr: bool = False,
                  omega_curriculum: tuple[float, float] | list[float] | None = None,
-                 view_weight: float = 0.0, **kwargs: Any) -> None:
+                 view_weight: float = 0.0,
+                 std_anneal: tuple[float, float] | list[float] | None = None,
+                 **kwargs: Any) -> None:
         if not (np.isfinite(reward_scale) and reward_scale > 0.0):
             raise ValueError(f"reward_scale: must be a finite number > 0, got {reward_scale}")
         if not (np.isfinite(progress_weight) and progress_weight >= 0.0):
@@ -173,6 +180,13 @@ class VecPPO(PPO):
             raise ValueError(f"view_weight: must be a finite number >= 0, got {view_weight}")
         self.view_weight = float(view_weight)
         self._view_phi: np.ndarray | None = None  # phi of each copy's current state
+        if std_anneal is not None:
+            s1, frac = (float(x) for x in std_anneal)
+            if not (math.isfinite(s1) and 0.0 < s1 <= 1.0 and 0.0 <= frac < 1.0):
+                raise ValueError(f"std_anneal: (final std in (0, 1], start fraction in [0, 1)), "
+                                 f"got {std_anneal}")
+            std_anneal = (s1, frac)
+        self.std_anneal = std_anneal
         self.anneal_lr = bool(anneal_lr)
         lr = kwargs.get("learning_rate", 3e-4)
         if self.anneal_lr and not callable(lr):
@@ -207,6 +221,7 @@ class VecPPO(PPO):
             self._set_reach_radius()
             self._set_omega_high()
             stats = self._update(buf)
+            self._cap_std()
             if log_interval and iteration % log_interval == 0:
                 self._log(stats, t0)
         cb.on_training_end()
@@ -298,6 +313,18 @@ class VecPPO(PPO):
         w0, frac = self.omega_curriculum
         done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
         core.set_omega_high(min(final, w0 + (final - w0) * done))
+
+    def _cap_std(self) -> None:
+        """``std_anneal``: clamp log_std to the ceiling log(std) of this point of the budget."""
+        if self.std_anneal is None or not hasattr(self.policy, "log_std"):
+            return
+        s1, frac = self.std_anneal
+        done = 1.0 - self._current_progress_remaining
+        if done <= frac:
+            return
+        ceiling = math.log(s1) * min(1.0, (done - frac) / (1.0 - frac))
+        with th.no_grad():
+            self.policy.log_std.clamp_(max=ceiling)
 
     def _view_potential(self) -> np.ndarray | None:
         if self.view_weight <= 0.0:
