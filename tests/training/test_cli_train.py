@@ -148,13 +148,14 @@ def test_n_envs_defaults_to_the_algorithms_own() -> None:
 
 
 @pytest.mark.parametrize(("algo", "policy", "n_envs", "steps"), [
-    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 600_000),
+    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 500_000),
     ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000),
 ])
 def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps):
     """``kfrl-train --algo sac|ppo --scenario 3d-RSP_DG-continuous`` with no other flags trains
     the recipe: its kwargs, policy, copies, budget, shaping and tracker (a tiny run's
     config.json; only the budget is cut)."""
+    from training.algos.fitting import json_safe
     from training.algos.hparams import RECIPE_SHAPING, recipe_hparams
 
     scenario = "3d-RSP_DG-continuous"
@@ -170,7 +171,7 @@ def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy,
     assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
     want = recipe_hparams(algo, "3d")
     for key in ("learning_rate", "gamma", "batch_size", *RECIPE_SHAPING):
-        assert conf["hparams"][key] == want[key], key
+        assert conf["hparams"][key] == json_safe(want[key]), key  # a schedule: its repr
     assert conf["hparams"]["policy_kwargs"]["features_extractor_class"] == (
         "training.algos.vecppo.DirectionFeatures")
     assert (run_dir / "tb").is_dir()  # TensorBoard on by default

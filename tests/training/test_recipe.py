@@ -12,9 +12,10 @@ import pytest
 import torch
 from stable_baselines3 import SAC, TD3
 
-from onboard.contract import Scenario
+from onboard.contract import DT_S, V_MAX_M_S, Scenario
 from onboard.policy import OnnxPolicy, manifest_path_for
 from training import export
+from training.algos.hparams import RECIPE_N_STEPS, RECIPE_SHAPING_OFF_POLICY, recipe_hparams
 from training.algos.recipe import (
     MEAN_RADIUS,
     RAW_REWARD_KEY,
@@ -26,6 +27,7 @@ from training.algos.recipe import (
 )
 from training.cli import train_main
 from training.envs import GatesVecEnv
+from training.envs.core import COLLISION_REWARD
 
 torch.set_num_threads(1)
 RSP_DG = "3d-RSP_DG-continuous"
@@ -130,3 +132,47 @@ def test_a_recipe_run_exports_and_passes_the_parity_check(tmp_path, algo) -> Non
     radius = np.linalg.norm(actions if algo == "ppo" else np.arctanh(actions), axis=1)
     np.testing.assert_allclose(radius, 1.0 if algo == "ppo" else MEAN_RADIUS, rtol=1e-4)
     assert np.ptp(actions, axis=0).max() > 1e-2  # not one constant action
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+def test_a_no_flag_off_policy_run_builds_the_recipe(tmp_path, algo) -> None:
+    """``kfrl-train --algo sac|td3|ddpg --scenario 3d-RSP_DG-continuous`` with no other flags:
+    config.json holds the off-policy recipe (n-step returns, the step cost) and the run that
+    trains is built from it (the shaping wrapper's weights, SB3's n-step replay buffer)."""
+    from stable_baselines3.common.buffers import NStepReplayBuffer
+
+    from training.train import TrainConfig, build_run
+
+    cfg = TrainConfig(algo=algo, scenario=RSP_DG, out=str(tmp_path), tensorboard=False,
+                      progress_bar=False)
+    run = build_run(cfg, seed=0)
+    try:
+        conf = json.loads((run.run_dir / "config.json").read_text())
+        assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
+        assert conf["n_envs"] == 32 and conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
+        want = recipe_hparams(algo, "3d")
+        for key in ("n_steps", "gamma", "batch_size", "gradient_steps", *RECIPE_SHAPING_OFF_POLICY):
+            assert conf["hparams"][key] == want[key], key
+        assert conf["hparams"]["n_steps"] == RECIPE_N_STEPS > 1
+        shaping = run.venv
+        assert isinstance(shaping, ProgressShaping)
+        assert (shaping.reward_scale, shaping.progress_weight, shaping.step_cost) == (
+            RECIPE_SHAPING_OFF_POLICY["reward_scale"],
+            RECIPE_SHAPING_OFF_POLICY["progress_weight"], RECIPE_SHAPING_OFF_POLICY["step_cost"])
+        assert isinstance(run.model.replay_buffer, NStepReplayBuffer)
+        assert run.model.replay_buffer.n_steps == RECIPE_N_STEPS
+    finally:
+        run.venv.close()
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+def test_the_off_policy_step_cost_makes_hovering_worse_than_a_collision(algo) -> None:
+    """Hovering in front of a gate until the time limit (no progress, bootstrapped through the
+    truncation) must be worth less than the -30 of a failed crossing, or a critic that mostly
+    sees failures learns to hover (docs/training.md); flying straight at a gate must still earn
+    more than its step cost."""
+    hp = recipe_hparams(algo, "3d")
+    hover_value = -hp["step_cost"] / (1.0 - hp["gamma"])
+    assert hover_value < COLLISION_REWARD
+    straight_at_a_gate = (1.0 + hp["progress_weight"]) * V_MAX_M_S * DT_S - hp["step_cost"]
+    assert straight_at_a_gate > 0.0

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from training.algos.per import PrioritizedReplayBuffer
@@ -276,10 +277,20 @@ RECIPE_ALGOS: tuple[str, ...] = ("ppo", "sac", "td3", "ddpg")
 #: env's scale: SAC's entropy bonus is paid on every step an episode lives, and at x 0.1 it
 #: outweighed the +-3 terminals.
 RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
-#: They also pay 0.2 per live step: with the potential alone, hovering in front of a gate is
-#: worth 0 and a failed approach -30, and SAC hovered to the time limit (docs/training.md).
+#: They also pay ``step_cost`` per live step, 0.5: with the potential alone, hovering in front of
+#: a gate is worth 0 and a failed approach -30, and SAC hovered to the time limit; at 0.2
+#: hovering (0.2 / (1 - gamma) = 20) still beat a likely failure (docs/training.md). 0.5 makes
+#: it cost 50, more than any collision, while flying at a gate still gains 4 x ~0.15 - 0.5 per
+#: step.
 RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0,
-                                               "step_cost": 0.2}
+                                               "step_cost": 0.5}
+#: n-step returns for the off-policy critics: the +-30 at the gate reaches the states that
+#: aimed the approach 3x faster (SAC's first successes came after ~90k steps instead of ~450k).
+RECIPE_N_STEPS = 3
+#: the off-policy learning rate, annealed linearly to 0 over the budget: at a constant 3e-4
+#: SAC's held-out success swung between checkpoints (0.94 at 300k, 0.90 at 400k; 0.90 training
+#: success in one block of 200 episodes, 0.49 two blocks later)
+RECIPE_OFF_POLICY_LR = 3e-4
 
 
 def _recipe_ppo() -> dict[str, Any]:
@@ -299,10 +310,12 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
     from training.algos.recipe import DirectionFeatures
 
     kwargs: dict[str, Any] = {
-        "learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256,
+        "learning_rate": LinearSchedule(RECIPE_OFF_POLICY_LR, 0.0, 1.0),
+        "buffer_size": 1_000_000, "batch_size": 256,
         "learning_starts": 10_000, "tau": 0.005, "gamma": 0.99,
         # per step of all copies: 2 updates per 32 env steps (the registry's 32 copies)
-        "train_freq": 1, "gradient_steps": 2, **RECIPE_SHAPING_OFF_POLICY,
+        "train_freq": 1, "gradient_steps": 2, "n_steps": RECIPE_N_STEPS,
+        **RECIPE_SHAPING_OFF_POLICY,
         "policy_kwargs": {"net_arch": [64, 64], "features_extractor_class": DirectionFeatures},
     }
     if algo == "sac":
