@@ -148,7 +148,7 @@ def test_n_envs_defaults_to_the_algorithms_own() -> None:
 
 
 @pytest.mark.parametrize(("algo", "policy", "n_envs", "steps"), [
-    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 500_000),
+    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 400_000),
     ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000),
 ])
 def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps):

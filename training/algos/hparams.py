@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 import torch as th
 from stable_baselines3.common.noise import NormalActionNoise
-from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 from training.algos.per import PrioritizedReplayBuffer
@@ -287,10 +286,6 @@ RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_we
 #: n-step returns for the off-policy critics: the +-30 at the gate reaches the states that
 #: aimed the approach 3x faster (SAC's first successes came after ~90k steps instead of ~450k).
 RECIPE_N_STEPS = 3
-#: the off-policy learning rate, annealed linearly to 0 over the budget: at a constant 3e-4
-#: SAC's held-out success swung between checkpoints (0.94 at 300k, 0.90 at 400k; 0.90 training
-#: success in one block of 200 episodes, 0.49 two blocks later)
-RECIPE_OFF_POLICY_LR = 3e-4
 
 
 def _recipe_ppo() -> dict[str, Any]:
@@ -310,8 +305,8 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
     from training.algos.recipe import DirectionFeatures
 
     kwargs: dict[str, Any] = {
-        "learning_rate": LinearSchedule(RECIPE_OFF_POLICY_LR, 0.0, 1.0),
-        "buffer_size": 1_000_000, "batch_size": 256,
+        # constant: annealed linearly to 0 over 500k steps, SAC seed 0 froze at 0.747 held-out
+        "learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256,
         "learning_starts": 10_000, "tau": 0.005, "gamma": 0.99,
         # per step of all copies: 2 updates per 32 env steps (the registry's 32 copies)
         "train_freq": 1, "gradient_steps": 2, "n_steps": RECIPE_N_STEPS,

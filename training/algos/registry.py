@@ -159,11 +159,11 @@ def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
 
 _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("ddpg", DDPG, ("continuous",), "actor", _thesis("ddpg"),
-             recipe=_recipe_set("ddpg", DirectionTD3Policy, 32, 500_000)),
+             recipe=_recipe_set("ddpg", DirectionTD3Policy, 32, 400_000)),
     AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3"),
-             recipe=_recipe_set("td3", DirectionTD3Policy, 32, 500_000)),
+             recipe=_recipe_set("td3", DirectionTD3Policy, 32, 400_000)),
     AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac"),
-             recipe=_recipe_set("sac", DirectionSACPolicy, 32, 500_000)),
+             recipe=_recipe_set("sac", DirectionSACPolicy, 32, 400_000)),
     AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True,
              recipe=_recipe_set("ppo", DirectionPolicy, 128, 1_000_000)),
     AlgoSpec("dqn", DQN, ("discrete",), "q", _thesis("dqn")),
