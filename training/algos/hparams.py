@@ -284,7 +284,8 @@ RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
 RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0,
                                                "step_cost": 0.5}
 #: n-step returns for the off-policy critics: the +-30 at the gate reaches the states that
-#: aimed the approach 3x faster (SAC's first successes came after ~90k steps instead of ~450k).
+#: aimed the approach 3x faster (SAC seed 0's training success passed 0.5 after ~140k steps
+#: instead of ~490k).
 RECIPE_N_STEPS = 3
 
 
