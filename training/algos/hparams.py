@@ -283,10 +283,17 @@ RECIPE_ALGOS: tuple[str, ...] = ("ppo", "sac", "td3", "ddpg")
 #: env's scale: SAC's entropy bonus is paid on every step an episode lives, and at x 0.1 it
 #: outweighed the +-3 terminals.
 RECIPE_SHAPING: dict[str, float] = {"reward_scale": 0.1, "progress_weight": 3.0}
-#: They also pay 0.2 per live step: with the potential alone, hovering in front of a gate is
-#: worth 0 and a failed approach -30, and SAC hovered to the time limit (docs/training.md).
+#: They also pay ``step_cost`` per live step, 0.5: with the potential alone, hovering in front of
+#: a gate is worth 0 and a failed approach -30, and SAC hovered to the time limit; at 0.2
+#: hovering (0.2 / (1 - gamma) = 20) still beat a likely failure (docs/training.md). 0.5 makes
+#: it cost 50, more than any collision, while flying at a gate still gains 4 x ~0.15 - 0.5 per
+#: step.
 RECIPE_SHAPING_OFF_POLICY: dict[str, float] = {"reward_scale": 1.0, "progress_weight": 3.0,
-                                               "step_cost": 0.2}
+                                               "step_cost": 0.5}
+#: n-step returns for the off-policy critics: the +-30 at the gate reaches the states that
+#: aimed the approach 3x faster (SAC seed 0's training success passed 0.5 after ~140k steps
+#: instead of ~490k).
+RECIPE_N_STEPS = 3
 
 
 def _recipe_ppo() -> dict[str, Any]:
@@ -306,10 +313,12 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
     from training.algos.recipe import DirectionFeatures
 
     kwargs: dict[str, Any] = {
+        # constant: annealed linearly to 0 over 500k steps, SAC seed 0 froze at 0.747 held-out
         "learning_rate": 3e-4, "buffer_size": 1_000_000, "batch_size": 256,
         "learning_starts": 10_000, "tau": 0.005, "gamma": 0.99,
         # per step of all copies: 2 updates per 32 env steps (the registry's 32 copies)
-        "train_freq": 1, "gradient_steps": 2, **RECIPE_SHAPING_OFF_POLICY,
+        "train_freq": 1, "gradient_steps": 2, "n_steps": RECIPE_N_STEPS,
+        **RECIPE_SHAPING_OFF_POLICY,
         "policy_kwargs": {"net_arch": [64, 64], "features_extractor_class": DirectionFeatures},
     }
     if algo == "sac":

@@ -182,7 +182,7 @@ def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> Hpar
 
 def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
     """The 3D recipe, and as the protocol set the same recipe over the thesis' 1000 episodes."""
-    recipe = _recipe_set(name, policy, 32, 600_000)
+    recipe = _recipe_set(name, policy, 32, 400_000)
     return {"recipe": recipe, "protocol_3d": replace(recipe, steps=0)}
 
 
