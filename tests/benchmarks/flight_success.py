@@ -55,7 +55,14 @@ def one_flight(out: Path, seed: int, model: Path, camera: str, course_file: Path
             truth = ctl.ground_truth()
     finally:
         mock.stop()
+    # Each gate's pass: its first crossing along the normal within the reach radius... or, if it
+    # never had one, its first forward crossing (an off-centre one, the flight's failure). A
+    # crossing of a gate's plane far from the gate (the loop's way out crosses gate 5's plane
+    # 11-14 m from it) is not that gate's pass.
     passes: dict[int, dict] = {}
+    for p in truth["gate_passes"]:
+        if p.get("outcome", "passed") == "passed" and p["gate_index"] not in passes:
+            passes[p["gate_index"]] = p
     for p in truth["gate_passes"]:
         if p["direction"] > 0 and p["gate_index"] not in passes:
             passes[p["gate_index"]] = p

@@ -1,6 +1,6 @@
 """The fast-swing training options of vecppo: the ω curriculum (``omega_curriculum``, through
-``GatesCore.set_omega_high``) and the view shaping (``view_weight``, through
-``GatesCore.view_ratio``). Both act on the training env only."""
+``curriculum.set_omega_high``) and the view shaping (``view_weight``, through
+``curriculum.view_ratio``). Both act on the training env only."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import torch as th
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from training.algos.vecppo import DEFAULT_HPARAMS, VecPPO
-from training.envs import GatesEnv, GatesVecEnv
+from training.envs import GatesEnv, GatesVecEnv, curriculum
 from training.envs.core import FOV_NEAR_FIELD_M
 
 
@@ -28,7 +28,7 @@ def _model(env, **hp) -> VecPPO:
 
 def test_set_omega_high_narrows_new_episodes_with_the_same_random_numbers():
     venv = GatesVecEnv(num_envs=400, dims="3d", omega_range_rad_s=[0.45, 2.2])
-    venv.core.set_omega_high(1.2)
+    curriculum.set_omega_high(venv.core, 1.2)
     venv.seed(11)
     venv.reset()
     w = venv.core.gates.omega_rad_s
@@ -40,7 +40,7 @@ def test_set_omega_high_narrows_new_episodes_with_the_same_random_numbers():
 
 def test_set_omega_high_leaves_a_fixed_omega_alone():
     venv = GatesVecEnv(num_envs=20, dims="3d", omega_range_rad_s=[0.45, 2.2], omega_rad_s=2.0)
-    venv.core.set_omega_high(0.9)
+    curriculum.set_omega_high(venv.core, 0.9)
     venv.seed(3)
     venv.reset()
     assert np.all(venv.core.gates.omega_rad_s == 2.0)
@@ -72,7 +72,7 @@ def test_view_ratio_is_one_at_the_fov_edge():
     checked = 0
     for _ in range(40):
         venv.step(rng.normal(size=(64, 3)))
-        ratio = core.view_ratio()
+        ratio = curriculum.view_ratio(core)
         idx = np.arange(64)
         dist = core._dist_true_m[idx, core.target]
         in_view = core._in_view[idx, core.target]

@@ -30,9 +30,9 @@ learned nothing"):
   It sets ``GatesCore._reach_m`` of the training env directly; held-out envs are built fresh.
 * ``omega_curriculum`` (off by default): ``[start rad/s, fraction]``, the training envs' upper
   end of the gate-swing ω range rises linearly from the start value to the env's own (its
-  ``omega_range_rad_s``) over that fraction of the budget (``GatesCore.set_omega_high``).
+  ``omega_range_rad_s``) over that fraction of the budget (``envs.curriculum.set_omega_high``).
 * ``view_weight`` (off by default): potential-based shaping towards keeping the target well
-  inside the camera's view, phi = -view_weight x ratio^2 with ``GatesCore.view_ratio`` (the
+  inside the camera's view, phi = -view_weight x ratio^2 with ``envs.curriculum.view_ratio`` (the
   target's true off-axis ratio, 1 at the FOV's edge). Privileged state, reward only: the actor
   still sees the contract observation.
 * ``std_anneal`` (off by default): ``[final std, start fraction]``, from that fraction of the
@@ -56,6 +56,9 @@ from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
+
+from training.envs import curriculum
+
 
 class DirectionFeatures(BaseFeaturesExtractor):
     """[obs, p / |p|, log(|p| * POS_SCALE_M)] with p the observation's position part (the first
@@ -312,7 +315,7 @@ class VecPPO(PPO):
         final = max(g.omega_rad_s[1] for g in core.cfg.course.gates)
         w0, frac = self.omega_curriculum
         done = min(1.0, (1.0 - self._current_progress_remaining) / frac)
-        core.set_omega_high(min(final, w0 + (final - w0) * done))
+        curriculum.set_omega_high(core, min(final, w0 + (final - w0) * done))
 
     def _cap_std(self) -> None:
         """``std_anneal``: clamp log_std to the ceiling log(std) of this point of the budget."""
@@ -329,7 +332,7 @@ class VecPPO(PPO):
     def _view_potential(self) -> np.ndarray | None:
         if self.view_weight <= 0.0:
             return None
-        return -self.view_weight * self.env.core.view_ratio() ** 2  # type: ignore[attr-defined]
+        return -self.view_weight * curriculum.view_ratio(self.env.core) ** 2  # type: ignore[attr-defined]
 
     def _view_bonus(self, dones: np.ndarray) -> th.Tensor | float:
         """gamma phi(s') - phi(s) of the view potential (scaled reward units); phi(s') = 0 where

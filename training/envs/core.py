@@ -48,7 +48,7 @@ from onboard.contract import (
 from onboard.course import Course
 from onboard.estimation import BatchedPendulumEKF, BatchedTracker, TrackerConfig
 from sitl.world import GateMotions, Randomisation, VehicleBatch, sample_gates
-from training.envs.sampling import SWING_FIELDS, EpisodeSampler
+from training.envs.sampling import EpisodeSampler
 from training.envs.sensing import NoiseBlocks, RawDetections
 
 logger = logging.getLogger(__name__)
@@ -289,29 +289,6 @@ class GatesCore:
             self.rel_pos_m[idx, self.target],
             self.rel_vel_m_s[idx, self.target],
         )
-
-    def set_omega_high(self, hi_rad_s: float) -> None:
-        """Training curricula: new episodes draw every gate's ω from [its low end, ``hi_rad_s``]
-        (same random numbers, only the mapping's upper end moves). A fixed ``omega_rad_s``
-        draws no ω, so it is left alone."""
-        s = self._sampler
-        if self.cfg.omega_rad_s is not None or not s.dynamic:
-            return
-        k = SWING_FIELDS.index("omega_rad_s")
-        s.swing_hi[k] = np.maximum(s.swing_lo[k], np.full(self.n_gates, float(hi_rad_s)))
-
-    def view_ratio(self) -> np.ndarray:
-        """How far off the camera axis the target's true centre is, (N,): max(|y| / (x tan_h),
-        |z| / (x tan_v)) of the target relative to the drone, 1 at the FOV's edge, capped at 2
-        (behind the drone as well); 0 inside ``FOV_NEAR_FIELD_M``, where the FOV rule does not
-        apply. Privileged (true state): for training-side shaping only, never an observation."""
-        idx = self._arange
-        rel = self.rel_true_m[idx, self.target]
-        x = np.maximum(rel[:, 0], 1e-6)
-        ratio = np.maximum(np.abs(rel[:, 1]) / (x * self._tan_h),
-                           np.abs(rel[:, 2]) / (x * self._tan_v))
-        ratio = np.where(rel[:, 0] > 0.0, np.minimum(ratio, 2.0), 2.0)
-        return np.where(self._dist_true_m[idx, self.target] > FOV_NEAR_FIELD_M, ratio, 0.0)
 
     # ------------------------------------------------------------------------------------------
     # Reset and step
