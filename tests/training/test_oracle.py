@@ -10,7 +10,7 @@ import pytest
 
 from onboard.contract import THESIS_SCENARIOS, Scenario
 from training.envs import GatesVecEnv
-from training.envs.oracle import OracleConfig, oracle_actions
+from training.envs.oracle import OracleConfig, aim_points_m, oracle_actions
 
 EPISODES = 1000
 RANDOM_EPISODES = 300  # hovering random episodes run to the 1000-step limit: keep the test short
@@ -74,3 +74,23 @@ def test_oracle_solves_every_thesis_scenario(scenario: Scenario) -> None:
     vec.seed(11)
     ok, endings = first_episodes(vec, oracle_actions)
     assert ok.mean() >= 0.99, endings
+
+
+@pytest.mark.parametrize("course", ["slalom", "loop", "random"])
+def test_oracle_flies_contract_v2_courses(course: str) -> None:
+    """On v2 worlds the oracle's action is its direction in the target gate's frame: it flies
+    the bundled courses and random ones; the same aim sent as a world direction does not."""
+    vec = GatesVecEnv(100, dims="3d", gates="dynamic", start="random", course=course)
+    vec.seed(7)
+    ok, endings = first_episodes(vec, oracle_actions)
+    assert ok.mean() >= 0.97, endings
+
+    def world_frame(v: GatesVecEnv) -> np.ndarray:  # the v1 reading of the same aim
+        core = v.core
+        d = aim_points_m(core) - core.pos_m
+        return (d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+
+    if course != "random":  # random courses may start facing north, where the frames agree
+        vec.seed(7)
+        wrong, _ = first_episodes(vec, world_frame)
+        assert wrong.mean() < 0.5

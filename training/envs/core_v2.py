@@ -363,6 +363,17 @@ class GatesCoreV2:
             self.rel_pos_m[mask] = rel_pos[mask]
             self.rel_vel_m_s[mask] = rel_vel[mask]
 
+    def true_centres_m(
+        self, t_s: np.ndarray, with_velocity: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """True gate centres and velocities (N, G, 3) at per-gate times ``t_s`` (N, G), as
+        ``GatesCore.true_centres_m`` (the scripted oracle reads it)."""
+        n, g = self.n, self.n_gates
+        tt = np.asarray(t_s, dtype=np.float64).reshape(n * g)
+        c = self._flat_gates.centres_m(tt).reshape(n, g, 3)
+        v = self._flat_gates.velocities_m_s(tt).reshape(n, g, 3) if with_velocity else None
+        return c, v
+
     def _predict_truth(self, mask: np.ndarray, dist: np.ndarray) -> None:
         n, g = self.n, self.n_gates
         tt = (self.t_s[:, None] + time_to_reach_s(dist, V_MAX_M_S)).reshape(n * g)

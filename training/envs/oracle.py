@@ -17,6 +17,7 @@ import numpy as np
 
 from onboard.contract import DISCRETE_MOVES, V_MAX_M_S
 from training.envs.core import GatesCore
+from training.envs.core_v2 import GatesCoreV2
 
 _MOVE = {name: i for i, (name, _) in enumerate(DISCRETE_MOVES)}
 
@@ -49,14 +50,15 @@ class OracleConfig:
             raise ValueError(f"lateral_lag_s: must be None or in [0, 2], got {self.lateral_lag_s}")
 
 
-def core_of(world: object) -> GatesCore:
-    """The core behind a ``GatesCore``, ``GatesVecEnv`` or (wrapped) ``GatesEnv``."""
-    if isinstance(world, GatesCore):
+def core_of(world: object) -> GatesCore | GatesCoreV2:
+    """The core behind a ``GatesCore`` / ``GatesCoreV2``, ``GatesVecEnv`` or (wrapped)
+    ``GatesEnv``."""
+    if isinstance(world, GatesCore | GatesCoreV2):
         return world
     core = getattr(world, "core", None)
     if core is None:
         core = getattr(getattr(world, "unwrapped", None), "core", None)
-    if not isinstance(core, GatesCore):
+    if not isinstance(core, GatesCore | GatesCoreV2):
         raise TypeError(f"world: expected a GatesCore or a KFRL env, got {type(world).__name__}")
     return core
 
@@ -93,6 +95,9 @@ def oracle_actions(world: object, cfg: OracleConfig = OracleConfig()) -> np.ndar
         forward = np.where(d[:, 0] >= 0.0, _MOVE["up"], _MOVE["down"])
         side = np.where(dy >= 0.0, _MOVE["right"], _MOVE["left"])
         return np.where(lateral, side, forward).astype(np.int64)
+    if isinstance(core, GatesCoreV2):
+        # Contract v2: the action is a direction in the target gate's frame, R^T d.
+        d = (core.target_rotation * d[:, :, None]).sum(axis=1)
     norm = np.linalg.norm(d, axis=1, keepdims=True)
     return (d / np.maximum(norm, 1e-9)).astype(np.float32)
 
