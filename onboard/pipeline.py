@@ -285,11 +285,15 @@ class Pipeline:
         r = self.course.reach_radius_m
         return sum((p[i] - pos[i]) ** 2 for i in range(d)) <= r * r
 
+    def _passed(self, k: int, pos: list[float]) -> bool:
+        """Gate ``k`` is behind the vehicle: v1's plane x = gate x (contract v2 overrides)."""
+        return pos[0] >= self.gate_x_m[k]
+
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
         passed = []
         while self.target < self.n_gates:
             k = self.target
-            if not (pos[0] >= self.gate_x_m[k] or self._near(k, pos)):
+            if not (self._passed(k, pos) or self._near(k, pos)):
                 break
             passed.append(k)
             self.target += 1

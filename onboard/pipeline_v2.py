@@ -258,19 +258,13 @@ class PipelineV2(Pipeline):
             age = min(age, self._t_s - self.target_since_s)
         return rel_pos, rel_vel, age
 
+    def _passed(self, k: int, pos: list[float]) -> bool:
+        """Gate ``k``'s plane crossed along its normal since the last tick (``_crossed``)."""
+        return self._prev_pos is not None and self._crossed(k, self._prev_pos, pos)
+
     def _select_target(self, t_s: float, pos: list[float]) -> list[int]:
-        prev, self._prev_pos = self._prev_pos, pos
-        passed = []
-        while self.target < self.n_gates:
-            k = self.target
-            crossed = prev is not None and self._crossed(k, prev, pos)
-            if not (crossed or self._near(k, pos)):
-                break
-            passed.append(k)
-            self.target += 1
-            self.target_since_s = t_s
-        if self.target_since_s is None:
-            self.target_since_s = t_s
+        passed = super()._select_target(t_s, pos)
+        self._prev_pos = pos
         return passed
 
     # -- observation, action, yaw -------------------------------------------------------------

@@ -424,13 +424,20 @@ def export(cfg: ExportConfig) -> dict[str, Any]:
     stats = load_obs_normalization(cfg.vecnormalize) if cfg.vecnormalize is not None else None
     module, output_names = build_module(model, cfg.algo, cfg.scenario, cfg.model_zip, stats)
     meta = export_metadata(cfg, normalized=module.norm is not None)
-    write_onnx(module, output_names, cfg, meta)
+    return write_checked(cfg, module, output_names, cfg, meta, lambda: parity_check(module, cfg))
+
+
+def write_checked(cfg: ExportConfig, module: nn.Module, output_names: list[str], shape: Any,
+                  meta: dict[str, str], parity: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """Write the ONNX file (``shape``: what ``write_onnx`` reads of the scenario), run
+    ``parity`` on it, then write the manifest with the training record. On a failed parity no
+    manifest is written, and no unchecked model is left where the daemon would look."""
+    write_onnx(module, output_names, shape, meta)
     try:
-        report = parity_check(module, cfg)
+        report = parity()
         if not report["ok"]:
             raise ParityError(f"parity check failed: {json.dumps(report)}")
     except (ParityError, ExportError):
-        # No manifest is written, and no unchecked model is left where the daemon would look.
         with contextlib.suppress(FileNotFoundError):
             cfg.output.unlink()
         raise

@@ -4,16 +4,13 @@ A run is v2 when its env options resolve to contract v2 (``course`` random, a bu
 a course that needs v2 geometry; ``training.envs.options.resolve_course``). Its ONNX file gets
 ``onboard.contract_v2.metadata`` (``kfrl.contract_version = kfrl-contract/2``, the 13-dim
 gate-frame layout, the yaw rule) plus the exporter's own keys and the tracker settings, so the
-daemon can refuse a v1/v2 mismatch. ``onboard.policy.OnnxPolicy`` checks for contract v1, so the
-parity runs the file through onnxruntime directly, batch 1, row by row, as the daemon would; the
-environment part flies the v2 env the run trained on.
+daemon can refuse a v1/v2 mismatch. The parity runs the file through onnxruntime directly, batch
+1, row by row, as the daemon would; the environment part flies the v2 env the run trained on.
 """
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,8 +21,8 @@ import torch
 
 from onboard import contract_v2
 from onboard.contract import Scenario
-from onboard.policy import INPUT_NAME, write_manifest
-from training import envs, provenance
+from onboard.policy import INPUT_NAME
+from training import envs
 from training.envs.core import V2_FOV_GRACE_S
 from training.export_graph import ExportError, build_module
 
@@ -143,7 +140,7 @@ def parity_v2(module: torch.nn.Module, cfg: Any) -> dict[str, Any]:
 
 def export_v2(cfg: Any) -> dict[str, Any]:
     """``training.export.export`` for a v2 run (``cfg`` an ``ExportConfig``)."""
-    from training.export import ParityError, load_model, load_obs_normalization, write_onnx
+    from training.export import load_model, load_obs_normalization, write_checked
 
     if cfg.algo not in ("ppo", "vecppo", "sac", "td3", "ddpg"):
         raise ExportError(f"algo: contract v2 has continuous actions, got {cfg.algo!r}")
@@ -153,15 +150,5 @@ def export_v2(cfg: Any) -> dict[str, Any]:
     module, output_names = build_module(model, cfg.algo, shaped_cfg.scenario, cfg.model_zip,
                                         stats)
     meta = metadata_v2(cfg, normalized=module.norm is not None)
-    write_onnx(module, output_names, shaped_cfg, meta)
-    try:
-        report = parity_v2(module, cfg)
-        if not report["ok"]:
-            raise ParityError(f"parity check failed: {json.dumps(report)}")
-    except (ParityError, ExportError):
-        with contextlib.suppress(FileNotFoundError):
-            cfg.output.unlink()
-        raise
-    provenance.add_to_manifest(write_manifest(cfg.output, meta, report), cfg.run_config,
-                               cfg.model_zip)
-    return report
+    return write_checked(cfg, module, output_names, shaped_cfg, meta,
+                         lambda: parity_v2(module, cfg))
