@@ -145,6 +145,16 @@ def tracker_for_policy(policy: Any, scenario: Scenario, course: Course) -> Track
     return TrackerChoice(kind, cfg, ekf_cfg)
 
 
+def default_tracker_config(course: Course, scenario: Scenario) -> TrackerConfig:
+    """The trackers' settings when the model names none: the course's detection noise."""
+    return TrackerConfig(
+        dims=scenario.n_dims,
+        meas_noise_m=max(course.detection_noise_m, 1e-3),
+        meas_noise_per_m=course.detection_noise_per_m,
+        max_coast_s=1e4,  # the safety layer owns detection-age decisions
+    )
+
+
 class Pipeline:
     """One control tick: the gate trackers (one :class:`onboard.estimation.Tracker` per gate),
     the target, the contract's observation, the policy and the safety layer."""
@@ -173,12 +183,7 @@ class Pipeline:
         self._last_command: tuple[float, float, float] | None = None
         self._done_since_s: float | None = None
         self.n_gates = len(course.gates)
-        self.tracker_cfg = tracker_cfg or TrackerConfig(
-            dims=scenario.n_dims,
-            meas_noise_m=max(course.detection_noise_m, 1e-3),
-            meas_noise_per_m=course.detection_noise_per_m,
-            max_coast_s=1e4,  # the safety layer owns detection-age decisions
-        )
+        self.tracker_cfg = tracker_cfg or default_tracker_config(course, scenario)
         if tracker_kind == "pendulum_ekf" and (scenario.dims != "3d" or scenario.gates != "dynamic"):
             raise ValueError(
                 f"tracker_kind: pendulum_ekf needs a 3D dynamic-gate scenario, got {scenario.name}"

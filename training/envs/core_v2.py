@@ -366,8 +366,7 @@ class GatesCoreV2:
     def true_centres_m(
         self, t_s: np.ndarray, with_velocity: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """True gate centres and velocities (N, G, 3) at per-gate times ``t_s`` (N, G), as
-        ``GatesCore.true_centres_m`` (the scripted oracle reads it)."""
+        """True gate centres, velocities (N, G, 3) at per-gate times ``t_s`` (N, G) (the oracle)."""
         n, g = self.n, self.n_gates
         tt = np.asarray(t_s, dtype=np.float64).reshape(n * g)
         c = self._flat_gates.centres_m(tt).reshape(n, g, 3)
@@ -375,9 +374,7 @@ class GatesCoreV2:
         return c, v
 
     def _predict_truth(self, mask: np.ndarray, dist: np.ndarray) -> None:
-        n, g = self.n, self.n_gates
-        tt = (self.t_s[:, None] + time_to_reach_s(dist, V_MAX_M_S)).reshape(n * g)
-        c = self._flat_gates.centres_m(tt).reshape(n, g, 3)
-        v = self._flat_gates.velocities_m_s(tt).reshape(n, g, 3)
+        c, v = self.true_centres_m(self.t_s[:, None] + time_to_reach_s(dist, V_MAX_M_S))
+        assert v is not None
         self._store(mask, c - self.vehicle.pos_m[:, None, :], v - self.vehicle.vel_m_s[:, None, :])
 
