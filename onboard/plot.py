@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard.contract_v2 import CONTRACT_VERSION as CONTRACT_VERSION_V2
 from onboard.flightlog import read_log
 
 PNG_NAME = "flight.png"
@@ -127,6 +128,18 @@ def _headings_and_yaw(top: Any, side: Any, header: dict[str, Any],
                    label="vehicle yaw")
 
 
+def title(header: dict[str, Any], directory: Path | str) -> str:
+    """The figure's title. A v1 model flies its own scenario, so that names the flight; a v2
+    model's scenario is what it was trained on (e.g. random courses), so the title names the
+    course it flew (from the header's contract metadata) and the training scenario beside it."""
+    contract = header.get("contract") or {}
+    scenario = header.get("scenario", "")
+    if header.get("contract_version") == CONTRACT_VERSION_V2 and contract.get("kfrl.course"):
+        return (f"kfrl: course {contract['kfrl.course']} (contract v2, trained on {scenario}), "
+                f"log {Path(directory).name}")
+    return f"kfrl: {scenario}, log {Path(directory).name}"
+
+
 def figure(directory: Path | str) -> Any:
     """The matplotlib ``Figure`` (no pyplot, so no global state or GUI backend)."""
     from matplotlib.figure import Figure
@@ -134,7 +147,7 @@ def figure(directory: Path | str) -> Any:
     header, records = read_log(directory)
     ticks = [r for r in records if r.get("kind") == "tick"]
     fig = Figure(figsize=(12, 10), layout="constrained")
-    fig.suptitle(f"kfrl: {header.get('scenario', '')}, log {Path(directory).name}")
+    fig.suptitle(title(header, directory))
     top, side, vel, lat = fig.subplots(4, 1, height_ratios=(1.2, 1.0, 1.0, 0.8))
     t0 = ticks[0]["t"] if ticks else 0.0
     t = np.array([r["t"] - t0 for r in ticks])

@@ -108,3 +108,15 @@ def test_the_ulog_carries_the_yaw(tmp_path: Path) -> None:
     yaw = pyulog.ULog(str(log / "flight.ulg")).get_dataset("kfrl_yaw").data
     assert list(yaw["yaw_rad"]) == [r["yaw"] for r in ticks]
     assert list(yaw["yaw_setpoint_deg"]) == [r["yaw_sp"] for r in ticks]
+
+
+def test_title_names_the_flown_course_for_a_v2_model(tmp_path: Path) -> None:
+    from onboard import contract_v2
+
+    v2 = {"scenario": "3d-random_course-continuous", "contract_version": contract_v2.CONTRACT_VERSION,
+          "contract": contract_v2.metadata("3d-random_course-continuous", "slalom")}
+    assert plot.title(v2, tmp_path / "run7") == (
+        "kfrl: course slalom (contract v2, trained on 3d-random_course-continuous), log run7")
+    v1 = {"scenario": "3d-RSP_DG-continuous", "contract_version": "kfrl-contract/1",
+          "contract": {"kfrl.scenario": "3d-RSP_DG-continuous"}}
+    assert plot.title(v1, tmp_path / "run7") == "kfrl: 3d-RSP_DG-continuous, log run7"
