@@ -129,12 +129,12 @@ def onnx_actor(path: Path, scenario: Scenario | None = None) -> tuple[Actor, Sce
 
 
 def sb3_actor(run_dir: Path, conf: dict[str, Any]) -> Actor:
-    from training.algos.registry import algo_class
+    from training.algos.registry import load_model
 
     zip_path = run_dir / "model.zip"
     if not zip_path.is_file():
         raise EvalError(f"source: {zip_path} not found")
-    model = algo_class(conf["algo"]).load(str(zip_path), device="cpu")
+    model = load_model(conf["algo"], str(zip_path))
     norm = None
     vn_path = run_dir / "vecnormalize.pkl"
     if vn_path.is_file():

@@ -65,6 +65,7 @@ from onboard.policy import (
 )
 from training import envs, provenance
 from training.algos.registry import ALGO_SPECS, spec
+from training.algos.registry import load_model as load_saved_model
 from training.export_graph import ExportError, ObsStats, build_module
 
 log = logging.getLogger(__name__)
@@ -143,7 +144,7 @@ def load_model(model_zip: Path, algo: str) -> Any:
     except ValueError as e:
         raise ExportError(str(e)) from None
     try:
-        return cls.load(str(model_zip), device="cpu")
+        return load_saved_model(algo, str(model_zip))
     except Exception as e:  # SB3 raises anything from zipfile to pickle errors
         raise ExportError(f"{model_zip}: cannot load as {cls.__name__}: {e}") from e
 

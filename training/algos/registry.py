@@ -36,6 +36,7 @@ whether it is rollout-based, and the constructor's policy argument if not ``"Mlp
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any, Literal
@@ -235,3 +236,18 @@ def spec(algo: str) -> AlgoSpec:
 def algo_class(algo: str) -> type[BaseAlgorithm]:
     """The SB3(-compatible) class of ``algo``."""
     return spec(algo).cls
+
+
+def load_model(algo: str, zip_path: str) -> BaseAlgorithm:
+    """``algo``'s saved model from ``zip_path``, on the CPU.
+
+    SB3 warns on every load of an n-step model (the recipe's 3-step SAC/TD3/DDPG) that
+    ``n_steps`` "is ignored" because the saved replay buffer class is a custom one. The class it
+    means is the ``NStepReplayBuffer`` it chose itself at construction, saved with
+    ``n_steps`` and ``gamma`` in its kwargs, so the loaded buffer is 3-step again: the warning
+    is silenced here, for the load only.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"`n_steps=\d+` is ignored because a custom "
+                                r"`replay_buffer_class` \(`NStepReplayBuffer`\)")
+        return algo_class(algo).load(zip_path, device="cpu")
