@@ -2,7 +2,11 @@
 # Fly kfrl against a real PX4 SITL (SIH), N times, with ground truth from PX4's own position.
 #
 #   PX4_DIR=~/PX4-Autopilot scripts/px4_sitl.sh --flights 10 [--out runs/px4_sitl] [--seed 0]
+#                                 [--course NAME|FILE] [--model PATH]
 #
+# --course (default thesis: the bundled v1 course) and --model are what `make demo COURSE=`
+# takes: a course needing v2 geometry (slalom, loop) flies policy_v2.onnx unless --model says
+# otherwise; the renderer, the daemon's flight.toml and the ground truth all get the course.
 # PX4_DIR is a PX4 checkout already built with PX4's own `make px4_sitl_sih` (this script never
 # builds PX4). Per flight, in a fresh directory under --out:
 #   1. PX4 SIH headless (`bin/px4 -d -w <fresh dir>`: fresh parameters), waits for
@@ -13,23 +17,25 @@
 #   4. `kfrl-sitl --camera-only` renders the gates (seed = --seed + flight number) from that pose;
 #   5. `kfrl-onboard` flies (udpin://127.0.0.1:14540, PX4's API link), log in <run>/flight;
 #   6. everything is stopped (TERM, wait, KILL) and the ground truth is computed: per gate, pass
-#      or miss with the miss distance.
+#      or miss with the miss distance, and PX4's yaw against the daemon's yaw setpoint.
 # Prints a per-flight table and a summary at the end (also written to <out>/table.md).
 # Exit 0 when every flight ran (whatever the gates), 1 when a step failed, 2 on bad arguments.
 # Everything listens on 127.0.0.1; PX4 itself uses 14540/14550 (remote) and 14580/18570 (local).
 set -euo pipefail
 
 usage() {
-  sed -n '2,20s/^# \{0,1\}//p' "$0"
+  sed -n '2,25s/^# \{0,1\}//p' "$0"
   exit 2
 }
 
-FLIGHTS=1 OUT=runs/px4_sitl SEED=0
+FLIGHTS=1 OUT=runs/px4_sitl SEED=0 COURSE=thesis MODEL=
 while [[ $# -gt 0 ]]; do
   case $1 in
     --flights) FLIGHTS=${2:?--flights needs a number}; shift 2 ;;
     --out) OUT=${2:?--out needs a directory}; shift 2 ;;
     --seed) SEED=${2:?--seed needs a number}; shift 2 ;;
+    --course) COURSE=${2:?--course needs a name or a file}; shift 2 ;;
+    --model) MODEL=${2:?--model needs a path}; shift 2 ;;
     -h | --help) usage ;;
     *) echo "px4_sitl.sh: unknown argument: $1" >&2; usage ;;
   esac
@@ -37,6 +43,16 @@ done
 [[ $FLIGHTS =~ ^[1-9][0-9]*$ ]] || { echo "px4_sitl.sh: --flights must be a positive integer" >&2; exit 2; }
 [[ $SEED =~ ^[0-9]+$ ]] || { echo "px4_sitl.sh: --seed must be a non-negative integer" >&2; exit 2; }
 : "${PX4_DIR:?set PX4_DIR to a PX4 checkout built with: make px4_sitl_sih}"
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+PY=${PYTHON:-python3}
+GT=("$PY" "$REPO/scripts/px4_ground_truth.py")
+# The course file ("" = the bundled thesis course) and the model; checked by the daemon's own
+# --check rules, so a bad value or a v1 model on a v2 course stops here (exit 2).
+MODEL_ARGS=() COURSE_ARGS=()
+[[ -z $MODEL ]] || MODEL_ARGS=(--model "$MODEL")
+PICKED=$("${GT[@]}" course --course "$COURSE" "${MODEL_ARGS[@]}") || exit 2
+{ read -r COURSE_FILE; read -r MODEL_PATH; } <<<"$PICKED"
+[[ -z $COURSE_FILE ]] || COURSE_ARGS=(--course "$COURSE_FILE")
 PX4_DIR=$(cd "$PX4_DIR" && pwd)
 BUILD=$PX4_DIR/build/px4_sitl_sih
 [[ -x $BUILD/bin/px4 && -d $BUILD/etc ]] || {
@@ -44,9 +60,6 @@ BUILD=$PX4_DIR/build/px4_sitl_sih
   exit 2
 }
 
-REPO=$(cd "$(dirname "$0")/.." && pwd)
-PY=${PYTHON:-python3}
-GT=("$PY" "$REPO/scripts/px4_ground_truth.py")
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
 READY_S=${PX4_READY_S:-60}
@@ -89,7 +102,8 @@ fly_once() { # fly_once N: one flight in $OUT/flight_NN; sets DAEMON_EXIT
   "${GT[@]}" ports-free 14540 14550 14580 18570 || return 1
   local fwd cam
   fwd=$(free_port) cam=$(free_port)
-  "${GT[@]}" config --out "$run/flight.toml" --camera-port "$cam" --log-dir "$run/flight" || return 1
+  "${GT[@]}" config --out "$run/flight.toml" --camera-port "$cam" --log-dir "$run/flight" \
+    ${COURSE_FILE:+--course-file "$COURSE_FILE"} --model "$MODEL_PATH" || return 1
 
   "${GT[@]}" record --port 14550 --forward "127.0.0.1:$fwd" --out "$run/trajectory.csv" \
     >"$run/record.log" 2>&1 &
@@ -110,7 +124,7 @@ fly_once() { # fly_once N: one flight in $OUT/flight_NN; sets DAEMON_EXIT
   }
 
   (cd "$REPO" && exec "$PY" -m sitl.cli --camera-only --listen "udpin:127.0.0.1:$fwd" \
-    --camera frames --camera-port "$cam" --seed "$seed" --ready-file "$run/camera_ready.json") \
+    --camera frames --camera-port "$cam" --seed "$seed" "${COURSE_ARGS[@]}" --ready-file "$run/camera_ready.json") \
     >"$run/camera.log" 2>&1 &
   local camera=$!
   PIDS+=($camera)
@@ -131,9 +145,11 @@ fly_once() { # fly_once N: one flight in $OUT/flight_NN; sets DAEMON_EXIT
   sleep 1 # the last LOCAL_POSITION_NED samples past the last gate
   stop_all
   "${GT[@]}" analyse --trajectory "$run/trajectory.csv" --camera-ready "$run/camera_ready.json" \
-    --seed "$seed" --daemon-exit "$DAEMON_EXIT" --out "$run/ground_truth.json"
+    --seed "$seed" "${COURSE_ARGS[@]}" --daemon-exit "$DAEMON_EXIT" --flight-log "$run/flight" \
+    --out "$run/ground_truth.json"
 }
 
+echo "course ${COURSE_FILE:-thesis (bundled default)}, model $MODEL_PATH"
 RESULTS=()
 for ((n = 1; n <= FLIGHTS; n++)); do
   printf 'flight %d/%d (seed %d): ' "$n" "$FLIGHTS" "$((SEED + n))"

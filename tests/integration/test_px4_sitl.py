@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from onboard import gateframe
+from onboard.config import load_config
 from onboard.course import load_course
 from onboard.demo import free_udp_port
-from sitl.world import sample_gates
+from sitl.world import load_sitl_course, sample_gates
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "scripts" / "px4_sitl.sh"
@@ -60,6 +62,42 @@ def test_script_refuses_an_unbuilt_checkout(tmp_path: Path) -> None:
 def test_script_refuses_bad_arguments(args: list[str], tmp_path: Path) -> None:
     r = _script(args, {"PX4_DIR": str(tmp_path)})
     assert r.returncode == 2, r.stderr
+
+
+@pytest.mark.parametrize("args, says", [
+    (["--course", "no_such_course"], "--course 'no_such_course'"),
+    (["--course", "slalom", "--model", "no/such/model.onnx"], "no such file"),
+    # the daemon's own --check rule: a contract v1 model cannot fly v2 geometry
+    (["--course", "slalom", "--model", "onboard/data/policy.onnx"], "needs contract v2 geometry"),
+])
+def test_script_refuses_a_bad_course_or_model(args: list[str], says: str, tmp_path: Path) -> None:
+    r = _script(["--flights", "1", "--out", str(tmp_path / "out"), *args],
+                {"PX4_DIR": str(tmp_path)}, timeout_s=60)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert says in r.stderr
+    assert not (tmp_path / "out").exists()  # refused before anything ran
+
+
+def test_course_picks_what_the_demo_picks() -> None:
+    data = REPO / "onboard" / "data"
+    assert px4_ground_truth.resolve_course("thesis", None) == (None, data / "policy.onnx")
+    assert px4_ground_truth.resolve_course("slalom", None) == (
+        data / "courses" / "slalom.toml", data / "policy_v2.onnx")
+    mine = data / "pursuit_v2.onnx"
+    assert px4_ground_truth.resolve_course(str(data / "courses" / "loop.toml"), mine) == (
+        data / "courses" / "loop.toml", mine)
+
+
+def test_config_carries_the_course_and_the_model(tmp_path: Path) -> None:
+    course, model = px4_ground_truth.resolve_course("slalom", None)
+    px4_ground_truth.write_config(tmp_path / "flight.toml", 6001, tmp_path / "log", course, model)
+    cfg = load_config(tmp_path / "flight.toml")
+    assert cfg.course_file == course and cfg.resolved_model_path() == model
+    assert cfg.camera.port == 6001 and cfg.log_dir == tmp_path / "log"
+    px4_ground_truth.write_config(tmp_path / "default.toml", 6001, tmp_path / "log")
+    default = load_config(tmp_path / "default.toml")  # the default: unchanged
+    assert default.course_file is None
+    assert default.resolved_model_path() == REPO / "onboard" / "data" / "policy.onnx"
 
 
 # --- ground truth on a synthetic trajectory -------------------------------------------------
@@ -139,6 +177,80 @@ def test_analyse_cli_and_table(tmp_path: Path) -> None:
     assert "both gates passed: 0/1" in t.stdout
 
 
+def _through_slalom(offsets_m: dict[int, tuple[float, float]], rate_hz: float = 50.0,
+                    speed_m_s: float = 2.0) -> np.ndarray:
+    """Through every slalom gate along its own normal (1.5 m before to 1.5 m past), shifted in
+    the gate's face by ``offsets_m[gate]`` = (right, down); hops between gates far from any."""
+    course = load_sitl_course("slalom")
+    rows, t = [], 100.0
+    for gi, g in enumerate(course.gates):
+        R = gateframe.rotation(g.heading_rad, g.tilt_rad)
+        right, down = offsets_m.get(gi, (0.0, 0.0))
+        for a in np.arange(-1.5, 1.5, speed_m_s / rate_hz):
+            centre = np.array(course.nominal_centre_m(gi))
+            rows.append((t, *gateframe.to_world(np.array([a, right, down]), centre, R)))
+            t += 1.0 / rate_hz
+        t += 1.0  # no sample between: the hop to the next gate's approach is one step
+    return np.array(rows)
+
+
+def test_analyse_judges_slalom_gates_along_their_normals() -> None:
+    # 45 degree gates: along the normal through the centre passes every gate; 1.0 m to the
+    # right in gate 2's face (heading -45: that is north-east in the world) misses it by 1.0 m
+    out = px4_ground_truth.analyse(_through_slalom({1: (1.0, 0.0), 3: (0.3, 0.2)}), 0.0, seed=1,
+                                   course_path="slalom")
+    r = out["gates_result"]
+    assert [g["result"] for g in r] == ["pass", "miss", "pass", "pass", "pass"], r
+    assert all(r[k]["miss_m"] < 1e-6 and r[k]["reached"] for k in (0, 2, 4))
+    assert abs(r[1]["miss_m"] - 1.0) < 1e-6 and not r[1]["reached"]
+    # 0.36 m off the centre: within the 0.4 m reach radius (miss_m is rounded to the mm)
+    assert abs(r[3]["miss_m"] - np.hypot(0.3, 0.2)) < 6e-4 and r[3]["reached"]
+    # due north 0.5 m east of gate 1's centre: its +45 degree plane (x - 8) + y = 0 is crossed
+    # at (7.5, 0.5), 0.707 m from the centre in its face (a north-facing plane would say 0.5 m)
+    north = np.array([(100.0 + k / 50, 6.0 + k * 0.04, 0.5, -2.5) for k in range(100)])
+    g1 = px4_ground_truth.analyse(north, 0.0, 1, "slalom")["gates_result"][0]
+    assert g1["result"] == "pass" and abs(g1["miss_m"] - np.hypot(0.5, 0.5)) < 6e-4
+
+
+def test_table_counts_the_reach_radius_and_reports_yaw(tmp_path: Path) -> None:
+    out = px4_ground_truth.analyse(_through_slalom({3: (0.5, 0.0)}), 0.0, 1, "slalom")
+    out["daemon_exit"] = 0
+    out["yaw"] = {"err_deg_p50": 2.0, "err_deg_max": 9.5, "lag_s": 0.25}
+    (tmp_path / "gt.json").write_text(json.dumps(out))
+    t = px4_ground_truth.table([tmp_path / "gt.json"])
+    assert "all 5 gates passed: 1/1 flights" in t  # 0.5 m off: inside the 1.5 m opening
+    assert "within the reach radius: 4/5" in t
+    assert "flight 1: |err| p50 2.0 max 9.5 deg, lag 0.25 s" in t
+
+
+def _flight_log(path: Path, lag_ticks: int, n: int = 200, dt_s: float = 0.05) -> None:
+    """A flight.jsonl whose yaw setpoint ramps at 90 deg/s to 45 deg and back, the vehicle's
+    yaw following ``lag_ticks`` ticks late; a few non-offboard ticks that must not count."""
+    sp_deg = np.clip(np.concatenate([np.arange(n // 2) * 4.5, (n // 2 - np.arange(n // 2)) * 4.5]),
+                     0.0, 45.0) - 20.0
+    lines = [json.dumps({"kind": "header"})]
+    for k in range(n):
+        yaw = np.radians(sp_deg[max(k - lag_ticks, 0)])
+        lines.append(json.dumps({"kind": "tick", "t": 10.0 + k * dt_s, "mode": "OFFBOARD",
+                                 "sent": True, "yaw": float(yaw), "yaw_sp": float(sp_deg[k])}))
+    lines.append(json.dumps({"kind": "tick", "t": 99.0, "mode": "HOLD", "sent": False,
+                             "yaw": 3.0, "yaw_sp": -170.0}))
+    path.mkdir()
+    (path / "flight.jsonl").write_text("\n".join(lines) + "\n{\"kind\": \"ti")  # a torn line
+
+
+def test_yaw_tracking_measures_the_error_and_the_lag(tmp_path: Path) -> None:
+    _flight_log(tmp_path / "late", lag_ticks=4)
+    y = px4_ground_truth.yaw_tracking(tmp_path / "late")
+    assert y is not None and y["ticks"] == 200
+    assert y["lag_s"] == pytest.approx(0.2)
+    assert y["err_deg_max"] == pytest.approx(18.0) and y["err_deg_max_at_lag"] < 1e-6
+    assert y["sp_rate_deg_s_max"] == pytest.approx(90.0) and y["sp_range_deg"] == [-20.0, 25.0]
+    _flight_log(tmp_path / "exact", lag_ticks=0)
+    assert px4_ground_truth.yaw_tracking(tmp_path / "exact")["err_deg_max"] < 1e-6
+    assert px4_ground_truth.yaw_tracking(tmp_path / "absent") is None
+
+
 # --- record: forwards every datagram, keeps PX4's LOCAL_POSITION_NED -------------------------
 def test_record_forwards_and_keeps_only_the_autopilots_position(tmp_path: Path) -> None:
     from pymavlink.dialects.v20 import common as mavlink2
@@ -203,3 +315,23 @@ def test_one_flight_through_a_real_px4_sitl(tmp_path: Path) -> None:
     assert gt["samples"] > 500  # LOCAL_POSITION_NED at ~50 Hz for the whole flight
     assert [g["result"] for g in gt["gates_result"]] == ["pass", "pass"], gt["gates_result"]
     assert "both gates passed: 1/1" in r.stdout
+
+
+@pytest.mark.px4
+@pytest.mark.integration
+@pytest.mark.slow
+@pytest.mark.skipif(not PX4_DIR, reason="PX4_DIR is not set: point it at a PX4 checkout built "
+                                        "with `make px4_sitl_sih` to fly a real PX4 SITL")
+def test_one_slalom_flight_through_a_real_px4_sitl(tmp_path: Path) -> None:
+    """Contract v2 on real PX4: policy_v2.onnx, gates at +-45 degrees, yaw by the face-the-target
+    rule; every gate passed within the course's reach radius."""
+    r = _script(["--course", "slalom", "--flights", "1", "--out", str(tmp_path)],
+                {"PX4_DIR": str(PX4_DIR)}, timeout_s=480)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "policy_v2.onnx" in r.stdout
+    gt = json.loads((tmp_path / "flight_01" / "ground_truth.json").read_text())
+    assert gt["daemon_exit"] == 0
+    assert [g["result"] for g in gt["gates_result"]] == ["pass"] * 5, gt["gates_result"]
+    assert all(g["reached"] for g in gt["gates_result"]), gt["gates_result"]
+    assert gt["yaw"] is not None and gt["yaw"]["sp_range_deg"][1] - gt["yaw"]["sp_range_deg"][0] > 30
+    assert "all 5 gates passed: 1/1" in r.stdout
