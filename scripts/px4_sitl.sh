@@ -7,6 +7,7 @@
 # --course (default thesis: the bundled v1 course) and --model are what `make demo COURSE=`
 # takes: a course needing v2 geometry (slalom, loop) flies policy_v2.onnx unless --model says
 # otherwise; the renderer, the daemon's flight.toml and the ground truth all get the course.
+#
 # PX4_DIR is a PX4 checkout already built with PX4's own `make px4_sitl_sih` (this script never
 # builds PX4). Per flight, in a fresh directory under --out:
 #   1. PX4 SIH headless (`bin/px4 -d -w <fresh dir>`: fresh parameters), waits for
