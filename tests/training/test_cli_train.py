@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from training.cli import build_parser, field_docs, train_main
-from training.algos.registry import algo_class
+from training.algos.registry import algo_class, load_model
 from training.episodes import EPISODE_FIELDS
 from training.train import TrainConfig, TrainError, train_one
 
@@ -42,7 +42,7 @@ def test_every_algorithm_writes_a_valid_run_directory(tmp_path, algo, scenario):
     assert conf["result"]["total_timesteps"] >= 240
     assert (run_dir / "done").is_file()
     assert (run_dir / "tb").is_dir() is False  # --no-tensorboard
-    model = algo_class(algo).load(str(run_dir / "model.zip"), device="cpu")
+    model = load_model(algo, str(run_dir / "model.zip"))
     obs = np.zeros((1, model.observation_space.shape[0]), dtype=np.float32)
     action, _ = model.predict(obs, deterministic=True)
     assert model.action_space.contains(np.asarray(action).reshape(model.action_space.shape)
