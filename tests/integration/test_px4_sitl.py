@@ -15,6 +15,7 @@ import socket
 import subprocess
 import sys
 import time
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -301,11 +302,17 @@ def test_record_refuses_a_non_loopback_forward(tmp_path: Path) -> None:
 
 
 # --- the real thing ---------------------------------------------------------------------------
-@pytest.mark.px4
-@pytest.mark.integration
-@pytest.mark.slow
-@pytest.mark.skipif(not PX4_DIR, reason="PX4_DIR is not set: point it at a PX4 checkout built "
-                                        "with `make px4_sitl_sih` to fly a real PX4 SITL")
+def real_px4(test: Any) -> Any:
+    """The marks of a test that flies a real PX4 SITL: run only with ``PX4_DIR`` set."""
+    marks = (pytest.mark.px4, pytest.mark.integration, pytest.mark.slow,
+             pytest.mark.skipif(not PX4_DIR, reason="PX4_DIR is not set: point it at a PX4 "
+                                "checkout built with `make px4_sitl_sih` to fly a real PX4 SITL"))
+    for mark in marks:
+        test = mark(test)
+    return test
+
+
+@real_px4
 def test_one_flight_through_a_real_px4_sitl(tmp_path: Path) -> None:
     r = _script(["--flights", "1", "--out", str(tmp_path)], {"PX4_DIR": str(PX4_DIR)},
                 timeout_s=480)
@@ -317,11 +324,7 @@ def test_one_flight_through_a_real_px4_sitl(tmp_path: Path) -> None:
     assert "both gates passed: 1/1" in r.stdout
 
 
-@pytest.mark.px4
-@pytest.mark.integration
-@pytest.mark.slow
-@pytest.mark.skipif(not PX4_DIR, reason="PX4_DIR is not set: point it at a PX4 checkout built "
-                                        "with `make px4_sitl_sih` to fly a real PX4 SITL")
+@real_px4
 def test_one_slalom_flight_through_a_real_px4_sitl(tmp_path: Path) -> None:
     """Contract v2 on real PX4: policy_v2.onnx, gates at +-45 degrees, yaw by the face-the-target
     rule; every gate passed within the course's reach radius."""
