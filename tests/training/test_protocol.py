@@ -10,6 +10,7 @@ import pytest
 from training.algos.dqn_family import DuelingQNetwork
 from training.algos.fitting import json_safe
 from training.algos.hparams import (
+    PROTOCOL_PPO_LOG_STD_INIT,
     PROTOCOL_PPO_LR,
     RECIPE_SHAPING,
     ExpDecaySchedule,
@@ -64,7 +65,11 @@ def test_protocol_flag_puts_its_set_in_config_json(tmp_path, algo, scenario, pol
 def test_protocol_ppo_differs_from_the_recipe_where_documented():
     protocol, recipe = protocol_hparams("ppo", "3d"), recipe_hparams("ppo", "3d")
     changed = {k for k in protocol if protocol[k] != recipe[k]}
-    assert changed == {"n_steps", "batch_size", "learning_rate"}
+    assert changed == {"n_steps", "batch_size", "learning_rate", "policy_kwargs"}
+    # in the policy, only the initial noise: wider than the recipe's std 1
+    pk, recipe_pk = protocol["policy_kwargs"], recipe["policy_kwargs"]
+    assert {k for k in pk if pk[k] != recipe_pk.get(k)} == {"log_std_init"}
+    assert pk["log_std_init"] == PROTOCOL_PPO_LOG_STD_INIT == 0.5 > recipe_pk["log_std_init"]
     assert (protocol["n_steps"], protocol["batch_size"]) == (32, 128)
     lr = protocol["learning_rate"]
     assert isinstance(lr, ExpDecaySchedule)

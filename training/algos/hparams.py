@@ -31,9 +31,9 @@ go with it are the registry's.
 ``protocol_hparams(algo, dims)`` is ``--hparams protocol``: from scratch (the recipe's pieces, no
 oracle), set for the thesis protocol, success over the first 1000 training episodes
 (docs/results.md, "From scratch"). PPO in 3D is the recipe with 16 copies of 32 steps, 128-sample
-minibatches and a learning rate decaying from 1e-3; PPO, D3QN and PER in 2D get their own sets
-(``DirectionFeatures`` over the 2D position, the recipe's shaping). SAC, TD3 and DDPG have none
-here: the registry gives them the 3D recipe over 1000 episodes.
+minibatches, a learning rate decaying from 1e-3 and a wider initial action noise; PPO, D3QN and
+PER in 2D get their own sets (``DirectionFeatures`` over the 2D position, the recipe's shaping).
+SAC, TD3 and DDPG have none here: the registry gives them the 3D recipe over 1000 episodes.
 """
 
 from __future__ import annotations
@@ -340,6 +340,13 @@ _FEATURES_2D: dict[str, Any] = {"n_pos": 2}
 #: PPO's protocol learning rate: 1e-3 decaying to 1e-4 over the first 300k env steps (a constant
 #: 1e-3 learnt as fast, then unlearnt: docs/results.md)
 PROTOCOL_PPO_LR: tuple[float, float, int] = (1e-3, 1e-4, 300_000)
+#: PPO's protocol initial log-std in 3D (std 1.65; the recipe's is 0, std 1): wider noise around
+#: the unit-direction mean. The contract flies only the direction, so the noise turns the fresh
+#: policy's straight line into a wander: its first episodes reach the FOV and world-box limits
+#: later, live longer, and the first success comes sooner in episodes (docs/results.md, "How the
+#: PPO protocol set was found"; 1.0 was as good on average, with a wider spread over seeds and
+#: more env steps). Learnt like any parameter from there on.
+PROTOCOL_PPO_LOG_STD_INIT = 0.5
 
 
 def _protocol_ppo(dims: str, total_timesteps: int) -> dict[str, Any]:
@@ -347,6 +354,7 @@ def _protocol_ppo(dims: str, total_timesteps: int) -> dict[str, Any]:
     # The recipe's 128 x 16 spends its first 1000 episodes before its first success.
     lr = ExpDecaySchedule(*PROTOCOL_PPO_LR, total_timesteps=total_timesteps)
     kwargs = _recipe_ppo() | {"n_steps": 32, "batch_size": 128, "learning_rate": lr}
+    kwargs["policy_kwargs"] = kwargs["policy_kwargs"] | {"log_std_init": PROTOCOL_PPO_LOG_STD_INIT}
     if dims == "2d":  # four discrete moves: a categorical head, no Gaussian to initialise
         kwargs["policy_kwargs"] = {"net_arch": [64, 64], "features_extractor_class":
                                    kwargs["policy_kwargs"]["features_extractor_class"],
