@@ -69,7 +69,7 @@ def test_protocol_ppo_differs_from_the_recipe_where_documented():
     # in the policy, only the initial noise: wider than the recipe's std 1
     pk, recipe_pk = protocol["policy_kwargs"], recipe["policy_kwargs"]
     assert {k for k in pk if pk[k] != recipe_pk.get(k)} == {"log_std_init"}
-    assert pk["log_std_init"] == PROTOCOL_PPO_LOG_STD_INIT == 0.5 > recipe_pk["log_std_init"]
+    assert pk["log_std_init"] == PROTOCOL_PPO_LOG_STD_INIT == 0.75 > recipe_pk["log_std_init"]
     assert (protocol["n_steps"], protocol["batch_size"]) == (32, 128)
     lr = protocol["learning_rate"]
     assert isinstance(lr, ExpDecaySchedule)

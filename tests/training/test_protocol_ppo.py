@@ -43,7 +43,7 @@ def test_protocol_ppo_3d_run_writes_and_trains_with_the_set(tmp_path):
     log_std = model.policy.log_std.detach().numpy()
     assert log_std.shape == (3,)
     assert log_std == pytest.approx([PROTOCOL_PPO_LOG_STD_INIT] * 3, abs=0.1)
-    assert math.exp(log_std.min()) > 1.4  # wider than the recipe's std 1
+    assert math.exp(log_std.min()) > 1.8  # wider than the recipe's std 1
 
 
 def test_protocol_ppo_override_still_wins_over_the_set(tmp_path):

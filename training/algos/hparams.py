@@ -340,13 +340,13 @@ _FEATURES_2D: dict[str, Any] = {"n_pos": 2}
 #: PPO's protocol learning rate: 1e-3 decaying to 1e-4 over the first 300k env steps (a constant
 #: 1e-3 learnt as fast, then unlearnt: docs/results.md)
 PROTOCOL_PPO_LR: tuple[float, float, int] = (1e-3, 1e-4, 300_000)
-#: PPO's protocol initial log-std in 3D (std 1.65; the recipe's is 0, std 1): wider noise around
+#: PPO's protocol initial log-std in 3D (std 2.12; the recipe's is 0, std 1): wider noise around
 #: the unit-direction mean. The contract flies only the direction, so the noise turns the fresh
-#: policy's straight line into a wander: its first episodes reach the FOV and world-box limits
-#: later, live longer, and the first success comes sooner in episodes (docs/results.md, "How the
-#: PPO protocol set was found"; 1.0 was as good on average, with a wider spread over seeds and
-#: more env steps). Learnt like any parameter from there on.
-PROTOCOL_PPO_LOG_STD_INIT = 0.5
+#: policy's straight line into a wander: its first episodes live longer and the first success
+#: comes sooner in episodes, at the price of env steps and of a final mean policy that flies
+#: worse held-out than its sampled one (docs/results.md, "How the PPO protocol set was found":
+#: 0.5 keeps the held-out, but clears the thesis on 2 seeds of 5). Learnt from there on.
+PROTOCOL_PPO_LOG_STD_INIT = 0.75
 
 
 def _protocol_ppo(dims: str, total_timesteps: int) -> dict[str, Any]:
