@@ -31,7 +31,7 @@ from typing import Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from onboard.contract import Scenario
-from training.algos.registry import ALGOS, algo_class
+from training.algos.registry import ALGOS, load_model
 from training.evaluate import EVAL_SEED_BASE, run_episodes, summarise
 from training.report import read_episodes
 from training.thesis_results import thesis_row
@@ -204,7 +204,7 @@ def _from_scratch_row(algo: str, budget: float, args: argparse.Namespace, out: s
     cb = TrainingClock(args.eval_every, args.eval_episodes, args.stop_at, env_kwargs, t0)
     res = train_one(cfg, args.seed, extra_callbacks=[cb])
     # The final model on the full held-out set (the last in-training evaluation had fewer).
-    model = algo_class(algo).load(str(res.run_dir / "model.zip"), device="cpu")
+    model = load_model(algo, str(res.run_dir / "model.zip"))
     ep = run_episodes(lambda obs: model.predict(obs, deterministic=True)[0],
                       Scenario.from_name(SCENARIO), env_kwargs, args.final_episodes,
                       EVAL_SEED_BASE)
