@@ -21,7 +21,15 @@ heading (no turn, no heading hold) and a NaN yaw rate by 0, and hands both to th
 controller as ``yaw_body`` and the feed-forward ``yaw_sp_move_rate``. ``AttitudeControl.cpp``: the
 yaw error is scaled by MC_YAW_WEIGHT and the gain divided by it, so the yaw rate is
 ``(MC_YAW_P / w) 2 sin(w e / 2) + feed-forward`` (= MC_YAW_P e for small e), clamped to
-MC_YAWRATE_MAX. The rate loop under it is taken as instantaneous.
+MC_YAWRATE_MAX. The rate loop under it is not instantaneous: the yaw rate follows that rate
+setpoint through a dead time and a first-order lag (``YAW_RATE_DEAD_TIME_S``,
+``YAW_RATE_LAG_TAU_S``), fitted to PX4 SIH's ULogs (``vehicle_angular_velocity`` z against
+``vehicle_rates_setpoint.yaw``). What makes PX4's rate loop slow (``mc_rate_control``: MC_YAWRATE_P
+0.2, MC_YAWRATE_I 0.1, MC_YAWRATE_D 0, its yaw torque low-passed at MC_YAW_TQ_CUTOFF 2 Hz; SIH's
+``sih.cpp``: yaw torque at most SIH_Q_MAX 0.1 N m on SIH_IZZ 0.03 kg m^2, the SIH_KDW 0.025
+N m s angular damper, the motors' SIH_T_TAU 0.05 s) is not modelled term by term: the fit is
+simpler and matched to within about 1 deg/s rms (docs/sitl.md). The other modes' loop stays
+instantaneous (they only ever hold their heading).
 
 Nothing here reads a clock: ``step`` advances by the fixed ``dt_s``.
 """
@@ -29,6 +37,7 @@ Nothing here reads a clock: ``step`` advances by the fixed ``dt_s``.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -46,6 +55,10 @@ TAKEOFF_CLIMB_CMD_M_S = -0.1  # an upward command stronger than this lifts the v
 _TILT_TAU_S = 0.05  # the airframe's tilt lag
 _RTL_AT_HOME_M = 0.3
 _RTL_CLIMB_FIRST_M = 1.0  # farther from home than this, climb to the return altitude first
+# PX4's yaw rate loop as SIH flies it (the module docstring): the yaw rate follows the attitude
+# controller's rate setpoint this late, then through a first-order lag of this time constant.
+YAW_RATE_DEAD_TIME_S = 0.12
+YAW_RATE_LAG_TAU_S = 0.30
 
 #: A parameter lookup: (name, default) -> value.
 ParamLookup = Callable[[str, float], float]
@@ -86,7 +99,12 @@ class FlightModel:
         self.landed = pos[2] >= 0.0
         self.armed = False
         self.yaw_rad = 0.0
-        self.yaw_rate_rad_s = 0.0
+        self.yaw_rate_rad_s = 0.0  # the vehicle's (vehicle_angular_velocity z)
+        self.yaw_rate_sp_rad_s = 0.0  # the attitude controller's (vehicle_rates_setpoint.yaw)
+        # the attitude controller's yaw rate setpoints of the last YAW_RATE_DEAD_TIME_S
+        self._yaw_rate_sp_rad_s: deque[float] = deque(
+            [0.0] * max(1, round(YAW_RATE_DEAD_TIME_S / self.dt_s)),
+            maxlen=max(1, round(YAW_RATE_DEAD_TIME_S / self.dt_s)))
         self.yaw_target_rad = 0.0
         self.yaw_free = True  # offboard: no yaw in the setpoint, the target follows the heading
         self.roll_rad = 0.0
@@ -223,15 +241,24 @@ class FlightModel:
         if offboard:
             if self.yaw_free:
                 self.yaw_target_rad = self.yaw_rad
-            rate = self.attitude_yaw_rate(wrap_pi(self.yaw_target_rad - self.yaw_rad))
-            rate += 0.0 if yaw_rate_ff_rad_s is None else yaw_rate_ff_rad_s
+            rate_sp = self.attitude_yaw_rate(wrap_pi(self.yaw_target_rad - self.yaw_rad))
+            rate_sp += 0.0 if yaw_rate_ff_rad_s is None else yaw_rate_ff_rad_s
             max_rate = math.radians(self.param("MC_YAWRATE_MAX", 200.0))
         else:
-            rate = KP_YAW_1_S * wrap_pi(self.yaw_target_rad - self.yaw_rad)
+            rate_sp = KP_YAW_1_S * wrap_pi(self.yaw_target_rad - self.yaw_rad)
             max_rate = math.radians(self.param("MPC_YAWRAUTO_MAX", 45.0))
-        rate = min(max(rate, -max_rate), max_rate) if not self.landed else 0.0
-        self.yaw_rate_rad_s = rate
-        self.yaw_rad = wrap_pi(self.yaw_rad + rate * dt_s)
+        rate_sp = min(max(rate_sp, -max_rate), max_rate) if not self.landed else 0.0
+        self.yaw_rate_sp_rad_s = rate_sp
+        if offboard and not self.landed:
+            delayed_sp = self._yaw_rate_sp_rad_s[0]
+            self._yaw_rate_sp_rad_s.append(rate_sp)
+            k = 1.0 - math.exp(-dt_s / YAW_RATE_LAG_TAU_S)
+            self.yaw_rate_rad_s += k * (delayed_sp - self.yaw_rate_rad_s)
+        else:
+            # Instantaneous; the rate loop's history starts from this rate on entering offboard.
+            self._yaw_rate_sp_rad_s.extend([rate_sp] * len(self._yaw_rate_sp_rad_s))
+            self.yaw_rate_rad_s = rate_sp
+        self.yaw_rad = wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt_s)
 
     def attitude_yaw_rate(self, yaw_error_rad: float) -> float:
         """PX4's attitude controller's yaw rate for a pure yaw error (before the rate limit):

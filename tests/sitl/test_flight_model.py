@@ -70,14 +70,15 @@ def test_yaw_follows_its_target_at_most_at_mpc_yawrauto_max() -> None:
 def test_an_offboard_yaw_rate_is_flown_clamped_and_never_on_the_ground() -> None:
     f = _model((0, 0, -3), armed=True)
     f.step(np.zeros(3), 0.2)
-    assert f.yaw_rate_rad_s == pytest.approx(0.2) and f.yaw_target_rad == 0.0
+    # The attitude controller's rate setpoint (the vehicle's rate follows it late: test_yaw.py).
+    assert f.yaw_rate_sp_rad_s == pytest.approx(0.2) and f.yaw_target_rad == 0.0
     # Offboard is limited by the attitude controller's MC_YAWRATE_MAX (PX4's default 200 deg/s),
     # not by MPC_YAWRAUTO_MAX, which only the auto flight tasks apply.
     f.step(np.zeros(3), 5.0)
-    assert f.yaw_rate_rad_s == pytest.approx(math.radians(200.0))
+    assert f.yaw_rate_sp_rad_s == pytest.approx(math.radians(200.0))
     f = _model((0, 0, -3), armed=True, MC_YAWRATE_MAX=30.0)
     f.step(np.zeros(3), 5.0)
-    assert f.yaw_rate_rad_s == pytest.approx(math.radians(30.0))
+    assert f.yaw_rate_sp_rad_s == pytest.approx(math.radians(30.0))
     ground = _model((0, 0, 0), armed=True)
     ground.step(np.zeros(3), 0.5)
     assert ground.yaw_rate_rad_s == 0.0 and ground.yaw_rad == 0.0

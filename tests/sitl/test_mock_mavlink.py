@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl.flight_model import YAW_RATE_DEAD_TIME_S, YAW_RATE_LAG_TAU_S
 from sitl.mock_px4 import PX4_MODES
 
 pytestmark = pytest.mark.integration
@@ -272,9 +273,10 @@ def test_body_frame_velocity_rotates_with_yaw_and_setpoints_are_recorded(client,
         client.velocity(0, 0, 0)
         time.sleep(0.05)
     client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
-    # Yaw to east (90 deg) with LOCAL_NED, then 1 m/s "forward" in BODY_NED must go east.
+    # Yaw to east (90 deg) with LOCAL_NED, then 1 m/s "forward" in BODY_NED must go east. (PX4's
+    # yaw rate loop overshoots a step this large: 5 s to settle.)
     t0 = time.monotonic()
-    while time.monotonic() - t0 < 2.5:
+    while time.monotonic() - t0 < 5.0:
         client.send(client.tx.set_position_target_local_ned_encode(
             0, 1, 1, M.MAV_FRAME_LOCAL_NED, 2503, 0, 0, 0, 0, 0, 0, 0, 0, 0, math.pi / 2, 0))
         time.sleep(0.05)
@@ -407,15 +409,20 @@ def test_position_and_yaw_rate_setpoints(client, mock):
     # MC_YAWRATE_MAX, 200 deg/s: PX4's attitude controller's limit, which is what applies in
     # offboard (MPC_YAWRAUTO_MAX limits the auto modes only; tests/sitl/test_yaw.py). A yaw
     # rate alone is no setpoint on PX4: see the NaN tests.
+    # The vehicle's rate follows the setpoint's through PX4's rate loop, late by its dead time
+    # plus its lag (sitl/flight_model.py): that much of each second's turn is missing.
+    late_s = YAW_RATE_DEAD_TIME_S + YAW_RATE_LAG_TAU_S
     y0 = mock.ctl.status()["yaw_rad"]
     _offboard_send(client, YAW_RATE_MASK, yaw_rate=0.5, duration_s=1.0)
     y1 = mock.ctl.status()["yaw_rad"]
-    assert y1 - y0 == pytest.approx(0.5, abs=0.1)
-    _offboard_send(client, YAW_RATE_MASK, yaw_rate=5.0, duration_s=1.0)
+    assert y1 - y0 == pytest.approx(0.5 * (1.0 - late_s), abs=0.1)
+    _offboard_send(client, YAW_RATE_MASK, yaw_rate=5.0, duration_s=2.0)
     y2 = mock.ctl.status()["yaw_rad"]
     att = [m for _t, m in client.recv(0.1, {"ATTITUDE"})]
-    assert att and att[-1].yawspeed == pytest.approx(math.radians(200.0), rel=1e-6)
-    assert (y2 - y1) % (2 * math.pi) == pytest.approx(math.radians(200.0), abs=0.5)
+    max_rate = math.radians(200.0)
+    assert att and att[-1].yawspeed == pytest.approx(max_rate, rel=0.01)
+    assert (y2 - y1) % (2 * math.pi) == pytest.approx(
+        2.0 * max_rate - (max_rate - 0.5) * late_s, abs=0.5)
     # An unknown frame is not a setpoint (counted, and does not keep offboard alive).
     before = mock.ctl.status()["counters"]["setpoints_rejected"]
     client.send(client.tx.set_position_target_local_ned_encode(
