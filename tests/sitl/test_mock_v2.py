@@ -57,7 +57,9 @@ def test_offboard_through_an_oriented_gate_along_its_normal(slalom_mock):
         _send(client, np.zeros(3), g0.heading_rad, 0.3)
         ack = client.command(M.MAV_CMD_DO_SET_MODE, *_set_mode_params("OFFBOARD"))
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED
-        _send(client, np.zeros(3), g0.heading_rad, 1.5)  # turn to face the gate, then go
+        # Turn to face the gate (PX4's yaw rate loop overshoots a 45 deg turn: about 4 s to
+        # settle within 0.01 rad), then go.
+        _send(client, np.zeros(3), g0.heading_rad, 4.5)
         t_go = time.monotonic()
         assert mock.ctl.status()["yaw_rad"] == pytest.approx(g0.heading_rad, abs=0.01)
         _send(client, 2.0 * n, g0.heading_rad, 4.0)
