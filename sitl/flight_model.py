@@ -28,8 +28,8 @@ setpoint through a dead time and a first-order lag (``YAW_RATE_DEAD_TIME_S``,
 0.2, MC_YAWRATE_I 0.1, MC_YAWRATE_D 0, its yaw torque low-passed at MC_YAW_TQ_CUTOFF 2 Hz; SIH's
 ``sih.cpp``: yaw torque at most SIH_Q_MAX 0.1 N m on SIH_IZZ 0.03 kg m^2, the SIH_KDW 0.025
 N m s angular damper, the motors' SIH_T_TAU 0.05 s) is not modelled term by term: the fit is
-simpler and matched to within about 1 deg/s rms (docs/sitl.md). The other modes' loop stays
-instantaneous (they only ever hold their heading).
+simpler (docs/sitl.md has it, its residual and where it was measured; no torque saturation).
+The other modes' loop stays instantaneous (they only ever hold their heading).
 
 Nothing here reads a clock: ``step`` advances by the fixed ``dt_s``.
 """
