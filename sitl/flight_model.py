@@ -19,7 +19,7 @@ straight to the position controller: no flight task, so MPC_YAWRAUTO_MAX does no
 the auto tasks and goto setpoints only). ``PositionControl.cpp`` replaces a NaN yaw by the current
 heading (no turn, no heading hold) and a NaN yaw rate by 0, and hands both to the attitude
 controller as ``yaw_body`` and the feed-forward ``yaw_sp_move_rate``. ``AttitudeControl.cpp``: the
-yaw error is scaled by MC_YAW_WEIGHT and the gain divided by it, so the yaw rate is
+yaw error is scaled by MC_YAW_WEIGHT and the gain divided by it, so the yaw rate setpoint is
 ``(MC_YAW_P / w) 2 sin(w e / 2) + feed-forward`` (= MC_YAW_P e for small e), clamped to
 MC_YAWRATE_MAX. The rate loop under it is not instantaneous: the yaw rate follows that rate
 setpoint through a dead time and a first-order lag (``YAW_RATE_DEAD_TIME_S``,
@@ -261,7 +261,7 @@ class FlightModel:
         self.yaw_rad = wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt_s)
 
     def attitude_yaw_rate(self, yaw_error_rad: float) -> float:
-        """PX4's attitude controller's yaw rate for a pure yaw error (before the rate limit):
+        """PX4's attitude controller's yaw rate setpoint for a pure yaw error (before the rate limit):
         the error scaled by MC_YAW_WEIGHT, the gain MC_YAW_P divided by it."""
         w = min(max(self.param("MC_YAW_WEIGHT", 0.4), 0.0), 1.0)
         gain = self.param("MC_YAW_P", 2.8)
