@@ -30,8 +30,7 @@ RECIPE = "training.algos.hparams.recipe_hparams"
     ("ppo", "2d-RSP_DG-discrete", "training.algos.vecppo.DirectionPolicy", 16, PROTOCOL),
     ("d3qn", "2d-FSP_SG-discrete", "MlpPolicy", 4, PROTOCOL),
     ("per", "2d-RSP_DG-discrete", "DuelingMlpPolicy", 4, PROTOCOL),
-    # SAC/TD3/DDPG: the 3D recipe itself, over the thesis' 1000 episodes
-    ("sac", "3d-RSP_DG-continuous", "training.algos.recipe.DirectionSACPolicy", 32, RECIPE),
+    ("sac", "3d-RSP_DG-continuous", "training.algos.recipe.DirectionSACPolicy", 8, PROTOCOL),
 ])
 def test_protocol_flag_puts_its_set_in_config_json(tmp_path, algo, scenario, policy, n_envs,
                                                    source):

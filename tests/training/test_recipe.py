@@ -15,7 +15,16 @@ from stable_baselines3 import SAC, TD3
 from onboard.contract import DT_S, V_MAX_M_S, Scenario
 from onboard.policy import OnnxPolicy, manifest_path_for
 from training import export
-from training.algos.hparams import RECIPE_N_STEPS, RECIPE_SHAPING_OFF_POLICY, recipe_hparams
+from training.algos.fitting import json_safe
+from training.algos.hparams import (
+    PROTOCOL_OFF_POLICY,
+    PROTOCOL_OFF_POLICY_N_ENVS,
+    PROTOCOL_SAC_TARGET_ENTROPY,
+    RECIPE_N_STEPS,
+    RECIPE_SHAPING_OFF_POLICY,
+    protocol_hparams,
+    recipe_hparams,
+)
 from training.algos.recipe import (
     MEAN_RADIUS,
     RAW_REWARD_KEY,
@@ -25,6 +34,7 @@ from training.algos.recipe import (
     ProgressShaping,
     split_shaping,
 )
+from training.algos.registry import algo_class
 from training.cli import train_main
 from training.envs import GatesVecEnv
 from training.envs.core import COLLISION_REWARD
@@ -176,3 +186,36 @@ def test_the_off_policy_step_cost_makes_hovering_worse_than_a_collision(algo) ->
     assert hover_value < COLLISION_REWARD
     straight_at_a_gate = (1.0 + hp["progress_weight"]) * V_MAX_M_S * DT_S - hp["step_cost"]
     assert straight_at_a_gate > 0.0
+
+
+@pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
+def test_the_off_policy_protocol_set_reaches_config_json_and_the_model(tmp_path, algo) -> None:
+    """``kfrl-train --algo sac|td3|ddpg --scenario 3d-RSP_DG-continuous --hparams protocol``: the
+    thesis' 1000 episodes over few copies with many updates per env step; config.json holds the
+    set and a tiny run trains with it (the model's update ratio, n-step buffer and, for SAC, its
+    target entropy are the set's)."""
+    from training.train import TrainConfig
+
+    cfg = TrainConfig(algo=algo, scenario=RSP_DG, hparams="protocol")
+    assert (cfg.n_envs, cfg.steps, cfg.episodes_budget()) == (PROTOCOL_OFF_POLICY_N_ENVS, 0,
+                                                               1000)
+    argv = ["--algo", algo, "--scenario", RSP_DG, "--hparams", "protocol", "--steps", "400",
+            "--out", str(tmp_path), "--run-id", "run", *QUIET, "--hparam",
+            "learning_starts=100", "batch_size=32"]
+    assert train_main(argv) == 0
+    conf = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert conf["hparams_source"] == "training.algos.hparams.protocol_hparams"
+    assert conf["n_envs"] == PROTOCOL_OFF_POLICY_N_ENVS
+    assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
+    want, recipe = protocol_hparams(algo, "3d"), recipe_hparams(algo, "3d")
+    changed = {k for k in want if k not in recipe or json_safe(want[k]) != json_safe(recipe[k])}
+    assert changed == set(PROTOCOL_OFF_POLICY) | ({"target_entropy"} if algo == "sac" else set())
+    for key in ("gradient_steps", "n_steps", "learning_rate", "gamma", *RECIPE_SHAPING_OFF_POLICY):
+        assert conf["hparams"][key] == json_safe(want[key]), key
+    # one update per 2 env steps: 8x the recipe's 1 per 16
+    assert want["gradient_steps"] / PROTOCOL_OFF_POLICY_N_ENVS == 0.5
+    model = algo_class(algo).load(str(tmp_path / "run" / "model.zip"), device="cpu")
+    assert model.gradient_steps == want["gradient_steps"]
+    assert model.n_steps == want["n_steps"] > RECIPE_N_STEPS
+    if algo == "sac":
+        assert model.target_entropy == PROTOCOL_SAC_TARGET_ENTROPY > -3.0

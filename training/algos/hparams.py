@@ -32,8 +32,9 @@ go with it are the registry's.
 oracle), set for the thesis protocol, success over the first 1000 training episodes
 (docs/results.md, "From scratch"). PPO in 3D is the recipe with 16 copies of 32 steps, 128-sample
 minibatches and a learning rate decaying from 1e-3; PPO, D3QN and PER in 2D get their own sets
-(``DirectionFeatures`` over the 2D position, the recipe's shaping). SAC, TD3 and DDPG have none
-here: the registry gives them the 3D recipe over 1000 episodes.
+(``DirectionFeatures`` over the 2D position, the recipe's shaping). SAC, TD3 and DDPG in 3D are
+the off-policy recipe with ``PROTOCOL_OFF_POLICY`` (few copies, many updates per env step; SAC
+also a higher target entropy).
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from training.algos.per import PrioritizedReplayBuffer
 #: The algorithms with a thesis listing; the value-based ones are discrete (2D only).
 LISTED_ALGOS: tuple[str, ...] = ("ddpg", "td3", "sac", "ppo", "dqn", "d3qn", "per")
 _VALUE_BASED: frozenset[str] = frozenset({"dqn", "d3qn", "per"})
+_OFF_POLICY: frozenset[str] = frozenset({"sac", "td3", "ddpg"})
 #: The thesis trained 1000 episodes of at most 1000 steps: at most 1e6 steps.
 DEFAULT_TOTAL_TIMESTEPS = 1_000_000
 
@@ -331,8 +333,19 @@ def _recipe_off_policy(algo: str) -> dict[str, Any]:
 
 
 #: ``--hparams protocol``: from-scratch sets for the thesis protocol (success over the first
-#: 1000 training episodes), where they differ from the recipe; SAC/TD3/DDPG in 3D use the recipe.
-PROTOCOL_ALGOS: dict[str, tuple[str, ...]] = {"3d": ("ppo",), "2d": ("ppo", "d3qn", "per")}
+#: 1000 training episodes), where they differ from the recipe.
+PROTOCOL_ALGOS: dict[str, tuple[str, ...]] = {"3d": ("ppo", "sac", "td3", "ddpg"),
+                                              "2d": ("ppo", "d3qn", "per")}
+#: The off-policy protocol sets' copies: few, so the first 1000 episodes get many updates each
+PROTOCOL_OFF_POLICY_N_ENVS = 8
+#: What the off-policy protocol sets change in the recipe (``_recipe_off_policy``), for the
+#: registry's ``PROTOCOL_OFF_POLICY_N_ENVS`` copies: 4 updates per step of the 8 copies (one per
+#: 2 env steps, 8x the recipe's), learning from 2000 steps on, 5-step returns, a 1e-3 rate.
+PROTOCOL_OFF_POLICY: dict[str, Any] = {"gradient_steps": 4, "learning_starts": 2000,
+                                       "n_steps": 5, "learning_rate": 1e-3}
+#: SAC's protocol target entropy: -1 (the recipe's 'auto' is -3): it keeps exploring until the
+#: aim is found
+PROTOCOL_SAC_TARGET_ENTROPY = -1.0
 #: 2D positions are (x, y): ``DirectionFeatures`` normalises those two, not vy
 _FEATURES_2D: dict[str, Any] = {"n_pos": 2}
 
@@ -351,6 +364,13 @@ def _protocol_ppo(dims: str, total_timesteps: int) -> dict[str, Any]:
         kwargs["policy_kwargs"] = {"net_arch": [64, 64], "features_extractor_class":
                                    kwargs["policy_kwargs"]["features_extractor_class"],
                                    "features_extractor_kwargs": dict(_FEATURES_2D)}
+    return kwargs
+
+
+def _protocol_off_policy(algo: str) -> dict[str, Any]:
+    kwargs = _recipe_off_policy(algo) | PROTOCOL_OFF_POLICY
+    if algo == "sac":
+        kwargs["target_entropy"] = PROTOCOL_SAC_TARGET_ENTROPY
     return kwargs
 
 
@@ -387,6 +407,8 @@ def protocol_hparams(algo: str, dims: str, *, total_timesteps: int = DEFAULT_TOT
         raise ValueError(f"total_timesteps: must be >= 1, got {total_timesteps}")
     if algo == "ppo":
         return _protocol_ppo(dims, total_timesteps)
+    if algo in _OFF_POLICY:
+        return _protocol_off_policy(algo)
     return _protocol_q(algo, total_timesteps)
 
 

@@ -3,9 +3,9 @@ and sweep (and by nothing else that names algorithms).
 
 | name | class | actions | export head | thesis hyperparameters | default in 3D | protocol |
 |---|---|---|---|---|---|---|
-| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies | 3D: recipe |
-| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | recipe, 32 copies | 3D: recipe |
-| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies | 3D: recipe |
+| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies | 3D, 8 copies |
+| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | recipe, 32 copies | 3D, 8 copies |
+| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies | 3D, 8 copies |
 | ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies | 3D, 2D |
 | dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network | | |
 | d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 | | 2D |
@@ -17,8 +17,7 @@ classes and the ``ProgressShaping`` wrapper; docs/training.md, "SB3 algorithms f
 ``kfrl-train``'s default where an algorithm has one for the scenario's dims, the thesis' listing
 otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``). ``--hparams protocol`` is
 the from-scratch set for the thesis protocol (``hparams.protocol_hparams``; 1000 episodes by
-default; "protocol" above), where an algorithm has one for the dims; "3D: recipe" is the
-recipe over those 1000 episodes.
+default; "protocol" above), where an algorithm has one for the dims.
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
@@ -37,7 +36,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Literal
 
 from stable_baselines3 import DDPG, DQN, PPO, SAC, TD3
@@ -45,7 +44,12 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from onboard.contract import Scenario
 from training.algos.dqn_family import D3QN, PERDQN
-from training.algos.hparams import protocol_hparams, recipe_hparams, thesis_hparams
+from training.algos.hparams import (
+    PROTOCOL_OFF_POLICY_N_ENVS,
+    protocol_hparams,
+    recipe_hparams,
+    thesis_hparams,
+)
 from training.algos.recipe import DirectionPolicy, DirectionSACPolicy, DirectionTD3Policy
 from training.algos.vecppo import DEFAULT_HPARAMS as VECPPO_HPARAMS
 from training.algos.vecppo import DEFAULT_N_ENVS
@@ -181,9 +185,9 @@ def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> Hpar
 
 
 def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
-    """The 3D recipe, and as the protocol set the same recipe over the thesis' 1000 episodes."""
-    recipe = _recipe_set(name, policy, 32, 400_000)
-    return {"recipe": recipe, "protocol_3d": replace(recipe, steps=0)}
+    """The 3D recipe, and the 3D protocol set (few copies, many updates per env step)."""
+    return {"recipe": _recipe_set(name, policy, 32, 400_000),
+            "protocol_3d": _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")}
 
 
 def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
