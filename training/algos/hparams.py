@@ -343,9 +343,9 @@ PROTOCOL_OFF_POLICY_N_ENVS = 8
 #: 2 env steps, 8x the recipe's), learning from 2000 steps on, 5-step returns, a 1e-3 rate.
 PROTOCOL_OFF_POLICY: dict[str, Any] = {"gradient_steps": 4, "learning_starts": 2000,
                                        "n_steps": 5, "learning_rate": 1e-3}
-#: SAC's protocol target entropy: -1 (the recipe's 'auto' is -3): it keeps exploring until the
-#: aim is found
-PROTOCOL_SAC_TARGET_ENTROPY = -1.0
+#: SAC's protocol target entropy: -2, between the recipe's 'auto' (-3) and -1, whose noisier
+#: training episodes plateaued lower (docs/results.md, "The thesis protocol, off-policy")
+PROTOCOL_SAC_TARGET_ENTROPY = -2.0
 #: 2D positions are (x, y): ``DirectionFeatures`` normalises those two, not vy
 _FEATURES_2D: dict[str, Any] = {"n_pos": 2}
 
