@@ -194,7 +194,9 @@ def test_the_off_policy_protocol_set_reaches_config_json_and_the_model(tmp_path,
     thesis' 1000 episodes over few copies with many updates per env step; config.json holds the
     set and a tiny run trains with it (the model's update ratio, n-step buffer and, for SAC, its
     target entropy are the set's)."""
-    from training.train import TrainConfig
+    from stable_baselines3.common.buffers import NStepReplayBuffer
+
+    from training.train import TrainConfig, build_run
 
     cfg = TrainConfig(algo=algo, scenario=RSP_DG, hparams="protocol")
     assert (cfg.n_envs, cfg.steps, cfg.episodes_budget()) == (PROTOCOL_OFF_POLICY_N_ENVS, 0,
@@ -216,6 +218,15 @@ def test_the_off_policy_protocol_set_reaches_config_json_and_the_model(tmp_path,
     assert want["gradient_steps"] / PROTOCOL_OFF_POLICY_N_ENVS == 0.5
     model = algo_class(algo).load(str(tmp_path / "run" / "model.zip"), device="cpu")
     assert model.gradient_steps == want["gradient_steps"]
-    assert model.n_steps == want["n_steps"] > RECIPE_N_STEPS
     if algo == "sac":
         assert model.target_entropy == PROTOCOL_SAC_TARGET_ENTROPY > -3.0
+    # the run that trains is built with the set's n-step buffer (a loaded model has no buffer)
+    run = build_run(TrainConfig(algo=algo, scenario=RSP_DG, hparams="protocol",
+                                out=str(tmp_path / "built"), tensorboard=False,
+                                progress_bar=False), seed=0)
+    try:
+        assert isinstance(run.model.replay_buffer, NStepReplayBuffer)
+        assert run.model.replay_buffer.n_steps == want["n_steps"] > RECIPE_N_STEPS
+        assert run.venv.num_envs == PROTOCOL_OFF_POLICY_N_ENVS
+    finally:
+        run.venv.close()
