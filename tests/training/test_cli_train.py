@@ -131,9 +131,9 @@ def test_several_seeds_give_one_run_directory_each():
 
 
 def test_n_envs_defaults_to_the_algorithms_own() -> None:
-    """No --n-envs: the hyperparameter set's copies (the 3D recipe's 32 for SAC, 128 for PPO
-    and the fast trainer; one under the thesis' hparams and in 2D); a given one wins."""
-    assert TrainConfig(algo="sac").n_envs == 32
+    """No --n-envs: the hyperparameter set's copies (the 3D default's 8 for SAC, 128 for PPO,
+    512 for the fast trainer; one under the thesis' hparams and in 2D); a given one wins."""
+    assert TrainConfig(algo="sac").n_envs == 8
     assert TrainConfig(algo="ppo").n_envs == 128
     assert TrainConfig(algo="sac", hparams="thesis").n_envs == 1
     assert TrainConfig(algo="ppo", scenario="2d-RSP_DG-discrete").n_envs == 1
@@ -147,26 +147,31 @@ def test_n_envs_defaults_to_the_algorithms_own() -> None:
         TrainConfig(algo="sac", hparams="tuned")
 
 
-@pytest.mark.parametrize(("algo", "policy", "n_envs", "steps"), [
-    ("sac", "training.algos.recipe.DirectionSACPolicy", 32, 400_000),
-    ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000),
+@pytest.mark.parametrize(("algo", "policy", "n_envs", "steps", "source"), [
+    # SAC's default is its protocol set: 8 copies, the thesis' 1000 episodes (steps 0)
+    ("sac", "training.algos.recipe.DirectionSACPolicy", 8, 0, "protocol_hparams"),
+    ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000, "recipe_hparams"),
 ])
-def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps):
+def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps,
+                                                         source):
     """``kfrl-train --algo sac|ppo --scenario 3d-RSP_DG-continuous`` with no other flags trains
-    the recipe: its kwargs, policy, copies, budget, shaping and tracker (a tiny run's
+    from scratch: the set's kwargs, policy, copies, budget, shaping and tracker (a tiny run's
     config.json; only the budget is cut)."""
+    from training.algos import hparams as hp
     from training.algos.fitting import json_safe
-    from training.algos.hparams import RECIPE_SHAPING, recipe_hparams
+    from training.algos.hparams import RECIPE_SHAPING
 
+    recipe_hparams = getattr(hp, source)
     scenario = "3d-RSP_DG-continuous"
     cfg = TrainConfig(algo=algo, scenario=scenario)
     assert (cfg.n_envs, cfg.steps, cfg.tracker_kind) == (n_envs, steps, "pendulum_ekf")
+    assert cfg.budget_steps() == (steps or 1000 * 1000)
     tiny = ["--hparam", "learning_starts=100"] if algo == "sac" else []
     assert train_main(["--algo", algo, "--scenario", scenario, "--steps", "300",
                        "--out", str(tmp_path), "--no-progress-bar", *tiny]) == 0
     (run_dir,) = list(tmp_path.iterdir())
     conf = json.loads((run_dir / "config.json").read_text())
-    assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
+    assert conf["hparams_source"] == f"training.algos.hparams.{source}"
     assert conf["policy"] == policy and conf["n_envs"] == n_envs
     assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
     want = recipe_hparams(algo, "3d")

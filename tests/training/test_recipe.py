@@ -130,7 +130,9 @@ def test_a_recipe_run_exports_and_passes_the_parity_check(tmp_path, algo) -> Non
     assert train_main(argv) == 0
     run_dir = tmp_path / "run"
     conf = json.loads((run_dir / "config.json").read_text())
-    assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
+    # the 3D default: PPO's recipe, SAC's and TD3's protocol set (the recipe over few copies)
+    source = "recipe_hparams" if algo == "ppo" else "protocol_hparams"
+    assert conf["hparams_source"] == f"training.algos.hparams.{source}"
     out = tmp_path / "policy.onnx"
     assert export.main([str(run_dir), "-o", str(out), "--n-random-obs", "500",
                         "--n-env-obs", "200"]) == 0
@@ -145,10 +147,11 @@ def test_a_recipe_run_exports_and_passes_the_parity_check(tmp_path, algo) -> Non
 
 
 @pytest.mark.parametrize("algo", ["sac", "td3", "ddpg"])
-def test_a_no_flag_off_policy_run_builds_the_recipe(tmp_path, algo) -> None:
+def test_a_no_flag_off_policy_run_builds_the_protocol_set(tmp_path, algo) -> None:
     """``kfrl-train --algo sac|td3|ddpg --scenario 3d-RSP_DG-continuous`` with no other flags:
-    config.json holds the off-policy recipe (n-step returns, the step cost) and the run that
-    trains is built from it (the shaping wrapper's weights, SB3's n-step replay buffer)."""
+    config.json holds the off-policy protocol set (the recipe with few copies, many updates,
+    5-step returns; the step cost) and the run that trains is built from it (the shaping
+    wrapper's weights, SB3's n-step replay buffer)."""
     from stable_baselines3.common.buffers import NStepReplayBuffer
 
     from training.train import TrainConfig, build_run
@@ -158,19 +161,21 @@ def test_a_no_flag_off_policy_run_builds_the_recipe(tmp_path, algo) -> None:
     run = build_run(cfg, seed=0)
     try:
         conf = json.loads((run.run_dir / "config.json").read_text())
-        assert conf["hparams_source"] == "training.algos.hparams.recipe_hparams"
-        assert conf["n_envs"] == 32 and conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
-        want = recipe_hparams(algo, "3d")
+        assert conf["hparams_source"] == "training.algos.hparams.protocol_hparams"
+        assert conf["n_envs"] == PROTOCOL_OFF_POLICY_N_ENVS
+        assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
+        assert conf["budget"]["episodes"] == 1000 and conf["budget"]["steps"] == 0
+        want = protocol_hparams(algo, "3d")
         for key in ("n_steps", "gamma", "batch_size", "gradient_steps", *RECIPE_SHAPING_OFF_POLICY):
             assert conf["hparams"][key] == want[key], key
-        assert conf["hparams"]["n_steps"] == RECIPE_N_STEPS > 1
+        assert conf["hparams"]["n_steps"] == PROTOCOL_OFF_POLICY["n_steps"] > RECIPE_N_STEPS
         shaping = run.venv
         assert isinstance(shaping, ProgressShaping)
         assert (shaping.reward_scale, shaping.progress_weight, shaping.step_cost) == (
             RECIPE_SHAPING_OFF_POLICY["reward_scale"],
             RECIPE_SHAPING_OFF_POLICY["progress_weight"], RECIPE_SHAPING_OFF_POLICY["step_cost"])
         assert isinstance(run.model.replay_buffer, NStepReplayBuffer)
-        assert run.model.replay_buffer.n_steps == RECIPE_N_STEPS
+        assert run.model.replay_buffer.n_steps == PROTOCOL_OFF_POLICY["n_steps"]
     finally:
         run.venv.close()
 

@@ -3,9 +3,9 @@ and sweep (and by nothing else that names algorithms).
 
 | name | class | actions | export head | thesis hyperparameters | default in 3D | protocol |
 |---|---|---|---|---|---|---|
-| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | thesis listing 4.1 / 4.5 | recipe, 32 copies | 3D, 8 copies |
-| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | recipe, 32 copies | 3D, 8 copies |
-| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | recipe, 32 copies | 3D, 8 copies |
+| ddpg | SB3 ``DDPG`` | continuous | ``actor`` | listing 4.1 / 4.5 | protocol, 8 copies | 3D, 8 copies |
+| td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | protocol, 8 copies | 3D, 8 copies |
+| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | protocol, 8 copies | 3D, 8 copies |
 | ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies | 3D, 2D |
 | dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network | | |
 | d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 | | 2D |
@@ -17,7 +17,8 @@ classes and the ``ProgressShaping`` wrapper; docs/training.md, "SB3 algorithms f
 ``kfrl-train``'s default where an algorithm has one for the scenario's dims, the thesis' listing
 otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``). ``--hparams protocol`` is
 the from-scratch set for the thesis protocol (``hparams.protocol_hparams``; 1000 episodes by
-default; "protocol" above), where an algorithm has one for the dims.
+default; "protocol" above), where an algorithm has one for the dims. For SAC, TD3 and DDPG the
+3D default *is* that protocol set (``_off_policy``): measured better than their recipe.
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
@@ -186,9 +187,13 @@ def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> Hpar
 
 
 def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
-    """The 3D recipe, and the 3D protocol set (few copies, many updates per env step)."""
-    return {"recipe": _recipe_set(name, policy, 32, 400_000),
-            "protocol_3d": _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")}
+    """The 3D protocol set (few copies, many updates per env step, 1000 episodes), which is
+    also the default in 3D: from scratch it flew SAC 0.968 +- 0.013 held-out over three seeds
+    where the 32-copy recipe (``hparams.recipe_hparams``, its base) flew 0.606 +- 0.428, and TD3
+    0.966 / DDPG 0.666 against 0.294 / 0.295 (docs/training.md, "SB3 algorithms from
+    scratch")."""
+    protocol = _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")
+    return {"recipe": protocol, "protocol_3d": protocol}
 
 
 def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
