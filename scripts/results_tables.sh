@@ -22,9 +22,8 @@
 #   2D D3QN and PER: DAgger warm start through DQfD's large-margin loss (kept during RL), 64x64,
 #     2 % exploration. 2D uses the constant-velocity KF (no z to identify a swing in).
 # --from-scratch: no oracle, no demonstrations; every row is `kfrl-train --hparams protocol`
-#   (training.algos.hparams.protocol_hparams: PPO in 3D and 2D, D3QN and PER in 2D; SAC, TD3 and
-#   DDPG take the 3D recipe, whatever the registry's defaults are), each set's own copies, shaping
-#   and tracker. kfrl-report puts the warm-start campaign's success and held-out success beside
+#   (training.algos.hparams.protocol_hparams: PPO, SAC, TD3 and DDPG in 3D, PPO, D3QN and PER in
+#   2D), each set's own copies, shaping and tracker. kfrl-report puts the warm-start campaign's success and held-out success beside
 #   each row (docs/results_warm_start.csv, the tables of docs/results.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."

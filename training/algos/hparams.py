@@ -23,8 +23,9 @@ Which listing backs which entry:
 The discrete algorithms have no 3D entry: the contract makes 3D continuous only.
 
 ``recipe_hparams(algo, dims)`` is the from-scratch recipe for PPO, SAC, TD3 and DDPG in 3D
-(docs/training.md, "SB3 algorithms from scratch"): what ``kfrl-train`` uses unless
-``--hparams thesis``. Its ``reward_scale`` and ``progress_weight`` configure the
+(docs/training.md, "SB3 algorithms from scratch"): what ``kfrl-train`` uses for PPO unless
+``--hparams thesis``; SAC, TD3 and DDPG default to their protocol set, the recipe over few
+copies (the registry's ``_off_policy``). Its ``reward_scale`` and ``progress_weight`` configure the
 ``training.algos.recipe.ProgressShaping`` wrapper, not the constructor; the policy classes that
 go with it are the registry's.
 
