@@ -189,9 +189,9 @@ def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> Hpar
 def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
     """The 3D protocol set (few copies, many updates per env step, 1000 episodes), which is
     also the default in 3D: from scratch it flew SAC 0.968 +- 0.013 held-out over three seeds
-    where the 32-copy recipe (``hparams.recipe_hparams``, its base) flew 0.606 +- 0.428, and TD3
-    0.966 / DDPG 0.666 against 0.294 / 0.295 (docs/training.md, "SB3 algorithms from
-    scratch")."""
+    where the 32-copy recipe (``hparams.recipe_hparams``, its base) flew 0.606 +- 0.428, TD3
+    0.966 (one seed) against 0.294 and DDPG 0.799 +- 0.137 against 0.295 (docs/training.md,
+    "SB3 algorithms from scratch")."""
     protocol = _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")
     return {"recipe": protocol, "protocol_3d": protocol}
 
