@@ -119,18 +119,7 @@ def test_requests_streams_renders_stops_when_stale_and_resumes(tmp_path, gcs_moc
 
 def _foreign_pose_sender(port: int, stop: threading.Event) -> None:
     """System 2 claiming to be an autopilot, with a pose, at 30 Hz."""
-    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=2,
-                                      source_component=1)
-    k = 0
-    while not stop.is_set():
-        if k % 30 == 0:
-            conn.mav.heartbeat_send(M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, 0, 0, 0)
-        ms = k * 33
-        conn.mav.local_position_ned_send(ms, 0.0, 0.0, -2.0, 0.0, 0.0, 0.0)
-        conn.mav.attitude_send(ms, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        k += 1
-        time.sleep(1 / 30)
-    conn.close()
+    _autopilot_pose(port, stop, {"pos": (0.0, 0.0, -2.0), "yaw": 0.0}, system_id=2)
 
 
 @pytest.mark.parametrize("listen_to", [1, 2])
@@ -190,9 +179,11 @@ def test_unstabilised_pose_carries_roll_and_pitch_and_the_render_uses_them() -> 
     assert math.dist(level, opt) > 0.1  # the tilt moves the gate in the image
 
 
-def _autopilot_pose(port: int, stop: threading.Event, pose: dict[str, Any]) -> None:
-    """System 1 as an autopilot at ``pose["pos"]`` with yaw ``pose["yaw"]``, at 30 Hz."""
-    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1,
+def _autopilot_pose(port: int, stop: threading.Event, pose: dict[str, Any],
+                    system_id: int = 1) -> None:
+    """``system_id`` as an autopilot at ``pose["pos"]`` with yaw ``pose["yaw"]``, at 30 Hz
+    (``pose`` is read each time, so a test can move it)."""
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=system_id,
                                       source_component=1)
     k = 0
     while not stop.is_set():
