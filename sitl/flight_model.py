@@ -102,9 +102,8 @@ class FlightModel:
         self.yaw_rate_rad_s = 0.0  # the vehicle's (vehicle_angular_velocity z)
         self.yaw_rate_sp_rad_s = 0.0  # the attitude controller's (vehicle_rates_setpoint.yaw)
         # the attitude controller's yaw rate setpoints of the last YAW_RATE_DEAD_TIME_S
-        self._yaw_rate_sp_rad_s: deque[float] = deque(
-            [0.0] * max(1, round(YAW_RATE_DEAD_TIME_S / self.dt_s)),
-            maxlen=max(1, round(YAW_RATE_DEAD_TIME_S / self.dt_s)))
+        dead_steps = max(1, round(YAW_RATE_DEAD_TIME_S / self.dt_s))
+        self._yaw_rate_sp_history: deque[float] = deque([0.0] * dead_steps, maxlen=dead_steps)
         self.yaw_target_rad = 0.0
         self.yaw_free = True  # offboard: no yaw in the setpoint, the target follows the heading
         self.roll_rad = 0.0
@@ -250,13 +249,13 @@ class FlightModel:
         rate_sp = min(max(rate_sp, -max_rate), max_rate) if not self.landed else 0.0
         self.yaw_rate_sp_rad_s = rate_sp
         if offboard and not self.landed:
-            delayed_sp = self._yaw_rate_sp_rad_s[0]
-            self._yaw_rate_sp_rad_s.append(rate_sp)
+            delayed_sp = self._yaw_rate_sp_history[0]
+            self._yaw_rate_sp_history.append(rate_sp)
             k = 1.0 - math.exp(-dt_s / YAW_RATE_LAG_TAU_S)
             self.yaw_rate_rad_s += k * (delayed_sp - self.yaw_rate_rad_s)
         else:
             # Instantaneous; the rate loop's history starts from this rate on entering offboard.
-            self._yaw_rate_sp_rad_s.extend([rate_sp] * len(self._yaw_rate_sp_rad_s))
+            self._yaw_rate_sp_history.extend([rate_sp] * len(self._yaw_rate_sp_history))
             self.yaw_rate_rad_s = rate_sp
         self.yaw_rad = wrap_pi(self.yaw_rad + self.yaw_rate_rad_s * dt_s)
 

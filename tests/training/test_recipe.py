@@ -34,7 +34,7 @@ from training.algos.recipe import (
     ProgressShaping,
     split_shaping,
 )
-from training.algos.registry import algo_class
+from training.algos.registry import load_model
 from training.cli import train_main
 from training.envs import GatesVecEnv
 from training.envs.core import COLLISION_REWARD
@@ -221,7 +221,7 @@ def test_the_off_policy_protocol_set_reaches_config_json_and_the_model(tmp_path,
         assert conf["hparams"][key] == json_safe(want[key]), key
     # one update per 2 env steps: 8x the recipe's 1 per 16
     assert want["gradient_steps"] / PROTOCOL_OFF_POLICY_N_ENVS == 0.5
-    model = algo_class(algo).load(str(tmp_path / "run" / "model.zip"), device="cpu")
+    model = load_model(algo, str(tmp_path / "run" / "model.zip"))
     assert model.gradient_steps == want["gradient_steps"]
     if algo == "sac":
         assert model.target_entropy == PROTOCOL_SAC_TARGET_ENTROPY > -3.0

@@ -190,8 +190,8 @@ def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
     """The 3D protocol set (few copies, many updates per env step, 1000 episodes), which is
     also the default in 3D: from scratch it flew SAC 0.968 +- 0.013 held-out over three seeds
     where the 32-copy recipe (``hparams.recipe_hparams``, its base) flew 0.606 +- 0.428, TD3
-    0.966 (one seed) against 0.294 and DDPG 0.799 +- 0.137 against 0.295 (docs/training.md,
-    "SB3 algorithms from scratch")."""
+    0.966 / 0.918 (two seeds) against 0.294 and DDPG 0.799 +- 0.137 against 0.295 (one seed
+    each for the recipe; docs/training.md, "SB3 algorithms from scratch")."""
     protocol = _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")
     return {"recipe": protocol, "protocol_3d": protocol}
 
@@ -250,10 +250,10 @@ def algo_class(algo: str) -> type[BaseAlgorithm]:
 def load_model(algo: str, zip_path: str) -> BaseAlgorithm:
     """``algo``'s saved model from ``zip_path``, on the CPU.
 
-    SB3 warns on every load of an n-step model (the recipe's 3-step SAC/TD3/DDPG) that
+    SB3 warns on every load of an n-step model (the off-policy defaults are 5-step) that
     ``n_steps`` "is ignored" because the saved replay buffer class is a custom one. The class it
     means is the ``NStepReplayBuffer`` it chose itself at construction, saved with
-    ``n_steps`` and ``gamma`` in its kwargs, so the loaded buffer is 3-step again: the warning
+    ``n_steps`` and ``gamma`` in its kwargs, so the loaded buffer is n-step again: the warning
     is silenced here, for the load only.
     """
     with warnings.catch_warnings():
