@@ -34,7 +34,7 @@ from training.algos.recipe import (
     ProgressShaping,
     split_shaping,
 )
-from training.algos.registry import load_model
+from training.algos.registry import SAC_DEFAULT_STEPS, load_model
 from training.cli import train_main
 from training.envs import GatesVecEnv
 from training.envs.core import COLLISION_REWARD
@@ -150,7 +150,8 @@ def test_a_recipe_run_exports_and_passes_the_parity_check(tmp_path, algo) -> Non
 def test_a_no_flag_off_policy_run_builds_the_protocol_set(tmp_path, algo) -> None:
     """``kfrl-train --algo sac|td3|ddpg --scenario 3d-RSP_DG-continuous`` with no other flags:
     config.json holds the off-policy protocol set (the recipe with few copies, many updates,
-    5-step returns; the step cost) and the run that trains is built from it (the shaping
+    5-step returns; the step cost), with SAC's own 100k-step budget, and the run that trains is
+    built from it (the shaping
     wrapper's weights, SB3's n-step replay buffer)."""
     from stable_baselines3.common.buffers import NStepReplayBuffer
 
@@ -164,7 +165,10 @@ def test_a_no_flag_off_policy_run_builds_the_protocol_set(tmp_path, algo) -> Non
         assert conf["hparams_source"] == "training.algos.hparams.protocol_hparams"
         assert conf["n_envs"] == PROTOCOL_OFF_POLICY_N_ENVS
         assert conf["env_kwargs"]["tracker_kind"] == "pendulum_ekf"
-        assert conf["budget"]["episodes"] == 1000 and conf["budget"]["steps"] == 0
+        # SAC's default budget is its own (it drifts down when trained on to 1000 episodes)
+        want_budget = {"episodes": 0, "steps": SAC_DEFAULT_STEPS} if algo == "sac" else {
+            "episodes": 1000, "steps": 0}
+        assert {k: conf["budget"][k] for k in want_budget} == want_budget
         want = protocol_hparams(algo, "3d")
         for key in ("n_steps", "gamma", "batch_size", "gradient_steps", *RECIPE_SHAPING_OFF_POLICY):
             assert conf["hparams"][key] == want[key], key

@@ -5,7 +5,7 @@ and sweep (and by nothing else that names algorithms).
 |---|---|---|---|---|---|---|
 | ddpg | SB3 ``DDPG`` | continuous | ``actor`` | listing 4.1 / 4.5 | protocol, 8 copies | 3D, 8 copies |
 | td3 | SB3 ``TD3`` | continuous | ``actor`` | as DDPG + TD3's terms | protocol, 8 copies | 3D, 8 copies |
-| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | protocol, 8 copies | 3D, 8 copies |
+| sac | SB3 ``SAC`` | continuous | ``sac_actor`` | listing 4.6 | protocol, 8 copies, 100k | 3D, 8 copies |
 | ppo | SB3 ``PPO`` | continuous, discrete | ``on_policy`` | listing 4.4 / 4.7 | recipe, 128 copies | 3D, 2D |
 | dqn | SB3 ``DQN`` | discrete | ``q`` | listing 4.2, plain network | | |
 | d3qn | ``training.algos.D3QN`` | discrete | ``q`` | listing 4.2 | | 2D |
@@ -18,7 +18,8 @@ classes and the ``ProgressShaping`` wrapper; docs/training.md, "SB3 algorithms f
 otherwise and under ``--hparams thesis`` (``AlgoSpec.hparam_set``). ``--hparams protocol`` is
 the from-scratch set for the thesis protocol (``hparams.protocol_hparams``; 1000 episodes by
 default; "protocol" above), where an algorithm has one for the dims. For SAC, TD3 and DDPG the
-3D default *is* that protocol set (``_off_policy``): measured better than their recipe.
+3D default *is* that protocol set (``_off_policy``): measured better than their recipe; SAC's
+with a budget of its own (``SAC_DEFAULT_STEPS``).
 
 Export heads (``training.export_graph``): ``actor`` is a deterministic actor ending in tanh,
 ``sac_actor`` SAC's ``tanh(mean)``, both rescaled to the action Box; ``on_policy`` an
@@ -36,6 +37,7 @@ whether it is rollout-based, and the constructor's policy argument if not ``"Mlp
 from __future__ import annotations
 
 import copy
+import dataclasses
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -186,14 +188,19 @@ def _protocol_set(name: str, policy: str | type, n_envs: int, dims: str) -> Hpar
                      tracker_kind="pendulum_ekf" if dims == "3d" else "cv")
 
 
-def _off_policy(name: str, policy: type) -> dict[str, HparamSet]:
+#: SAC's default budget in 3D, ~570 episodes of its 8 copies: trained on to the thesis' 1000
+#: episodes, SAC drifts down held-out (docs/training.md, "SAC's default budget").
+SAC_DEFAULT_STEPS = 100_000
+
+
+def _off_policy(name: str, policy: type, default_steps: int = 0) -> dict[str, HparamSet]:
     """The 3D protocol set (few copies, many updates per env step, 1000 episodes), which is
-    also the default in 3D: from scratch it flew SAC 0.968 +- 0.013 held-out over three seeds
-    where the 32-copy recipe (``hparams.recipe_hparams``, its base) flew 0.606 +- 0.428, TD3
-    0.966 / 0.918 (two seeds) against 0.294 and DDPG 0.799 +- 0.137 against 0.295 (one seed
-    each for the recipe; docs/training.md, "SB3 algorithms from scratch")."""
+    also the default in 3D, with ``default_steps`` as its budget where given: measured better
+    from scratch than the 32-copy recipe (``hparams.recipe_hparams``, its base) for SAC, TD3 and
+    DDPG (docs/training.md, "SB3 algorithms from scratch" and "SAC's default budget")."""
     protocol = _protocol_set(name, policy, PROTOCOL_OFF_POLICY_N_ENVS, "3d")
-    return {"recipe": protocol, "protocol_3d": protocol}
+    default = dataclasses.replace(protocol, steps=default_steps) if default_steps else protocol
+    return {"recipe": default, "protocol_3d": protocol}
 
 
 def _vecppo(dims: str, total_timesteps: int, n_envs: int) -> dict[str, Any]:
@@ -206,7 +213,7 @@ _SPECS: tuple[AlgoSpec, ...] = (
     AlgoSpec("td3", TD3, ("continuous",), "actor", _thesis("td3"),
              **_off_policy("td3", DirectionTD3Policy)),
     AlgoSpec("sac", SAC, ("continuous",), "sac_actor", _thesis("sac"),
-             **_off_policy("sac", DirectionSACPolicy)),
+             **_off_policy("sac", DirectionSACPolicy, SAC_DEFAULT_STEPS)),
     AlgoSpec("ppo", PPO, ("continuous", "discrete"), "on_policy", _thesis("ppo"), on_policy=True,
              recipe=_recipe_set("ppo", DirectionPolicy, 128, 1_000_000),
              protocol_3d=_protocol_set("ppo", DirectionPolicy, 16, "3d"),
