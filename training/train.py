@@ -74,11 +74,12 @@ class TrainConfig:
     episodes: int = 0
     """budget in finished training episodes (used when --steps is 0; default 1000 then)"""
     n_envs: int = 0
-    """vectorised environment copies (0: the hparams set's: 3D recipe 32, PPO 128, vecppo 512;
-    thesis 1)"""
+    """vectorised environment copies (0: the hparams set's: in 3D PPO 128, SAC/TD3/DDPG 8,
+    vecppo 512; protocol PPO 16; thesis 1)"""
     hparams: str = "default"
     """hyperparameter set: default (the from-scratch recipe for ppo/sac/td3/ddpg in 3D, the
-    registry's own otherwise) or thesis (the thesis' listings, 1 copy, 1000 episodes)"""
+    registry's own otherwise), protocol (from scratch for the thesis' 1000-episode protocol) or
+    thesis (the thesis' listings, 1 copy, 1000 episodes)"""
     observation: str = "kf"
     """what the policy sees: kf (Kalman prediction), truth (true gate state) or raw (detections)"""
     dynamics: str = "px4"
