@@ -135,7 +135,7 @@ def _from_manifest_setup(argv: Sequence[str]) -> Callable[[argparse.ArgumentPars
 
 def train_main(argv: Sequence[str] | None = None) -> int:
     from training.provenance import ProvenanceError
-    from training.train import TrainConfig, train
+    from training.train import TrainConfig, TrainError, train
 
     _setup_logging(verbose=True)
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -143,7 +143,10 @@ def train_main(argv: Sequence[str] | None = None) -> int:
     if code != 0:
         return code
     cfg = parse_into(TrainConfig, argv, "kfrl-train", setup=setup)
-    for r in train(cfg):
+    code, results = _guarded("kfrl-train", TrainError, lambda: train(cfg))
+    if code != 0:
+        return code
+    for r in results:
         print(f"{r.run_id}: {r.total_timesteps} steps, {r.n_episodes} episodes, "
               f"training success {r.success_rate:.3f}, {r.wall_time_s:.1f} s -> {r.run_dir}")
     return 0

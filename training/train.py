@@ -116,6 +116,9 @@ class TrainConfig:
     dagger_steps: int = 0
     """warm start: environment steps of DAgger imitation of the scripted oracle before RL
     (training/pretrain.py; 0: none)"""
+    init_from: str = ""
+    """start from this run's policy weights (a run directory or its model.zip; same algorithm,
+    network and observation), keeping this run's own exploration noise (training/finetune.py)"""
     dagger_rounds: int = 20
     """DAgger rounds (the oracle's share decays from 1 to 0 over them)"""
     actor_warmup_steps: int = 0
@@ -162,6 +165,8 @@ class TrainConfig:
             raise TrainError(f"dagger_steps/dagger_rounds: must be >= 0 / in [1, 1000], got "
                              f"{self.dagger_steps}/{self.dagger_rounds}")
         self._check_fine_tuning()
+        if self.init_from:
+            self._check_init_from()
         if not 1 <= self.torch_threads <= 64:
             raise TrainError(f"torch_threads: must be in [1, 64], got {self.torch_threads}")
         parse_overrides(self.hparam)
@@ -180,6 +185,16 @@ class TrainConfig:
         for name, value in defaults.items():
             if not getattr(self, name) and not (name == "steps" and self.episodes):
                 object.__setattr__(self, name, value)
+
+    def _check_init_from(self) -> None:
+        from training.finetune import InitFromError, source_model_zip
+
+        if self.dagger_steps:
+            raise TrainError("init_from/dagger_steps: give one start, not both")
+        try:
+            source_model_zip(self.init_from)
+        except InitFromError as e:
+            raise TrainError(str(e)) from None
 
     def _check_fine_tuning(self) -> None:
         if self.actor_warmup_steps < 0:
@@ -393,6 +408,15 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
         tensorboard_log=str(run_dir / "tb") if cfg.tensorboard else None,
         **hp,
     )
+    if cfg.init_from:
+        from training.finetune import InitFromError, load_initial_weights
+
+        try:
+            conf["init_from"] = load_initial_weights(model, cfg.algo, cfg.init_from)
+        except InitFromError as e:
+            venv.close()
+            raise TrainError(str(e)) from None
+        _write_config(run_dir, conf)
     return Run(cfg, seed, conf, run_dir, sc, venv, model)
 
 
