@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from training.cli import build_parser, field_docs, train_main
-from training.algos.registry import algo_class, load_model
+from training.algos.registry import SAC_DEFAULT_STEPS, algo_class, load_model
 from training.episodes import EPISODE_FIELDS
 from training.train import TrainConfig, TrainError, train_one
 
@@ -148,8 +148,8 @@ def test_n_envs_defaults_to_the_algorithms_own() -> None:
 
 
 @pytest.mark.parametrize(("algo", "policy", "n_envs", "steps", "source"), [
-    # SAC's default is its protocol set: 8 copies, the thesis' 1000 episodes (steps 0)
-    ("sac", "training.algos.recipe.DirectionSACPolicy", 8, 0, "protocol_hparams"),
+    # SAC's default is its protocol set: 8 copies, its own 100k-step budget
+    ("sac", "training.algos.recipe.DirectionSACPolicy", 8, SAC_DEFAULT_STEPS, "protocol_hparams"),
     ("ppo", "training.algos.vecppo.DirectionPolicy", 128, 1_000_000, "recipe_hparams"),
 ])
 def test_kfrl_train_defaults_are_the_from_scratch_recipe(tmp_path, algo, policy, n_envs, steps,
