@@ -2,7 +2,8 @@
 
 What is copied is the whole policy's ``state_dict`` (actor and critic, and the target networks of
 SAC, TD3 and DDPG), checked name by name and shape by shape, so the two runs must share the
-algorithm's policy class and network (``--net-arch``, the observation's size). Two things are
+algorithm's policy class and network (``--net-arch``, the observation's size), and neither run
+may normalise its observations (``--normalize``: the statistics are not carried). Two things are
 the new run's own, not the source's:
 
 - the Gaussian's log-std of PPO and vecppo (``policy_kwargs.log_std_init`` of the new set):
@@ -51,6 +52,9 @@ def load_initial_weights(model: Any, algo: str, source: str) -> dict[str, Any]:
     if src_conf.get("algo", algo) != algo:
         raise InitFromError(f"init_from: {zip_path} is a {src_conf['algo']} run, this one is "
                             f"{algo}")
+    if src_conf.get("normalize"):
+        raise InitFromError(f"init_from: {zip_path} was trained with --normalize: its weights "
+                            f"expect its observation statistics, which a new run does not carry")
     src = load_model(algo, str(zip_path)).policy.state_dict()
     own = model.policy.state_dict()
     missing, extra = sorted(set(own) - set(src)), sorted(set(src) - set(own))

@@ -191,6 +191,9 @@ class TrainConfig:
 
         if self.dagger_steps:
             raise TrainError("init_from/dagger_steps: give one start, not both")
+        if self.normalize:
+            raise TrainError("init_from/normalize: the source's weights expect the observation "
+                             "as the source saw it; a fresh VecNormalize would change it")
         try:
             source_model_zip(self.init_from)
         except InitFromError as e:

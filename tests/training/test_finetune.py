@@ -75,3 +75,14 @@ def test_a_missing_source_and_a_second_start_are_refused(tmp_path, capsys) -> No
     assert "init_from: " + str(tmp_path / "nowhere") + " not found" in capsys.readouterr().err
     with pytest.raises(TrainError, match="give one start"):
         TrainConfig(algo="ppo", scenario=SCENARIO, init_from=str(tmp_path), dagger_steps=100)
+    with pytest.raises(TrainError, match="init_from/normalize"):
+        TrainConfig(algo="ppo", scenario=SCENARIO, init_from=str(tmp_path), normalize=True)
+
+
+def test_a_normalised_source_is_refused(tmp_path, capsys) -> None:
+    src = tmp_path / "src"
+    assert train_main(["--algo", "ppo", *TINY, "--net-arch", "8", "8", "--out", str(tmp_path),
+                       "--run-id", "src", "--normalize"]) == 0
+    assert train_main(["--algo", "ppo", *TINY, "--net-arch", "8", "8", "--out", str(tmp_path),
+                       "--run-id", "ft", "--init-from", str(src)]) == 2
+    assert "was trained with --normalize" in capsys.readouterr().err
