@@ -41,6 +41,16 @@ def source_model_zip(source: str) -> Path:
     return zip_path
 
 
+def check_start(source: str, dagger_steps: int, normalize: bool) -> None:
+    """What a run starting from ``source`` must not also have; ``source`` must exist."""
+    if dagger_steps:
+        raise InitFromError("init_from/dagger_steps: give one start, not both")
+    if normalize:
+        raise InitFromError("init_from/normalize: the source's weights expect the observation "
+                            "as the source saw it; a fresh VecNormalize would change it")
+    source_model_zip(source)
+
+
 def load_initial_weights(model: Any, algo: str, source: str) -> dict[str, Any]:
     """Copy ``source``'s policy weights into ``model`` (an untrained ``algo`` model) but for
     ``OWN_PARAMETERS``; returns the record for config.json."""

@@ -165,8 +165,6 @@ class TrainConfig:
             raise TrainError(f"dagger_steps/dagger_rounds: must be >= 0 / in [1, 1000], got "
                              f"{self.dagger_steps}/{self.dagger_rounds}")
         self._check_fine_tuning()
-        if self.init_from:
-            self._check_init_from()
         if not 1 <= self.torch_threads <= 64:
             raise TrainError(f"torch_threads: must be in [1, 64], got {self.torch_threads}")
         parse_overrides(self.hparam)
@@ -186,20 +184,14 @@ class TrainConfig:
             if not getattr(self, name) and not (name == "steps" and self.episodes):
                 object.__setattr__(self, name, value)
 
-    def _check_init_from(self) -> None:
-        from training.finetune import InitFromError, source_model_zip
-
-        if self.dagger_steps:
-            raise TrainError("init_from/dagger_steps: give one start, not both")
-        if self.normalize:
-            raise TrainError("init_from/normalize: the source's weights expect the observation "
-                             "as the source saw it; a fresh VecNormalize would change it")
-        try:
-            source_model_zip(self.init_from)
-        except InitFromError as e:
-            raise TrainError(str(e)) from None
-
     def _check_fine_tuning(self) -> None:
+        if self.init_from:
+            from training.finetune import InitFromError, check_start
+
+            try:
+                check_start(self.init_from, self.dagger_steps, self.normalize)
+            except InitFromError as e:
+                raise TrainError(str(e)) from None
         if self.actor_warmup_steps < 0:
             raise TrainError(f"actor_warmup_steps: must be >= 0, got {self.actor_warmup_steps}")
         if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0.0):
