@@ -18,17 +18,15 @@ must still be there: the record names it, it does not carry it).
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
+from onboard.policy import sha256_bytes
+from training.train import TrainError
+
 #: Parameters the new run keeps: its own exploration noise
 OWN_PARAMETERS = ("log_std",)
-
-
-class InitFromError(ValueError):
-    """The source run cannot initialise this one; the message says why."""
 
 
 def source_model_zip(source: str) -> Path:
@@ -36,7 +34,7 @@ def source_model_zip(source: str) -> Path:
     path = Path(source)
     zip_path = path / "model.zip" if path.is_dir() else path
     if not zip_path.is_file():
-        raise InitFromError(f"init_from: {zip_path} not found (give a run directory with a "
+        raise TrainError(f"init_from: {zip_path} not found (give a run directory with a "
                             f"model.zip, or the zip)")
     return zip_path
 
@@ -44,9 +42,9 @@ def source_model_zip(source: str) -> Path:
 def check_start(source: str, dagger_steps: int, normalize: bool) -> None:
     """What a run starting from ``source`` must not also have; ``source`` must exist."""
     if dagger_steps:
-        raise InitFromError("init_from/dagger_steps: give one start, not both")
+        raise TrainError("init_from/dagger_steps: give one start, not both")
     if normalize:
-        raise InitFromError("init_from/normalize: the source's weights expect the observation "
+        raise TrainError("init_from/normalize: the source's weights expect the observation "
                             "as the source saw it; a fresh VecNormalize would change it")
     source_model_zip(source)
 
@@ -60,17 +58,17 @@ def load_initial_weights(model: Any, algo: str, source: str) -> dict[str, Any]:
     conf_path = zip_path.parent / "config.json"
     src_conf = json.loads(conf_path.read_text()) if conf_path.is_file() else {}
     if src_conf.get("algo", algo) != algo:
-        raise InitFromError(f"init_from: {zip_path} is a {src_conf['algo']} run, this one is "
+        raise TrainError(f"init_from: {zip_path} is a {src_conf['algo']} run, this one is "
                             f"{algo}")
     if src_conf.get("normalize"):
-        raise InitFromError(f"init_from: {zip_path} was trained with --normalize: its weights "
+        raise TrainError(f"init_from: {zip_path} was trained with --normalize: its weights "
                             f"expect its observation statistics, which a new run does not carry")
     src = load_model(algo, str(zip_path)).policy.state_dict()
     own = model.policy.state_dict()
     missing, extra = sorted(set(own) - set(src)), sorted(set(src) - set(own))
     shapes = sorted(k for k in set(own) & set(src) if own[k].shape != src[k].shape)
     if missing or extra or shapes:
-        raise InitFromError(
+        raise TrainError(
             f"init_from: {zip_path}'s policy differs from this run's (same algorithm, network "
             f"and observation needed): missing {missing[:4]}, unexpected {extra[:4]}, "
             f"other shapes {[(k, tuple(src[k].shape), tuple(own[k].shape)) for k in shapes[:4]]}")
@@ -79,5 +77,5 @@ def load_initial_weights(model: Any, algo: str, source: str) -> dict[str, Any]:
             src[name] = own[name]
     model.policy.load_state_dict(src, strict=True)
     return {"path": str(zip_path), "run_id": src_conf.get("run_id", ""),
-            "sha256": hashlib.sha256(zip_path.read_bytes()).hexdigest(),
+            "sha256": sha256_bytes(zip_path.read_bytes()),
             "kept_own": [n for n in OWN_PARAMETERS if n in own]}

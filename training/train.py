@@ -186,12 +186,9 @@ class TrainConfig:
 
     def _check_fine_tuning(self) -> None:
         if self.init_from:
-            from training.finetune import InitFromError, check_start
+            from training.finetune import check_start
 
-            try:
-                check_start(self.init_from, self.dagger_steps, self.normalize)
-            except InitFromError as e:
-                raise TrainError(str(e)) from None
+            check_start(self.init_from, self.dagger_steps, self.normalize)
         if self.actor_warmup_steps < 0:
             raise TrainError(f"actor_warmup_steps: must be >= 0, got {self.actor_warmup_steps}")
         if not (math.isfinite(self.bc_weight) and self.bc_weight >= 0.0):
@@ -404,13 +401,13 @@ def build_run(cfg: TrainConfig, seed: int) -> Run:
         **hp,
     )
     if cfg.init_from:
-        from training.finetune import InitFromError, load_initial_weights
+        from training.finetune import load_initial_weights
 
         try:
             conf["init_from"] = load_initial_weights(model, cfg.algo, cfg.init_from)
-        except InitFromError as e:
+        except TrainError:
             venv.close()
-            raise TrainError(str(e)) from None
+            raise
         _write_config(run_dir, conf)
     return Run(cfg, seed, conf, run_dir, sc, venv, model)
 

@@ -151,8 +151,7 @@ def test_a_no_flag_off_policy_run_builds_the_protocol_set(tmp_path, algo) -> Non
     """``kfrl-train --algo sac|td3|ddpg --scenario 3d-RSP_DG-continuous`` with no other flags:
     config.json holds the off-policy protocol set (the recipe with few copies, many updates,
     5-step returns; the step cost), with SAC's own 100k-step budget, and the run that trains is
-    built from it (the shaping
-    wrapper's weights, SB3's n-step replay buffer)."""
+    built from it (the shaping wrapper's weights, SB3's n-step replay buffer)."""
     from stable_baselines3.common.buffers import NStepReplayBuffer
 
     from training.train import TrainConfig, build_run
